@@ -1,0 +1,402 @@
+"""Rig configuration: one TOML file describes one rig.
+
+The file is loaded into frozen dataclasses. Every value is checked on load; a bad value is refused
+with a :class:`RigConfigError` naming the key, the value and the allowed range, and an unknown key
+is refused too (a typo must not silently fall back to a default).
+
+Units: mm, s, rad, N, g, Hz as the field names say. The ``[plant]`` section describes the simulated
+plant only (the real rig ignores it): its values are what the simulator knows and the controller
+must not assume (hidden registration, hidden slack, friction, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "ActuationParams",
+    "BusConfig",
+    "DrivesConfig",
+    "LearningConfig",
+    "LoopConfig",
+    "PlantParams",
+    "RigConfig",
+    "RigConfigError",
+    "RobotConfig",
+    "SafetyConfig",
+    "TrackerConfig",
+    "TrackerSimParams",
+    "default_rig_path",
+    "load_rig",
+]
+
+
+class RigConfigError(ValueError):
+    """A rig file value is missing, of the wrong type, out of range or unknown."""
+
+
+def _f(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "",
+       choices: tuple[str, ...] | None = None, length: int | None = None) -> Any:
+    """A dataclass field with its allowed range kept in the metadata."""
+    meta = {"lo": lo, "hi": hi, "doc": doc, "choices": choices, "length": length}
+    if isinstance(default, (list, tuple)):
+        value = tuple(default)
+        return field(default_factory=lambda: value, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Geometry of the single-segment spacer-disk manipulator (what the controller knows)."""
+
+    length_mm: float = _f(200.0, 20.0, 2000.0, "backbone length s")
+    tendon_radius_mm: float = _f(8.0, 1.0, 100.0, "distance D of the tendon holes from the axis")
+    disk_count: int = _f(10, 2, 60, "spacer disks above the base disk (the last is the tip disk)")
+    disk_spacing_mm: float = _f(20.0, 1.0, 200.0, "backbone length between two disks")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How the controller reaches the CAN bus."""
+
+    interface: str = _f("socketcan", doc="socketcan | remote | virtual",
+                        choices=("socketcan", "remote", "virtual"))
+    channel: str = _f("can0", doc="SocketCAN interface, remote URL (ws://127.0.0.1:PORT/) or "
+                      "virtual channel name")
+    bitrate: int = _f(1_000_000, 10_000, 1_000_000, "CAN bit rate in bit/s")
+
+
+@dataclass(frozen=True)
+class DrivesConfig:
+    """Four EPOS4 drives on linear modules; tendon i on node_ids[i-1]."""
+
+    node_ids: tuple[int, ...] = _f((1, 2, 3, 4), 1, 127, "CANopen node id of each tendon's drive",
+                                   length=4)
+    encoder_counts_per_turn: int = _f(4096, 16, 1 << 24, "quadrature counts per motor turn")
+    gear_ratio: float = _f(4.4, 1.0, 1000.0, "motor turns per lead-screw turn")
+    lead_mm: float = _f(1.0, 0.05, 50.0, "lead-screw advance per screw turn")
+    max_velocity_mm_s: float = _f(20.0, 0.1, 500.0, "profile / CSP velocity limit")
+    max_accel_mm_s2: float = _f(200.0, 1.0, 50_000.0, "acceleration limit")
+    following_error_window_mm: float = _f(2.0, 0.01, 50.0, "drive faults beyond this error")
+    position_min_mm: float = _f(-25.0, -500.0, 0.0, "software limit, pulled-out side")
+    position_max_mm: float = _f(25.0, 0.0, 500.0, "software limit, pulled-in side")
+    heartbeat_ms: int = _f(100, 10, 10_000, "drive heartbeat producer period")
+    heartbeat_timeout_cycles: int = _f(10, 1, 10_000, "missed cycles before a drive is lost")
+    tpdo_timeout_cycles: int = _f(5, 1, 10_000, "cycles without a TPDO before a drive is lost")
+
+    @property
+    def counts_per_mm(self) -> float:
+        """Encoder counts per mm of linear-module travel."""
+        return self.encoder_counts_per_turn * self.gear_ratio / self.lead_mm
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """NDI Polaris on a serial port, one tool (marker) at the tip."""
+
+    port: str = _f("/dev/ttyUSB0", doc="serial device of the tracker (or a pty path)")
+    baud: int = _f(115200, 9600, 1_228_739, "baud rate after COMM")
+    tool_rom: str = _f("", doc="path of the tool's .rom file (empty: the emulator's built-in tool)")
+    frame_rate_hz: float = _f(60.0, 1.0, 500.0, "tracker frame rate")
+    latency_s: float = _f(0.017, 0.0, 0.5, "frame time to serial reply, used by the filter")
+    marker_offset_mm: tuple[float, ...] = _f((0.0, 0.0, 10.0), -200.0, 200.0,
+                                             "nominal marker offset in the tip frame", length=3)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The control loop and the Kalman filter's noise model."""
+
+    rate_hz: float = _f(250.0, 10.0, 1000.0, "control rate (SYNC rate)")
+    measurement_noise_mm: float = _f(0.25, 0.001, 10.0, "tracker noise, 1 sigma per axis")
+    process_accel_mm_s2: float = _f(500.0, 0.1, 1e6, "white-acceleration spectral level")
+    gate_sigma: float = _f(5.0, 1.0, 100.0, "Mahalanobis gate for tracker outliers")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits the safety filter enforces on every tick."""
+
+    tendon_min_mm: float = _f(-20.0, -200.0, 0.0, "displacement limit, released side")
+    tendon_max_mm: float = _f(20.0, 0.0, 200.0, "displacement limit, pulled-in side")
+    tendon_rate_mm_s: float = _f(15.0, 0.01, 500.0, "setpoint rate limit")
+    workspace_radius_mm: float = _f(130.0, 1.0, 2000.0, "largest desired tip distance from axis")
+    tracker_lost_s: float = _f(0.5, 0.01, 60.0, "tracker outage before hold and stop learning")
+    stop_ramp_s: float = _f(2.0, 0.1, 60.0, "ramp time to the straight pose on stop")
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Online learning (Duan et al. 2025, sec. 2.3)."""
+
+    pool_capacity: int = _f(100, 10, 100_000, "data cache pool size (points per loop)")
+    threshold_pct: float = _f(1.0, 0.01, 50.0, "RMVDPE threshold, percent of the length")
+    band_pct: float = _f(0.1, 0.0, 10.0, "hysteresis band around the threshold")
+    ftrl_alpha: float = _f(0.05, 1e-6, 10.0, "FTRL learning rate alpha")
+    ftrl_beta: float = _f(1.0, 0.0, 100.0, "FTRL beta")
+    ftrl_l1: float = _f(0.0, 0.0, 100.0, "FTRL L1 strength")
+    ftrl_l2: float = _f(0.0, 0.0, 100.0, "FTRL L2 strength")
+    epochs_per_update: int = _f(20, 1, 10_000, "passes over the pool per update")
+    batch_size: int = _f(10, 1, 100_000, "minibatch size")
+
+
+@dataclass(frozen=True)
+class ActuationParams:
+    """Simulated motor, linear module and position loop of one tendon."""
+
+    bandwidth_hz: float = _f(30.0, 0.1, 1000.0, "closed position-loop bandwidth")
+    max_velocity_mm_s: float = _f(40.0, 0.1, 1000.0, "motor speed limit at the module")
+    max_force_n: float = _f(60.0, 0.1, 10_000.0, "force (current) limit at the module")
+    force_per_amp_n: float = _f(40.0, 0.1, 10_000.0, "module force per motor ampere")
+    no_load_current_a: float = _f(0.02, 0.0, 10.0, "current at zero tendon force")
+
+
+@dataclass(frozen=True)
+class TrackerSimParams:
+    """Simulated tracker: what the real Polaris would do, with a hidden registration."""
+
+    noise_mm: float = _f(0.25, 0.0, 10.0, "measurement noise RMS per axis")
+    latency_s: float = _f(0.017, 0.0, 0.5, "frame time to reply availability")
+    dropout_prob: float = _f(0.0, 0.0, 1.0, "probability that a frame reports the tool missing")
+    volume_radius_mm: float = _f(1500.0, 10.0, 10_000.0, "measurement volume radius (tracker)")
+    base_in_tracker_mm: tuple[float, ...] = _f((35.0, -20.0, -1200.0), -5000.0, 5000.0,
+                                               "hidden: robot base origin in tracker frame",
+                                               length=3)
+    base_in_tracker_rotvec: tuple[float, ...] = _f((0.05, -0.03, 0.2), -math.pi, math.pi,
+                                                   "hidden: rotation tracker<-base (rot. vector)",
+                                                   length=3)
+    marker_offset_mm: tuple[float, ...] = _f((0.8, -0.5, 11.2), -200.0, 200.0,
+                                             "hidden: true marker offset in the tip frame",
+                                             length=3)
+    seed: int = _f(1, 0, 2**31 - 1, "noise seed")
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Simulated mechanics (see docs/plant.md for the model and these defaults)."""
+
+    backbone_diameter_mm: float = _f(1.4, 0.1, 20.0, "NiTi backbone rod diameter")
+    backbone_modulus_gpa: float = _f(45.0, 1.0, 500.0, "backbone Young's modulus")
+    backbone_density_g_cm3: float = _f(6.45, 0.1, 30.0, "backbone density (NiTi 6.45)")
+    disk_mass_g: float = _f(1.2, 0.0, 1000.0, "mass of one spacer disk")
+    tendon_stiffness_n_per_mm: float = _f(60.0, 0.01, 1e6, "axial stiffness EA/L of one tendon")
+    tendon_outside_mm: float = _f(300.0, 0.0, 5000.0, "tendon length from base disk to module")
+    pretension_n: float = _f(2.0, 0.0, 100.0, "pretension at the straight pose after zeroing")
+    friction_coeff: float = _f(0.12, 0.0, 2.0, "tendon-hole Coulomb coefficient (capstan)")
+    hole_wrap_rad: float = _f(0.02, 0.0, 1.0, "wrap at a hole of a straight robot (clearance)")
+    friction_transition_mm: float = _f(0.3, 0.001, 50.0, "tendon travel to reverse friction")
+    gravity_m_s2: float = _f(9.81, 0.0, 30.0, "gravity magnitude (0: none)")
+    gravity_dir: tuple[float, ...] = _f((0.0, 0.0, 1.0), -1.0, 1.0,
+                                        "gravity direction in the base frame (robot hangs: +z)",
+                                        length=3)
+    payload_g: float = _f(0.0, 0.0, 2000.0, "tip payload mass")
+    payload_mode: str = _f("hanging", doc="hanging (constant direction) | pulley",
+                           choices=("hanging", "pulley"))
+    pulley_mm: tuple[float, ...] = _f((150.0, 0.0, 250.0), -5000.0, 5000.0,
+                                      "fixed pulley position in the base frame", length=3)
+    tendon_slack_mm: tuple[float, ...] = _f((0.0, 0.0, 0.0, 0.0), -50.0, 50.0,
+                                            "hidden: extra tendon length at the module zero",
+                                            length=4)
+    actuation: ActuationParams = field(default_factory=ActuationParams)
+    tracker: TrackerSimParams = field(default_factory=TrackerSimParams)
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """A whole rig: what ``load_rig`` returns."""
+
+    name: str = _f("tdcr", doc="rig name, shown in logs and bundles")
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    drives: DrivesConfig = field(default_factory=DrivesConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    plant: PlantParams = field(default_factory=PlantParams)
+    source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
+
+    def replace(self, **sections: Any) -> RigConfig:
+        """A copy with whole sections or values replaced, checked like a loaded file."""
+        return _check_cross(dataclasses.replace(self, **sections))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict, as a rig file would hold it (for snapshots)."""
+        data = dataclasses.asdict(self)
+        data.pop("source", None)
+        return data
+
+
+# --------------------------------------------------------------------------------------- loading
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _convert(key: str, tp: Any, meta: dict[str, Any], value: Any) -> Any:
+    """Convert and range-check one value; raise RigConfigError naming the key."""
+    lo, hi, choices, length = meta.get("lo"), meta.get("hi"), meta.get("choices"), \
+        meta.get("length")
+    rng = _range_text(lo, hi)
+    origin = typing.get_origin(tp)
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise RigConfigError(f"{key} = {value!r}: expected a list of {length or 'some'} numbers")
+        if length is not None and len(value) != length:
+            raise RigConfigError(f"{key} = {value!r}: expected {length} values, got {len(value)}")
+        (elem_tp, _) = typing.get_args(tp)
+        return tuple(_convert(f"{key}[{i}]", elem_tp, meta, v) for i, v in enumerate(value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise RigConfigError(f"{key} = {value!r}: expected true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise RigConfigError(f"{key} = {value!r}: expected a whole number {rng}".rstrip())
+        _check_range(key, value, lo, hi)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise RigConfigError(f"{key} = {value!r}: expected a number {rng}".rstrip())
+        value = float(value)
+        if not math.isfinite(value):
+            raise RigConfigError(f"{key} = {value!r}: must be finite {rng}".rstrip())
+        _check_range(key, value, lo, hi)
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise RigConfigError(f"{key} = {value!r}: expected a string")
+        if choices and value not in choices:
+            raise RigConfigError(f"{key} = {value!r}: must be one of {', '.join(choices)}")
+        return value
+    raise TypeError(f"unsupported field type {tp!r} for {key}")  # pragma: no cover
+
+
+def _range_text(lo: float | None, hi: float | None) -> str:
+    if lo is not None and hi is not None:
+        return f"in [{lo:g}, {hi:g}]"
+    if lo is not None:
+        return f">= {lo:g}"
+    if hi is not None:
+        return f"<= {hi:g}"
+    return ""
+
+
+def _check_range(key: str, value: float, lo: float | None, hi: float | None) -> None:
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise RigConfigError(f"{key} = {value!r} is out of range: allowed {_range_text(lo, hi)}")
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise RigConfigError(f"{prefix or 'rig file'}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"[{prefix}]" if prefix else "top level"
+        raise RigConfigError(
+            f"unknown key {prefix + '.' if prefix else ''}{unknown[0]} in {where}; "
+            f"known keys: {', '.join(sorted(fields))}")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        if isinstance(tp, types.UnionType):  # pragma: no cover - not used
+            tp = typing.get_args(tp)[0]
+        if _is_dataclass_type(tp):
+            kwargs[name] = _build(tp, value, key)
+        else:
+            kwargs[name] = _convert(key, tp, dict(fields[name].metadata), value)
+    return cls(**kwargs)
+
+
+def _check_cross(rig: RigConfig) -> RigConfig:
+    """Checks that involve more than one value."""
+    r = rig.robot
+    if abs(r.disk_count * r.disk_spacing_mm - r.length_mm) > 1e-6 * r.length_mm:
+        raise RigConfigError(
+            f"robot.disk_count * robot.disk_spacing_mm = {r.disk_count} * {r.disk_spacing_mm:g} "
+            f"= {r.disk_count * r.disk_spacing_mm:g} mm must equal robot.length_mm = "
+            f"{r.length_mm:g} mm")
+    if r.tendon_radius_mm >= r.length_mm / 4:
+        raise RigConfigError(f"robot.tendon_radius_mm = {r.tendon_radius_mm:g} is out of range: "
+                             f"must be below length_mm / 4 = {r.length_mm / 4:g}")
+    if len(set(rig.drives.node_ids)) != 4:
+        raise RigConfigError(f"drives.node_ids = {list(rig.drives.node_ids)}: ids must differ")
+    s = rig.safety
+    d = rig.drives
+    if s.tendon_min_mm < d.position_min_mm or s.tendon_max_mm > d.position_max_mm:
+        raise RigConfigError(
+            f"safety.tendon_min_mm/tendon_max_mm = [{s.tendon_min_mm:g}, {s.tendon_max_mm:g}] "
+            f"must lie inside drives.position_min_mm/position_max_mm = "
+            f"[{d.position_min_mm:g}, {d.position_max_mm:g}]")
+    g = rig.plant.gravity_dir
+    if rig.plant.gravity_m_s2 > 0 and math.hypot(*g) < 1e-6:
+        raise RigConfigError(f"plant.gravity_dir = {list(g)}: must not be the zero vector")
+    if rig.learning.band_pct >= rig.learning.threshold_pct:
+        raise RigConfigError(
+            f"learning.band_pct = {rig.learning.band_pct:g} is out of range: must be below "
+            f"learning.threshold_pct = {rig.learning.threshold_pct:g}")
+    return rig
+
+
+def load_rig(path: str | Path | None = None, *, overrides: dict[str, Any] | None = None
+             ) -> RigConfig:
+    """Load and check a rig file (None: the shipped example rig).
+
+    ``overrides`` is a nested dict merged over the file's contents before checking, e.g.
+    ``{"plant": {"payload_g": 50.0}}``.
+    """
+    path = Path(path) if path is not None else default_rig_path()
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise RigConfigError(f"rig file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RigConfigError(f"rig file {path} is not valid TOML: {exc}") from None
+    if overrides:
+        data = _merge(data, overrides)
+    try:
+        rig = _build(RigConfig, data, "")
+    except RigConfigError as exc:
+        raise RigConfigError(f"{path}: {exc}") from None
+    rig = dataclasses.replace(rig, source=str(path))
+    try:
+        return _check_cross(rig)
+    except RigConfigError as exc:
+        raise RigConfigError(f"{path}: {exc}") from None
+
+
+def rig_from_dict(data: dict[str, Any]) -> RigConfig:
+    """Build and check a rig from a nested dict (as ``RigConfig.to_dict`` writes it)."""
+    return _check_cross(_build(RigConfig, data, ""))
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def default_rig_path() -> Path:
+    """The example rig shipped with the package."""
+    return Path(__file__).with_name("rigs") / "default.toml"
