@@ -15,20 +15,19 @@ functions are the same maths in torch, scriptable (TorchScript) and differentiab
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
 __all__ = [
     "ATAN_APPROX",
+    "angles_from_cable_lengths",
+    "angles_from_tip",
     "cable_lengths_from_angles",
     "cable_lengths_from_tip",
     "cable_lengths_from_tip_t",
+    "cable_lengths_spacer_disks",
     "cc_factor",
     "cc_factor_t",
-    "angles_from_cable_lengths",
-    "angles_from_tip",
     "forward_tip",
     "tip_from_cable_lengths",
     "z_cubic",
@@ -146,6 +145,22 @@ def cable_lengths_from_angles(theta: np.ndarray, phi: np.ndarray, s: float, D: f
     c = theta * D * np.cos(phi)
     d = theta * D * np.sin(phi)
     return np.stack([-c, -d, c, d], axis=-1) + s
+
+
+def cable_lengths_spacer_disks(theta: np.ndarray, phi: np.ndarray, s: float, D: float,
+                               n_segments: int) -> np.ndarray:
+    """Cable lengths (..., 4) in mm of a CC arc whose tendons run straight between disks.
+
+    The spacer-disk form of eq. (1): with ``n_segments`` equal segments each tendon piece is the
+    chord 2 (s/theta - D cos(phi - alpha_i)) sin(theta / 2n). It tends to eq. (1) as n grows.
+    """
+    theta = np.asarray(theta, float)[..., None]
+    phi = np.asarray(phi, float)[..., None]
+    small = np.abs(theta) < 1e-9
+    th = np.where(small, 1.0, theta)
+    d = D * np.cos(phi - TENDON_ANGLES)
+    chord = 2.0 * n_segments * np.sin(th / (2 * n_segments)) * (s / th - d)
+    return np.where(small, s - theta * d, chord)
 
 
 def angles_from_cable_lengths(lengths: np.ndarray, s: float, D: float

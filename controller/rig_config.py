@@ -187,15 +187,17 @@ class TrackerSimParams:
 class PlantParams:
     """Simulated mechanics (see docs/plant.md for the model and these defaults)."""
 
-    backbone_diameter_mm: float = _f(1.4, 0.1, 20.0, "NiTi backbone rod diameter")
+    backbone_diameter_mm: float = _f(1.5, 0.1, 20.0, "NiTi backbone rod diameter")
     backbone_modulus_gpa: float = _f(45.0, 1.0, 500.0, "backbone Young's modulus")
     backbone_density_g_cm3: float = _f(6.45, 0.1, 30.0, "backbone density (NiTi 6.45)")
     disk_mass_g: float = _f(1.2, 0.0, 1000.0, "mass of one spacer disk")
-    tendon_stiffness_n_per_mm: float = _f(60.0, 0.01, 1e6, "axial stiffness EA/L of one tendon")
-    tendon_outside_mm: float = _f(300.0, 0.0, 5000.0, "tendon length from base disk to module")
-    pretension_n: float = _f(2.0, 0.0, 100.0, "pretension at the straight pose after zeroing")
-    friction_coeff: float = _f(0.12, 0.0, 2.0, "tendon-hole Coulomb coefficient (capstan)")
-    hole_wrap_rad: float = _f(0.02, 0.0, 1.0, "wrap at a hole of a straight robot (clearance)")
+    tendon_stiffness_n_per_mm: float = _f(2.5, 0.01, 1e6, "axial stiffness EA/L of one tendon")
+    tendon_outside_mm: float = _f(1000.0, 0.0, 5000.0, "tendon length from base disk to module")
+    pretension_n: float = _f(0.5, 0.0, 100.0, "pretension at the straight pose after zeroing")
+    friction_coeff: float = _f(0.1, 0.0, 2.0, "tendon-hole Coulomb coefficient (capstan)")
+    hole_wrap_rad: float = _f(0.03, 0.0, 1.0, "wrap at a hole of a straight robot (clearance)")
+    sheath_friction_coeff: float = _f(0.15, 0.0, 2.0, "tendon-sheath Coulomb coefficient")
+    sheath_wrap_rad: float = _f(1.571, 0.0, 20.0, "total bend of the sheath, module to base")
     friction_transition_mm: float = _f(0.3, 0.001, 50.0, "tendon travel to reverse friction")
     gravity_m_s2: float = _f(9.81, 0.0, 30.0, "gravity magnitude (0: none)")
     gravity_dir: tuple[float, ...] = _f((0.0, 0.0, 1.0), -1.0, 1.0,
@@ -254,7 +256,8 @@ def _convert(key: str, tp: Any, meta: dict[str, Any], value: Any) -> Any:
     origin = typing.get_origin(tp)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise RigConfigError(f"{key} = {value!r}: expected a list of {length or 'some'} numbers")
+            raise RigConfigError(
+                f"{key} = {value!r}: expected a list of {length or 'some'} numbers")
         if length is not None and len(value) != length:
             raise RigConfigError(f"{key} = {value!r}: expected {length} values, got {len(value)}")
         (elem_tp, _) = typing.get_args(tp)

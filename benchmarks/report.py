@@ -1,0 +1,57 @@
+"""Shared output of the benchmarks: a table on the terminal and a JSON file (written atomically)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+__all__ = ["atomic_write_json", "machine_info", "parser", "print_rows"]
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    """An argument parser with the ``--json PATH`` option every benchmark takes."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--json", metavar="PATH", help="also write the measured figures as JSON")
+    return p
+
+
+def machine_info() -> dict[str, Any]:
+    """Where and when the figures were measured."""
+    return {"host": platform.node(), "python": platform.python_version(),
+            "cpus": os.cpu_count(), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def atomic_write_json(path: str | Path, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` through a temporary file, fsync and rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2, sort_keys=False)
+            fh.write("\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def print_rows(title: str, rows: list[tuple[str, str, str, str]]) -> None:
+    """Print (figure, measured, reference, verdict) rows as a table."""
+    table = Table(title=title)
+    for col in ("figure", "measured", "reference / goal", "ok"):
+        table.add_column(col)
+    for row in rows:
+        table.add_row(*row)
+    Console().print(table)

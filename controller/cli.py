@@ -1,0 +1,70 @@
+"""The ``tdcr`` command line.
+
+    tdcr demo  [--rig PATH] [--trajectory NAME] [--loops N]   the plant along a trajectory
+    tdcr check-rig PATH                                        validate a rig file
+
+Exit codes: 0 success, 2 bad input (rig file, arguments), 1 a run that failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from controller.rig_config import RigConfigError, load_rig
+
+__all__ = ["main"]
+
+
+def _cmd_check_rig(args: argparse.Namespace) -> int:
+    rig = load_rig(args.rig)
+    r, d = rig.robot, rig.drives
+    print(f"{rig.source}: rig {rig.name!r} is valid")
+    print(f"  robot: s = {r.length_mm:g} mm, D = {r.tendon_radius_mm:g} mm, "
+          f"{r.disk_count} disks every {r.disk_spacing_mm:g} mm")
+    print(f"  drives: nodes {list(d.node_ids)}, {d.counts_per_mm:.1f} counts/mm, "
+          f"limits [{d.position_min_mm:g}, {d.position_max_mm:g}] mm")
+    print(f"  bus: {rig.bus.interface} {rig.bus.channel}; tracker: {rig.tracker.port}; "
+          f"loop {rig.loop.rate_hz:g} Hz")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from simulator.demo import run_open_loop_demo
+
+    rig = load_rig(args.rig)
+    run_open_loop_demo(rig, args.trajectory, args.loops)
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tdcr", description="tendon-driven continuum robot control")
+    sub = p.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser("demo", help="run the simulated rig along a trajectory")
+    demo.add_argument("--rig", help="rig file (default: the shipped example rig)")
+    demo.add_argument("--trajectory", default="circle",
+                      help="circle | rectangle | triangle | figure-eight (default circle)")
+    demo.add_argument("--loops", type=int, default=2, help="loops to run (default 2)")
+    demo.set_defaults(func=_cmd_demo)
+    chk = sub.add_parser("check-rig", help="validate a rig file and print its summary")
+    chk.add_argument("rig", help="rig file")
+    chk.set_defaults(func=_cmd_check_rig)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``tdcr``."""
+    args = _parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except RigConfigError as exc:
+        print(f"tdcr: bad rig file: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tdcr: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

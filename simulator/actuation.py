@@ -1,0 +1,206 @@
+"""Four tendon actuators: Maxon motor + linear module (lead screw) + EPOS4 position loop.
+
+Model per axis (docs/actuation_tracker.md):
+
+* Position loop: first order of closed-loop bandwidth f (time constant tau = 1 / (2 pi f)),
+  acting on the encoder reading: over a step dt the module moves
+  (target - measured) (1 - exp(-dt / tau)), exact for any dt while no limit is active.
+* Velocity limit: that move is clipped to +-v_max dt, v_max the smaller of the motor limit
+  (ActuationParams.max_velocity_mm_s) and the drive's (DrivesConfig.max_velocity_mm_s).
+* Force limit: the module pulls (moves +) against the tendon tension. While the tension is at or
+  above max_force_n it cannot pull any further: it stalls (no + motion) with the current
+  saturated; releasing (- motion) is always possible. No inertia (the tendon load dominates).
+* Current: no_load_current_a + tension / force_per_amp_n, saturated at
+  no_load_current_a + max_force_n / force_per_amp_n (reached exactly when stalled).
+* Following error: target - true position (mm); ``following_error_exceeded`` flags the axes
+  beyond the drive's window (the drive emulator turns it into EMCY 0x8611).
+* Encoder: counts = round(true position * counts_per_mm).
+
+``step`` allocates nothing: every intermediate lives in a preallocated buffer. The arrays the
+properties return are read-only views of the internal state, updated in place by ``step``.
+Units: mm, mm/s, N, A, s; + = tendon pulled in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.rig_config import ActuationParams, DrivesConfig
+
+__all__ = ["N_AXES", "ActuationError", "TendonActuators"]
+
+N_AXES = 4
+
+
+class ActuationError(ValueError):
+    """A bad argument to the actuator model (shape, value)."""
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+class TendonActuators:
+    """Four position-controlled linear modules, vectorised over the axes."""
+
+    def __init__(self, drives: DrivesConfig, params: ActuationParams) -> None:
+        self.counts_per_mm = float(drives.counts_per_mm)
+        self.tau_s = 1.0 / (2.0 * math.pi * params.bandwidth_hz)
+        self.max_velocity_mm_s = min(params.max_velocity_mm_s, drives.max_velocity_mm_s)
+        self.max_force_n = float(params.max_force_n)
+        self.force_per_amp_n = float(params.force_per_amp_n)
+        self.no_load_current_a = float(params.no_load_current_a)
+        self.max_current_a = self.no_load_current_a + self.max_force_n / self.force_per_amp_n
+        self.following_error_window_mm = float(drives.following_error_window_mm)
+
+        z = np.zeros(N_AXES)
+        self._pos = z.copy()
+        self._target = z.copy()
+        self._vel = z.copy()
+        self._cur = z.copy()
+        self._fe = z.copy()
+        self._meas = z.copy()  # encoder reading in mm (quantised)
+        self._move = z.copy()
+        self._tmp = z.copy()
+        self._held = z.copy()
+        k0 = {"gain": 0.0, "vstep": 0.0, "-vstep": 0.0, "1/dt": 0.0, "zero": 0.0, "one": 1.0,
+              "fmax": self.max_force_n, "1/kf": 1.0 / self.force_per_amp_n,
+              "i0": self.no_load_current_a, "imax": self.max_current_a,
+              "cpm": self.counts_per_mm, "1/cpm": 1.0 / self.counts_per_mm,
+              "fe_window": self.following_error_window_mm}
+        self._k = {name: np.array(v) for name, v in k0.items()}
+        self._counts = np.zeros(N_AXES, dtype=np.int64)
+        self._stalled = np.zeros(N_AXES, dtype=bool)
+        self._fe_over = np.zeros(N_AXES, dtype=bool)
+        self._last_dt = -1.0
+        self._views = {k: _ro(getattr(self, k)) for k in
+                       ("_pos", "_target", "_vel", "_cur", "_fe", "_stalled", "_fe_over",
+                        "_counts")}
+        self.reset(z)
+
+    # ----------------------------------------------------------------------------- commands
+
+    def reset(self, positions_mm: np.ndarray) -> None:
+        """Put the modules at ``positions_mm`` (4,), at rest, with the targets there."""
+        p = self._vec("positions_mm", positions_mm)
+        self._pos[:] = p
+        self._target[:] = p
+        self._vel[:] = 0.0
+        self._stalled[:] = False
+        self._cur[:] = self.no_load_current_a
+        self._update_outputs()
+
+    def set_targets_mm(self, targets_mm: np.ndarray) -> None:
+        """New position targets (4,) in mm, + = pulled in."""
+        self._target[:] = self._vec("targets_mm", targets_mm)
+        self._update_following_error()
+
+    def set_targets_counts(self, counts: np.ndarray) -> None:
+        """New position targets (4,) in encoder counts (integers)."""
+        c = np.asarray(counts)
+        if c.shape != (N_AXES,) or not np.issubdtype(c.dtype, np.integer):
+            raise ActuationError(f"counts must be an integer array of shape (4,), got "
+                                 f"{c.dtype} {c.shape}")
+        self.set_targets_mm(c / self.counts_per_mm)
+
+    def step(self, dt_s: float, tendon_force_n: np.ndarray) -> None:
+        """Advance by ``dt_s`` (s) against the tendon tensions (4,) in N. Allocates nothing."""
+        if not dt_s > 0.0:
+            raise ActuationError(f"dt_s = {dt_s!r}: must be > 0")
+        f = tendon_force_n
+        if not isinstance(f, np.ndarray) or f.shape != (N_AXES,) or f.dtype != np.float64:
+            raise ActuationError("tendon_force_n must be a float64 numpy array of shape (4,)")
+        k = self._k
+        if dt_s != self._last_dt:  # scalars live in 0-d arrays: a Python float costs an array
+            self._last_dt = dt_s
+            k["gain"].fill(-math.expm1(-dt_s / self.tau_s))
+            k["vstep"].fill(self.max_velocity_mm_s * dt_s)
+            k["-vstep"].fill(-self.max_velocity_mm_s * dt_s)
+            k["1/dt"].fill(1.0 / dt_s)
+        move, tmp, held = self._move, self._tmp, self._held
+        # loop error on the encoder reading, first-order response, velocity clip
+        np.subtract(self._target, self._meas, out=move)
+        np.multiply(move, k["gain"], out=move)
+        np.minimum(move, k["vstep"], out=move)
+        np.maximum(move, k["-vstep"], out=move)
+        # stall: no pulling in (move > 0) while the tension is at the force limit
+        np.subtract(f, k["fmax"], out=held)
+        np.heaviside(held, k["one"], out=held)  # 1.0 where f >= max_force_n
+        np.maximum(move, k["zero"], out=tmp)
+        np.multiply(tmp, held, out=tmp)  # the pull that cannot happen
+        np.greater(tmp, k["zero"], out=self._stalled)
+        np.subtract(move, tmp, out=move)
+        np.add(self._pos, move, out=self._pos)
+        np.multiply(move, k["1/dt"], out=self._vel)
+        # current from the load, saturated
+        np.maximum(f, k["zero"], out=self._cur)
+        np.multiply(self._cur, k["1/kf"], out=self._cur)
+        np.add(self._cur, k["i0"], out=self._cur)
+        np.minimum(self._cur, k["imax"], out=self._cur)
+        self._update_outputs()
+
+    def _update_outputs(self) -> None:
+        k = self._k
+        np.multiply(self._pos, k["cpm"], out=self._meas)
+        np.rint(self._meas, out=self._meas)
+        np.copyto(self._counts, self._meas, casting="unsafe")  # whole numbers, exact in int64
+        np.multiply(self._meas, k["1/cpm"], out=self._meas)
+        self._update_following_error()
+
+    def _update_following_error(self) -> None:
+        np.subtract(self._target, self._pos, out=self._fe)
+        np.abs(self._fe, out=self._tmp)
+        np.greater(self._tmp, self._k["fe_window"], out=self._fe_over)
+
+    def _vec(self, name: str, value: np.ndarray) -> np.ndarray:
+        v = np.asarray(value, dtype=float)
+        if v.shape != (N_AXES,):
+            raise ActuationError(f"{name} must have shape (4,), got {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ActuationError(f"{name} must be finite, got {v.tolist()}")
+        return v
+
+    # ------------------------------------------------------------------------------ outputs
+
+    def encoder_counts(self) -> np.ndarray:
+        """(4,) int64 encoder counts of the true positions (read-only view, updated by step)."""
+        return self._views["_counts"]
+
+    @property
+    def positions_mm(self) -> np.ndarray:
+        """(4,) true module positions (mm, read-only view)."""
+        return self._views["_pos"]
+
+    @property
+    def targets_mm(self) -> np.ndarray:
+        """(4,) current targets (mm, read-only view)."""
+        return self._views["_target"]
+
+    @property
+    def velocities_mm_s(self) -> np.ndarray:
+        """(4,) module velocities over the last step (mm/s, read-only view)."""
+        return self._views["_vel"]
+
+    @property
+    def currents_a(self) -> np.ndarray:
+        """(4,) motor currents (A, read-only view)."""
+        return self._views["_cur"]
+
+    @property
+    def following_error_mm(self) -> np.ndarray:
+        """(4,) target - true position (mm, read-only view)."""
+        return self._views["_fe"]
+
+    @property
+    def following_error_exceeded(self) -> np.ndarray:
+        """(4,) bool: |following error| beyond the drive's window (read-only view)."""
+        return self._views["_fe_over"]
+
+    @property
+    def stalled(self) -> np.ndarray:
+        """(4,) bool: the axis wanted to pull in but was held at the force limit (last step)."""
+        return self._views["_stalled"]

@@ -1,0 +1,64 @@
+"""Demo: the simulated rig driven along a trajectory by the constant-curvature inverse model.
+
+This is the open-loop baseline the learning controller starts from: it shows how far a pure CC
+model is from the simulated robot (the error the online learning removes, once it is in place).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from controller.metrics import trajectory_metrics
+from controller.rig_config import RigConfig
+from controller.trajectories import make_trajectory
+from simulator.plant_figures import cc_module_positions
+from simulator.rig_sim import SimulatedRig
+
+__all__ = ["run_open_loop_demo"]
+
+
+def run_open_loop_demo(rig: RigConfig, trajectory: str = "circle", loops: int = 2) -> None:
+    """Run ``loops`` loops at the rig's control rate; print per-loop errors (mm, x-y and 3-D)."""
+    if loops < 1:
+        raise ValueError(f"loops = {loops}: must be >= 1")
+    console = Console()
+    traj = make_trajectory(trajectory)
+    sim = SimulatedRig(rig)
+    sim.reset(sim.plant.zero_mm)  # the pretensioned zero (what calibration will find)
+    every = max(1, round(1.0 / (rig.loop.rate_hz * sim.step_s)))
+    per_point = round(traj.sample_period_s / sim.step_s)
+    # settle on the first point before the clock of the trajectory starts
+    sim.set_targets_mm(cc_module_positions(sim.plant, traj.points[0]))
+    sim.advance(3.0)
+    t0 = sim.t_s
+    n_total = loops * traj.n_points
+    tips = np.empty((n_total, 3))
+    xy = np.empty(2)
+    console.print(f"[bold]{traj.name}[/]: {traj.n_points} points per loop, "
+                  f"{traj.loop_period_s:g} s per loop, CC inverse model open loop on the "
+                  f"simulated rig ({rig.name})")
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task("simulating", total=n_total)
+        for k in range(n_total):
+            for i in range(per_point):
+                if i % every == 0:
+                    traj.position_at(sim.t_s - t0, out=xy)
+                    sim.set_targets_mm(cc_module_positions(sim.plant, xy))
+                sim.step()
+            tips[k] = sim.plant.state.tip_mm  # simulator truth, at the point's due time
+            progress.advance(task)
+    desired = np.tile(traj.points, (loops, 1))
+    # the tip at the end of point k's interval is compared with point k + 1 (due then)
+    desired = np.roll(desired, -1, axis=0)
+    m = trajectory_metrics(desired, tips, traj.n_points, rig.robot.length_mm)
+    table = Table(title=f"{traj.name}: CC model, open loop")
+    for col in ("loop", "MVDPE mm", "RMVDPE %", "MaxVDPE mm", "MVDPE 3-D mm"):
+        table.add_column(col, justify="right")
+    for i, lm in enumerate(m.loops, 1):
+        table.add_row(str(i), f"{lm.mvdpe_mm:.2f}", f"{lm.rmvdpe_pct:.2f}",
+                      f"{lm.max_vdpe_mm:.2f}", f"{lm.mvdpe_3d_mm:.2f}")
+    console.print(table)
+    console.print(f"simulated {sim.t_s:.1f} s at {1 / sim.step_s:g} Hz")

@@ -1,0 +1,147 @@
+"""Plant physics: the CC limit, symmetry, slack, friction, payload, and failure reporting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller import kinematics as K
+from controller.rig_config import load_rig
+from simulator import plant_figures as F
+from simulator.plant import Plant, PlantSolveError
+
+
+@pytest.fixture(scope="module")
+def plant_rig():
+    return load_rig()
+
+
+def test_cc_limit_agrees_with_constant_curvature_within_1mm(plant_rig):
+    # no gravity, payload or friction, stiff tendons: the disks lie on the CC arc
+    err = F.cc_limit_error(plant_rig, radii_mm=(15.0, 60.0, 105.0, 140.0), n_phi=6)
+    assert err < 1.0
+
+
+def test_limit_plant_has_uniform_curvature(plant_rig):
+    plant = Plant(F.cc_limit_rig(plant_rig))
+    th, ph = K.angles_from_tip(np.array(80.0), np.array(30.0), plant.s)
+    lengths = K.cable_lengths_spacer_disks(th, ph, plant.s, plant.D, plant.n)
+    plant.move_to(plant.zero_mm - (lengths - plant.s), max_step_mm=0.5)
+    u = plant.u.reshape(-1, 2)
+    assert np.allclose(u, u.mean(axis=0), atol=2e-3 * np.abs(u).max())
+
+
+def _rz(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def test_90_degree_symmetry_of_the_tendons(plant_rig):
+    # gravity along the axis keeps the 4-fold symmetry; friction and slack are in play
+    path = [np.array([1.5, 0.4, -1.0, -0.2]), np.array([3.0, -0.5, -2.0, 0.3]),
+            np.array([2.0, 0.1, -1.5, 0.0])]
+    results = []
+    for shift in range(4):
+        plant = Plant(plant_rig)
+        for q in path:
+            st = plant.move_to(plant.zero_mm + np.roll(q, shift))
+        results.append((st.tip_mm.copy(), st.tensions_n.copy()))
+    tip0, t0 = results[0]
+    for shift, (tip, tens) in enumerate(results):
+        assert np.allclose(tip, _rz(90 * shift) @ tip0, atol=1e-6)
+        assert np.allclose(tens, np.roll(t0, shift), atol=1e-6)
+
+
+def test_slack_tendon_carries_no_tension(plant_rig):
+    plant = Plant(plant_rig)
+    st = plant.move_to(F.cc_module_positions(plant, np.array([80.0, 0.0])))
+    assert st.tensions_n[0] > 1.0  # the pulled tendon
+    assert st.tensions_n[2] < 1e-6  # the released antagonist is slack
+    # every tendon released: no tension anywhere, the hanging robot is straight
+    plant.move_to(plant.zero_mm - 2.0)
+    assert np.all(plant.state.tensions_n < 1e-6)
+    assert np.allclose(plant.state.tip_mm, [0.0, 0.0, plant.s], atol=1e-6)
+
+
+def test_pretension_at_zero(plant_rig):
+    plant = Plant(plant_rig)
+    st = plant.reset()
+    assert np.allclose(st.tensions_n, plant_rig.plant.pretension_n, rtol=0.02)
+    assert np.allclose(st.tip_mm, [0, 0, plant.s], atol=1e-9)
+
+
+def test_hysteresis_has_the_right_sign_and_size(plant_rig):
+    # friction resists the motion: the tip lags behind the command on both approaches, so
+    # coming from the axis side it ends at a smaller radius than coming from outside
+    h = F.hysteresis(plant_rig, radius_mm=60.0, approach_mm=40.0)
+    assert h["lag_mm"] < -0.5
+    frictionless = plant_rig.replace(plant=plant_rig.plant.__class__(
+        **{**plant_rig.plant.__dict__, "friction_coeff": 0.0, "sheath_friction_coeff": 0.0}))
+    assert F.hysteresis(frictionless, 60.0, 40.0)["hysteresis_mm"] < 0.05
+
+
+def test_friction_makes_pulling_and_releasing_differ_in_tension(plant_rig):
+    plant = Plant(plant_rig)
+    q = F.cc_module_positions(plant, np.array([60.0, 0.0]))
+    pulling = plant.move_to(q).tensions_n[0]
+    plant.move_to(F.cc_module_positions(plant, np.array([100.0, 0.0])))
+    releasing = plant.move_to(q).tensions_n[0]
+    assert pulling > 1.1 * releasing  # the module feels more while pulling in
+
+
+def test_hanging_payload_moves_the_tip_along_gravity(plant_rig):
+    shift = F.payload_shift(plant_rig, grams=50.0, radius_mm=60.0)
+    assert shift > 3.0
+    plant = Plant(plant_rig)
+    q = F.cc_module_positions(plant, np.array([60.0, 0.0]))
+    free = plant.move_to(q).tip_mm.copy()
+    plant.set_payload(50.0)
+    loaded = plant.solve(q).tip_mm
+    d = loaded - free
+    assert d[2] > 0 and d[0] < 0  # pulled down (+z, the robot hangs) and back towards the axis
+
+
+def test_pulley_payload_direction_follows_the_pose():
+    rig = load_rig(overrides={"plant": {"payload_g": 100.0, "payload_mode": "pulley",
+                                        "pulley_mm": [0.0, 300.0, 150.0]}})
+    plant = Plant(rig)
+    # straight robot: the pulley at +y pulls the tip towards +y
+    st = plant.reset()
+    assert st.tip_mm[1] > 1.0
+    # the same payload through a pulley differs from a hanging one of the same mass
+    hanging = Plant(load_rig(overrides={"plant": {"payload_g": 100.0, "gravity_m_s2": 9.81,
+                                                  "gravity_dir": [0.0, 1.0, 0.0]}}))
+    q = F.cc_module_positions(plant, np.array([60.0, 0.0]))
+    a = plant.move_to(q).tip_mm
+    b = hanging.move_to(q).tip_mm
+    assert np.linalg.norm(a - b) > 1.0
+
+
+def test_gravity_orientation_is_configurable():
+    side = Plant(load_rig(overrides={"plant": {"gravity_dir": [1.0, 0.0, 0.0]}}))
+    st = side.reset()
+    assert st.tip_mm[0] > 0.5  # sags along +x under its own weight
+
+
+def test_bad_module_positions_are_refused(plant_rig):
+    plant = Plant(plant_rig)
+    with pytest.raises(ValueError, match="finite"):
+        plant.solve(np.array([0.0, np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="shape"):
+        plant.solve(np.zeros(3))
+
+
+def test_a_failed_solve_raises_a_named_error_and_keeps_the_plant(plant_rig):
+    plant = Plant(plant_rig, max_iter=1, tol=1e-12)
+    with pytest.raises(PlantSolveError, match="module positions"):
+        plant.solve(plant.zero_mm + np.array([20.0, 0.0, -20.0, 0.0]))
+    assert np.all(np.isfinite(plant.u))
+    good = Plant(plant_rig)
+    assert np.allclose(good.reset().tip_mm, [0, 0, good.s], atol=1e-9)
+
+
+def test_open_loop_cc_is_far_from_the_plant(plant_rig):
+    from controller.trajectories import make_trajectory
+
+    m = F.cc_open_loop(plant_rig, make_trajectory("circle", n_points=40), loops=1)
+    assert m.last.mvdpe_mm > 3.0  # the default rig is not a constant-curvature robot
