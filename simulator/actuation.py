@@ -26,12 +26,41 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from controller.rig_config import ActuationParams, DrivesConfig
 
 __all__ = ["N_AXES", "ActuationError", "TendonActuators"]
 
 N_AXES = 4
+
+
+# rows of the float state and entries of the constants handed to the kernel
+POS, TARGET, MEAS, VEL, CUR, FE = range(6)
+TAU, VMAX, FMAX, KF, I0, IMAX, CPM, FE_WINDOW = range(8)
+
+
+@njit(cache=True)
+def _step_axes(dt: float, k: np.ndarray, force: np.ndarray, x: np.ndarray,
+               fe_over: np.ndarray, stalled: np.ndarray, counts: np.ndarray) -> None:
+    """One step of the four axes in place: x (6, 4) state rows, k the constants above."""
+    gain = -math.expm1(-dt / k[TAU])
+    vstep = k[VMAX] * dt
+    for i in range(x.shape[1]):
+        # loop error on the encoder reading, first-order response, velocity clip
+        move = min(max((x[TARGET, i] - x[MEAS, i]) * gain, -vstep), vstep)
+        # stall: no pulling in while the tension is at the force limit
+        stalled[i] = move > 0.0 and force[i] >= k[FMAX]
+        if stalled[i]:
+            move = 0.0
+        x[POS, i] += move
+        x[VEL, i] = move / dt
+        x[CUR, i] = min(max(force[i], 0.0) / k[KF] + k[I0], k[IMAX])
+        c = np.rint(x[POS, i] * k[CPM])
+        counts[i] = np.int64(c)
+        x[MEAS, i] = c / k[CPM]
+        x[FE, i] = x[TARGET, i] - x[POS, i]
+        fe_over[i] = abs(x[FE, i]) > k[FE_WINDOW]
 
 
 class ActuationError(ValueError):
@@ -58,25 +87,20 @@ class TendonActuators:
         self.following_error_window_mm = float(drives.following_error_window_mm)
 
         z = np.zeros(N_AXES)
-        self._pos = z.copy()
-        self._target = z.copy()
-        self._vel = z.copy()
-        self._cur = z.copy()
-        self._fe = z.copy()
-        self._meas = z.copy()  # encoder reading in mm (quantised)
-        self._move = z.copy()
+        self._x = np.zeros((6, N_AXES))
+        self._pos, self._target, self._meas, self._vel, self._cur, self._fe = self._x
+        self._consts = np.array([self.tau_s, self.max_velocity_mm_s, self.max_force_n,
+                                 self.force_per_amp_n, self.no_load_current_a,
+                                 self.max_current_a, self.counts_per_mm,
+                                 self.following_error_window_mm])
         self._tmp = z.copy()
-        self._held = z.copy()
-        k0 = {"gain": 0.0, "vstep": 0.0, "-vstep": 0.0, "1/dt": 0.0, "zero": 0.0, "one": 1.0,
-              "fmax": self.max_force_n, "1/kf": 1.0 / self.force_per_amp_n,
-              "i0": self.no_load_current_a, "imax": self.max_current_a,
-              "cpm": self.counts_per_mm, "1/cpm": 1.0 / self.counts_per_mm,
+        # scalars as 0-d arrays: a Python float passed to a ufunc costs an array each call
+        k0 = {"cpm": self.counts_per_mm, "1/cpm": 1.0 / self.counts_per_mm,
               "fe_window": self.following_error_window_mm}
         self._k = {name: np.array(v) for name, v in k0.items()}
         self._counts = np.zeros(N_AXES, dtype=np.int64)
         self._stalled = np.zeros(N_AXES, dtype=bool)
         self._fe_over = np.zeros(N_AXES, dtype=bool)
-        self._last_dt = -1.0
         self._views = {k: _ro(getattr(self, k)) for k in
                        ("_pos", "_target", "_vel", "_cur", "_fe", "_stalled", "_fe_over",
                         "_counts")}
@@ -114,34 +138,7 @@ class TendonActuators:
         f = tendon_force_n
         if not isinstance(f, np.ndarray) or f.shape != (N_AXES,) or f.dtype != np.float64:
             raise ActuationError("tendon_force_n must be a float64 numpy array of shape (4,)")
-        k = self._k
-        if dt_s != self._last_dt:  # scalars live in 0-d arrays: a Python float costs an array
-            self._last_dt = dt_s
-            k["gain"].fill(-math.expm1(-dt_s / self.tau_s))
-            k["vstep"].fill(self.max_velocity_mm_s * dt_s)
-            k["-vstep"].fill(-self.max_velocity_mm_s * dt_s)
-            k["1/dt"].fill(1.0 / dt_s)
-        move, tmp, held = self._move, self._tmp, self._held
-        # loop error on the encoder reading, first-order response, velocity clip
-        np.subtract(self._target, self._meas, out=move)
-        np.multiply(move, k["gain"], out=move)
-        np.minimum(move, k["vstep"], out=move)
-        np.maximum(move, k["-vstep"], out=move)
-        # stall: no pulling in (move > 0) while the tension is at the force limit
-        np.subtract(f, k["fmax"], out=held)
-        np.heaviside(held, k["one"], out=held)  # 1.0 where f >= max_force_n
-        np.maximum(move, k["zero"], out=tmp)
-        np.multiply(tmp, held, out=tmp)  # the pull that cannot happen
-        np.greater(tmp, k["zero"], out=self._stalled)
-        np.subtract(move, tmp, out=move)
-        np.add(self._pos, move, out=self._pos)
-        np.multiply(move, k["1/dt"], out=self._vel)
-        # current from the load, saturated
-        np.maximum(f, k["zero"], out=self._cur)
-        np.multiply(self._cur, k["1/kf"], out=self._cur)
-        np.add(self._cur, k["i0"], out=self._cur)
-        np.minimum(self._cur, k["imax"], out=self._cur)
-        self._update_outputs()
+        _step_axes(dt_s, self._consts, f, self._x, self._fe_over, self._stalled, self._counts)
 
     def _update_outputs(self) -> None:
         k = self._k
