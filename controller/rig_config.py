@@ -111,6 +111,9 @@ class TrackerConfig:
     tool_rom: str = _f("", doc="path of the tool's .rom file (empty: the emulator's built-in tool)")
     frame_rate_hz: float = _f(60.0, 1.0, 500.0, "tracker frame rate")
     latency_s: float = _f(0.017, 0.0, 0.5, "frame time to serial reply, used by the filter")
+    reply_mode: str = _f("BX", doc="tracking reply format the loop requests: BX | TX",
+                         choices=("BX", "TX"))
+    request_timeout_s: float = _f(0.1, 0.005, 5.0, "unanswered tracking request resent after")
     marker_offset_mm: tuple[float, ...] = _f((0.0, 0.0, 10.0), -200.0, 200.0,
                                              "nominal marker offset in the tip frame", length=3)
 

@@ -1,0 +1,418 @@
+"""NDI Polaris client over pyserial (Combined API), with pipelined tracking requests.
+
+Bring-up calls block (``connect``, ``load_tool``, ``start_tracking``); tracking in the control
+loop does not: each tick calls :meth:`NdiClient.poll` (reads whatever has arrived, returns the
+newest complete frame or None) and :meth:`NdiClient.request` (writes ``BX:0801``/``TX:0801``
+unless a request is still outstanding). Every reply's CRC is checked; damaged or truncated
+replies are counted in :attr:`NdiClient.stats` and skipped in the loop, raised in blocking calls.
+
+Units: positions in mm in the tracker frame T, quaternions (q0, qx, qy, qz), times in s on the
+host's monotonic clock. Measurement time is the tracker's frame number (60 Hz), not arrival.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import serial
+
+from firmware_bridge.ndi.protocol import (
+    OPT_ALL_HANDLES,
+    OPT_TRANSFORMS,
+    PVWR_CHUNK,
+    ROM_MAX_BYTES,
+    CommSettings,
+    NdiCrcError,
+    NdiErrorReply,
+    NdiFramingError,
+    NdiProtocolError,
+    NdiTimeout,
+    NdiTruncatedReply,
+    RawReply,
+    ReplyStream,
+    TrackingReply,
+    decode_bx_body,
+    decode_tx,
+    encode_command,
+    format_comm_args,
+    format_pvwr_args,
+    parse_error_reply,
+    parse_phrq,
+    parse_phsr,
+)
+
+if TYPE_CHECKING:
+    from controller.rig_config import RigConfig
+
+__all__ = ["ClientStats", "NdiClient", "TrackingSample", "connect_from_rig"]
+
+TRACKING_OPTION = OPT_TRANSFORMS | OPT_ALL_HANDLES
+
+
+@dataclass
+class ClientStats:
+    """Counters of what the client received (all since open)."""
+
+    replies: int = 0
+    frames: int = 0
+    crc_errors: int = 0
+    framing_errors: int = 0
+    truncated: int = 0
+    error_replies: int = 0
+    timeouts: int = 0
+    unexpected: int = 0
+
+    def count(self, err: NdiProtocolError) -> None:
+        """Count one protocol error by kind."""
+        if isinstance(err, NdiCrcError):
+            self.crc_errors += 1
+        elif isinstance(err, NdiTruncatedReply):
+            self.truncated += 1
+        elif isinstance(err, NdiErrorReply):
+            self.error_replies += 1
+        elif isinstance(err, NdiTimeout):
+            self.timeouts += 1
+        else:
+            self.framing_errors += 1
+
+
+@dataclass(frozen=True)
+class TrackingSample:
+    """A tracking reply with the host times (monotonic s) its request left and it arrived."""
+
+    reply: TrackingReply
+    request_s: float
+    received_s: float
+
+
+@dataclass
+class _Pending:
+    mode: str
+    option: int
+    sent_s: float
+
+
+class NdiClient:
+    """Client of one tracker on a serial port (a real one, or the emulator's pty).
+
+    ``timeout_s`` bounds a blocking command and how long a pipelined request may stay
+    unanswered before it is counted as a timeout and sent again; ``reset_timeout_s`` bounds
+    the wait for RESETBE6F after a break. The port opens at 9600 baud, the tracker's default.
+    """
+
+    def __init__(self, port: str, timeout_s: float = 1.0, reset_timeout_s: float = 5.0) -> None:
+        if timeout_s <= 0 or reset_timeout_s <= 0:
+            raise ValueError(f"timeouts must be > 0 (timeout_s={timeout_s}, "
+                             f"reset_timeout_s={reset_timeout_s})")
+        self.port = port
+        self.timeout_s = timeout_s
+        self.reset_timeout_s = reset_timeout_s
+        self.stats = ClientStats()
+        self.last_error: NdiProtocolError | None = None
+        try:
+            self._ser = serial.Serial(self.port, baudrate=9600, timeout=0, write_timeout=1.0)
+        except serial.SerialException as exc:
+            raise OSError(f"cannot open NDI serial port {self.port!r}: {exc}") from exc
+        self._fd = self._ser.fileno()
+        self._stream = ReplyStream()
+        self._pending: _Pending | None = None
+        self._requests: dict[tuple[str, int], bytes] = {}
+        self.baud = 9600
+
+    # --- lifecycle ------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the port (tracking is left as it is; call stop_tracking first if wanted)."""
+        if self._ser.is_open:
+            self._ser.close()
+
+    def __enter__(self) -> NdiClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- low level ------------------------------------------------------------------------
+
+    def _read_now(self) -> None:
+        # pyserial keeps its fd non-blocking; a plain read skips its select/timeout machinery
+        try:
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            raise OSError(f"NDI serial port {self.port!r} read failed: {exc}") from exc
+        if data:
+            self._stream.feed(data)
+
+    def _wait_readable(self, deadline: float) -> bool:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return False
+        ready, _, _ = select.select([self._fd], [], [], remaining)
+        return bool(ready)
+
+    def _note(self, err: NdiProtocolError) -> None:
+        self.stats.count(err)
+        self.last_error = err
+
+    def _settle_pending(self) -> None:
+        """Before a blocking command: let an outstanding tracking reply arrive (or time out)."""
+        if self._pending is None:
+            return
+        deadline = self._pending.sent_s + self.timeout_s
+        while self._pending is not None:
+            self.poll()
+            if self._pending is None or not self._wait_readable(deadline):
+                break
+        if self._pending is not None:
+            self._note(NdiTimeout(f"no reply to {self._pending.mode} within {self.timeout_s} s"))
+            self._pending = None
+
+    def _drop_stale(self) -> None:
+        for item in self._stream.discard_partial():
+            if isinstance(item, NdiProtocolError):
+                self._note(item)
+            else:
+                self.stats.unexpected += 1
+
+    def _next_raw(self, timeout_s: float, what: str) -> RawReply:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            item = self._stream.next()
+            if item is None:
+                if not self._wait_readable(deadline):
+                    got = self._stream.pending
+                    err = NdiTimeout(f"no complete reply to {what} within {timeout_s} s"
+                                     f" ({got} byte(s) of a reply received)")
+                    self._note(err)
+                    self._drop_stale()
+                    raise err
+                self._read_now()
+                continue
+            if isinstance(item, NdiCrcError):
+                self._note(item)
+                raise NdiCrcError(f"reply to {what}: {item}")
+            if isinstance(item, NdiProtocolError):
+                self._note(item)  # stray or damaged bytes before the reply; keep waiting
+                continue
+            self.stats.replies += 1
+            return item
+
+    def command(self, name: str, args: str = "", *, timeout_s: float | None = None) -> str:
+        """Send ``NAME:args`` and return the reply text (CRC checked and stripped).
+
+        Raises NdiErrorReply for ``ERRORxx``, NdiCrcError for a damaged reply, NdiTimeout when
+        nothing complete arrives in time.
+        """
+        self._settle_pending()
+        self._drop_stale()
+        self._ser.reset_input_buffer()
+        frame = encode_command(name, args)
+        self._ser.write(frame)
+        what = frame[:-5].decode("ascii")
+        raw = self._next_raw(timeout_s or self.timeout_s, what)
+        if raw.binary:
+            self.stats.unexpected += 1
+            raise NdiFramingError(f"binary reply to {what}")
+        err = parse_error_reply(raw.text, what)
+        if err is not None:
+            self._note(err)
+            raise err
+        return raw.text
+
+    # --- bring-up -------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Reset the tracker with a serial break (9600 baud afterwards); expects RESETBE6F."""
+        self._pending = None
+        self._ser.baudrate = self.baud = 9600
+        self._ser.reset_input_buffer()
+        self._ser.reset_output_buffer()
+        self._stream = ReplyStream()
+        self._ser.send_break(0.25)
+        raw = self._next_raw(self.reset_timeout_s, "serial break")
+        if raw.binary or raw.text != "RESET":
+            raise NdiFramingError(f"expected RESET after the break, got {raw.text!r}")
+
+    def init(self, timeout_s: float | None = None) -> None:
+        """INIT: initialise the measurement system (a late RESET reply in between is skipped)."""
+        reply = self.command("INIT", timeout_s=timeout_s)
+        if reply == "RESET":  # a reset announced itself after our flush: INIT's OKAY follows
+            reply = self._next_raw(timeout_s or self.timeout_s, "INIT").text
+        if reply != "OKAY":
+            raise NdiFramingError(f"INIT answered {reply!r}, expected OKAY")
+
+    def set_baud(self, baud: int) -> None:
+        """COMM to ``baud`` (8N1, no handshake), then switch the port to it."""
+        self.command("COMM", format_comm_args(CommSettings(baud)))
+        time.sleep(0.1)  # NDI: give the tracker time to switch before talking at the new rate
+        self._ser.baudrate = self.baud = baud
+
+    def connect(self, baud: int = 115200) -> None:
+        """INIT (with a reset first if the tracker does not answer at 9600), then COMM."""
+        try:
+            self.init(timeout_s=min(self.timeout_s, 0.5))
+        except NdiTimeout:
+            self.reset()
+            self.init()
+        if baud != 9600:
+            self.set_baud(baud)
+
+    def version(self, processor: int = 0) -> str:
+        """VER reply text (firmware description, several lines)."""
+        return self.command("VER", str(processor))
+
+    def api_revision(self) -> str:
+        """APIREV reply, e.g. ``G.001.004``."""
+        return self.command("APIREV")
+
+    def port_handles(self, option: str = "00") -> list[tuple[int, int]]:
+        """PHSR: (handle, port status) pairs. 00 all, 01 to free, 02 uninitialised,
+        03 not enabled, 04 enabled."""
+        return parse_phsr(self.command("PHSR", option))
+
+    def free_stale_handles(self) -> int:
+        """PHF every handle that PHSR:01 lists as waiting to be freed; return how many."""
+        handles = self.port_handles("01")
+        for h, _ in handles:
+            self.command("PHF", f"{h:02X}")
+        return len(handles)
+
+    def load_tool(self, rom: bytes | str | Path, priority: str = "D") -> int:
+        """Upload a tool ROM (PHRQ, PVWR in 64-byte chunks), PINIT and PENA; return the handle.
+
+        ``priority``: S static, D dynamic, B button box.
+        """
+        data = rom if isinstance(rom, bytes) else Path(rom).read_bytes()
+        if not 0 < len(data) <= ROM_MAX_BYTES:
+            raise ValueError(f"tool ROM is {len(data)} bytes; it must be 1..{ROM_MAX_BYTES}")
+        if priority not in ("S", "D", "B"):
+            raise ValueError(f"tracking priority {priority!r} must be S, D or B")
+        handle = parse_phrq(self.command("PHRQ", "*********1****"))
+        for address in range(0, len(data), PVWR_CHUNK):
+            self.command("PVWR", format_pvwr_args(handle, address,
+                                                  data[address:address + PVWR_CHUNK]))
+        self.command("PINIT", f"{handle:02X}")
+        self.command("PENA", f"{handle:02X}{priority}")
+        return handle
+
+    def start_tracking(self) -> None:
+        """TSTART."""
+        self.command("TSTART")
+
+    def stop_tracking(self) -> None:
+        """TSTOP (waits for an outstanding tracking reply first)."""
+        self.command("TSTOP")
+
+    # --- pipelined tracking -----------------------------------------------------------------
+
+    @property
+    def outstanding(self) -> bool:
+        """True while a tracking request waits for its reply."""
+        return self._pending is not None
+
+    def request(self, mode: str = "BX", option: int = TRACKING_OPTION) -> bool:
+        """Write a tracking request unless one is outstanding; return True if written.
+
+        An outstanding request older than ``timeout_s`` is counted as a timeout and replaced.
+        """
+        if mode not in ("BX", "TX"):
+            raise ValueError(f"tracking mode {mode!r} must be 'BX' or 'TX'")
+        now = time.monotonic()
+        if self._pending is not None:
+            if now - self._pending.sent_s < self.timeout_s:
+                return False
+            self._note(NdiTimeout(f"no reply to {self._pending.mode} within {self.timeout_s} s"))
+            self._pending = None
+        if self._stream.pending:  # bytes of no complete reply: stale now, like ndicapi's flush
+            self._read_now()
+            self._absorb(self._stream.discard_partial(), now)
+        frame = self._requests.get((mode, option))
+        if frame is None:
+            frame = self._requests[(mode, option)] = encode_command(mode, f"{option:04X}")
+        self._ser.write(frame)
+        self._pending = _Pending(mode, option, now)
+        return True
+
+    def poll(self) -> TrackingSample | None:
+        """Read what has arrived without waiting; return the newest complete frame or None."""
+        self._read_now()
+        return self._absorb(self._stream.drain(), time.monotonic())
+
+    def _absorb(self, items: list[RawReply | NdiProtocolError],
+                now: float) -> TrackingSample | None:
+        newest = None
+        for item in items:
+            if isinstance(item, NdiProtocolError):
+                self._note(item)
+                if isinstance(item, NdiCrcError):
+                    self._pending = None  # the reply came, damaged: the next request may go
+                continue
+            self.stats.replies += 1
+            pending, self._pending = self._pending, None
+            if pending is None:
+                self.stats.unexpected += 1
+                continue
+            try:
+                err = None if item.binary else parse_error_reply(item.text, pending.mode)
+                if err is not None:
+                    raise err
+                if pending.mode == "BX" and item.binary:
+                    reply = decode_bx_body(item.body, pending.option)
+                elif pending.mode == "TX" and not item.binary:
+                    reply = decode_tx(item.text, pending.option)
+                else:
+                    raise NdiFramingError(f"{'binary' if item.binary else 'ASCII'} reply to "
+                                          f"{pending.mode}")
+            except NdiProtocolError as exc:
+                self._note(exc)
+                continue
+            self.stats.frames += 1
+            newest = TrackingSample(reply, pending.sent_s, now)
+        return newest
+
+    def read_frame(self, mode: str = "BX", option: int = TRACKING_OPTION,
+                   timeout_s: float | None = None) -> TrackingSample:
+        """Blocking convenience: one request, wait for its frame. Raises NdiTimeout."""
+        self._settle_pending()
+        deadline = time.monotonic() + (timeout_s or self.timeout_s)
+        self.request(mode, option)
+        while True:
+            sample = self.poll()
+            if sample is not None:
+                return sample
+            if self._pending is None:  # answered, but damaged or an ERROR: raise that
+                err = self.last_error or NdiFramingError("tracking reply rejected")
+                raise err
+            if not self._wait_readable(deadline):
+                self._pending = None
+                err = NdiTimeout(f"no {mode} reply within {timeout_s or self.timeout_s} s")
+                self._note(err)
+                raise err
+
+
+def connect_from_rig(rig: RigConfig, port: str | None = None, timeout_s: float = 1.0
+                     ) -> tuple[NdiClient, int]:
+    """Open ``rig.tracker.port`` (or ``port``), connect at ``rig.tracker.baud``, load the tool
+    ROM (``rig.tracker.tool_rom``, or the placeholder when empty) and start tracking.
+
+    Returns the client and the tool's port handle.
+    """
+    from firmware_bridge.ndi import default_rom_path
+
+    tracker = rig.tracker
+    client = NdiClient(port or tracker.port, timeout_s=timeout_s)
+    try:
+        client.connect(int(tracker.baud))
+        handle = client.load_tool(tracker.tool_rom or default_rom_path())
+        client.start_tracking()
+    except BaseException:
+        client.close()
+        raise
+    return client, handle
