@@ -1,6 +1,7 @@
 """The ``tdcr`` command line.
 
     tdcr demo  [--rig PATH] [--trajectory NAME] [--loops N]   the plant along a trajectory
+    tdcr sim   [--rig PATH] [--bus URL] [--lockstep]            the emulated rig (drives, tracker)
     tdcr check-rig PATH                                        validate a rig file
 
 Exit codes: 0 success, 2 bad input (rig file, arguments), 1 a run that failed.
@@ -38,6 +39,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from simulator.sim_process import main as sim_main
+
+    return sim_main(args.sim_args)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tdcr", description="tendon-driven continuum robot control")
     sub = p.add_subparsers(dest="command", required=True)
@@ -47,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
                       help="circle | rectangle | triangle | figure-eight (default circle)")
     demo.add_argument("--loops", type=int, default=2, help="loops to run (default 2)")
     demo.set_defaults(func=_cmd_demo)
+    sim = sub.add_parser("sim", help="run the emulated rig (EPOS4 drives + NDI tracker)",
+                         add_help=False)
+    sim.add_argument("sim_args", nargs=argparse.REMAINDER)
+    sim.set_defaults(func=_cmd_sim)
     chk = sub.add_parser("check-rig", help="validate a rig file and print its summary")
     chk.add_argument("rig", help="rig file")
     chk.set_defaults(func=_cmd_check_rig)
@@ -55,6 +66,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``tdcr``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["sim"]:  # its own parser, so that ``tdcr sim --help`` shows its options
+        from simulator.sim_process import main as sim_main
+
+        return sim_main(argv[1:])
     args = _parser().parse_args(argv)
     try:
         return args.func(args)

@@ -93,7 +93,11 @@ class DrivesConfig:
     position_min_mm: float = _f(-25.0, -500.0, 0.0, "software limit, pulled-out side")
     position_max_mm: float = _f(25.0, 0.0, 500.0, "software limit, pulled-in side")
     heartbeat_ms: int = _f(100, 10, 10_000, "drive heartbeat producer period")
-    heartbeat_timeout_cycles: int = _f(10, 1, 10_000, "missed cycles before a drive is lost")
+    heartbeat_timeout_cycles: int = _f(10, 1, 10_000, "cycles beyond one heartbeat period "
+                                       "without a drive's heartbeat before it is lost")
+    master_node_id: int = _f(127, 1, 127, "this controller's node id in its own heartbeat")
+    master_heartbeat_timeout_ms: int = _f(300, 10, 65_535, "a drive faults (EMCY 0x8130) "
+                                          "after this long without the controller's heartbeat")
     tpdo_timeout_cycles: int = _f(5, 1, 10_000, "cycles without a TPDO before a drive is lost")
 
     @property
@@ -343,6 +347,9 @@ def _check_cross(rig: RigConfig) -> RigConfig:
                              f"must be below length_mm / 4 = {r.length_mm / 4:g}")
     if len(set(rig.drives.node_ids)) != 4:
         raise RigConfigError(f"drives.node_ids = {list(rig.drives.node_ids)}: ids must differ")
+    if rig.drives.master_node_id in rig.drives.node_ids:
+        raise RigConfigError(f"drives.master_node_id = {rig.drives.master_node_id} collides "
+                             f"with drives.node_ids = {list(rig.drives.node_ids)}")
     s = rig.safety
     d = rig.drives
     if s.tendon_min_mm < d.position_min_mm or s.tendon_max_mm > d.position_max_mm:

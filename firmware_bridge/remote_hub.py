@@ -1,0 +1,112 @@
+"""A python-can-remote bus server that forwards frames between clients directly.
+
+python-can-remote's stock server gives each websocket client a virtual bus and a sender thread:
+a frame from client A goes through A's reader thread, a deep copy into B's queue, B's sender
+thread, then B's socket (two thread hand-offs per frame). Here A's reader thread writes the
+frame to every other client's socket itself (each socket has its own send lock), which removes
+one hand-off and the copy. Clients are unchanged (``can.Bus(interface="remote")``); periodic
+tasks requested by a client still run on the per-client virtual bus, as in the stock server.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import can
+from can_remote.protocol import RemoteProtocolBase
+from can_remote.server import ClientRequestHandler, RemoteServer, RemoteServerProtocol
+from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
+
+__all__ = ["HubServer"]
+
+log = logging.getLogger(__name__)
+
+
+class _HubProtocol(RemoteServerProtocol):
+    """One client: frames it sends are written straight to the other clients' sockets."""
+
+    def __init__(self, config: dict[str, Any], websocket: WebSocket, hub: HubServer) -> None:
+        self._hub = hub
+        super().__init__(config, websocket)
+
+    def send_bus_response(self, channel_info: str) -> None:
+        # Join the hub before the client learns it is connected: no frame sent after its
+        # open_bus() returns can miss it.
+        self._hub.add(self)
+        super().send_bus_response(channel_info)
+
+    def _receive_from_client(self) -> None:
+        while self.running:
+            try:
+                event = self.recv()
+            except WebsocketClosed as exc:
+                log.info("websocket closed: %s", exc)
+                break
+            if event is None:
+                continue
+            if isinstance(event, can.Message):
+                event.timestamp = time.time()
+                for peer in self._hub.peers():
+                    if peer is not self:
+                        try:
+                            peer.send_msg(event)
+                        except OSError as exc:  # that client went away; its thread cleans up
+                            log.debug("drop frame to closed client: %s", exc)
+            elif event.get("type") == "periodic_start":
+                msg = can.Message(**event["payload"]["msg"])
+                task = self._send_tasks.get(msg.arbitration_id)
+                if task is not None:
+                    task.modify_data(msg)
+                else:
+                    self._send_tasks[msg.arbitration_id] = self.bus.send_periodic(
+                        msg, event["payload"]["period"], event["payload"].get("duration"))
+            elif event.get("type") == "periodic_stop":
+                task = self._send_tasks.pop(event["payload"], None)
+                if task is not None:
+                    task.stop()
+
+
+class _HubHandler(ClientRequestHandler):
+    """HTTP handler: upgrades to a websocket and runs a :class:`_HubProtocol`."""
+
+    def start_websocket(self) -> None:
+        offered = [p.strip() for p in
+                   self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
+        chosen = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
+        self.send_response(101)
+        self.send_header("Upgrade", "WebSocket")
+        self.send_header("Connection", "Upgrade")
+        self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+        self.send_header("Sec-WebSocket-Protocol", chosen)
+        self.end_headers()
+        hub: HubServer = self.server  # type: ignore[assignment]
+        protocol = _HubProtocol(hub.config, WebSocket(None, chosen, sock=self.request), hub)
+        try:
+            protocol.run()
+        finally:
+            hub.remove(protocol)
+
+
+class HubServer(RemoteServer):
+    """python-can-remote server (same wire protocol) with direct client-to-client forwarding."""
+
+    def __init__(self, host: str, port: int, **config: Any) -> None:
+        super().__init__(host, port, **config)
+        self.RequestHandlerClass = _HubHandler
+        self._lock = threading.Lock()
+        self._peers: tuple[RemoteProtocolBase, ...] = ()
+
+    def add(self, protocol: RemoteProtocolBase) -> None:
+        with self._lock:
+            self._peers = (*self._peers, protocol)
+
+    def remove(self, protocol: RemoteProtocolBase) -> None:
+        with self._lock:
+            self._peers = tuple(p for p in self._peers if p is not protocol)
+
+    def peers(self) -> tuple[RemoteProtocolBase, ...]:
+        """The connected clients (a snapshot; safe to iterate while others connect)."""
+        return self._peers

@@ -1,0 +1,227 @@
+"""``tdcr sim``: the emulated rig in its own process, on the same wire protocols as the real one.
+
+Four emulated EPOS4 drives on a CAN bus (``--bus``: a python-can-remote server on 127.0.0.1, or
+vcan) and an emulated NDI tracker on a pseudo-terminal, both connected to one simulated rig
+(plant, actuation, tracker model; ``simulator.rig_sim``).
+
+Clocks:
+
+* ``--lockstep``: every SYNC advances simulated time by one control cycle (1 / loop.rate_hz), so
+  a run is deterministic and as fast as the controller drives it. The tracker emulator answers
+  with the frames available at the simulated time.
+* real time (default): a thread steps the rig at 1 kHz against the monotonic clock; SYNC only
+  exchanges targets and positions.
+
+The drives follow their ``target_counts`` only while operation enabled; otherwise the module
+holds where it is. Prints ``READY bus=URL pty=PATH lockstep=0|1`` on stdout when both are up;
+SIGTERM or Ctrl-C stops it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.rig_config import RigConfig, load_rig
+from simulator.epos4_emulator import Epos4EmulatorGroup
+from simulator.ndi_emulator import NdiEmulator
+from simulator.rig_sim import SimulatedRig
+from simulator.tracker_model import TrackerFrame
+
+__all__ = ["SimBridge", "SimProcess", "main"]
+
+
+class _LockedFrames:
+    """The tracker model as the NDI emulator's frame source, read under the rig's lock."""
+
+    def __init__(self, sim: SimulatedRig, lock: threading.RLock) -> None:
+        self._sim = sim
+        self._lock = lock
+
+    def latest(self, t_s: float) -> TrackerFrame | None:
+        with self._lock:
+            return self._sim.tracker.latest(t_s)
+
+
+class SimBridge:
+    """Couples the emulated drives to the simulated rig (called with the group's lock held)."""
+
+    def __init__(self, rig: RigConfig, sim: SimulatedRig, group: Epos4EmulatorGroup,
+                 lockstep: bool) -> None:
+        self.rig = rig
+        self.sim = sim
+        self.group = group
+        self.lockstep = lockstep
+        self.cycle_s = 1.0 / rig.loop.rate_hz
+        self.counts_per_mm = rig.drives.counts_per_mm
+        self._targets = np.zeros(4)
+        self.syncs = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.publish()
+
+    def on_sync(self) -> None:
+        """SYNC: take the drives' targets, advance the rig in lockstep, hand back positions."""
+        self.take_targets()
+        if self.lockstep:
+            self.sim.advance(self.cycle_s)
+        self.publish()
+        self.syncs += 1
+
+    def take_targets(self) -> None:
+        pos = self.sim.actuators.positions_mm
+        for i, node in enumerate(self.group.nodes):
+            self._targets[i] = (node.target_counts / self.counts_per_mm if node.enabled
+                                else pos[i])
+        self.sim.set_targets_mm(self._targets)
+
+    def publish(self) -> None:
+        act = self.sim.actuators
+        counts = act.encoder_counts()
+        cur = act.currents_a
+        vel = act.velocities_mm_s
+        for i, node in enumerate(self.group.nodes):
+            node.actual_counts = int(counts[i])
+            node.actual_current_ma = round(cur[i] * 1000.0)
+            node.actual_velocity = round(vel[i] * self.counts_per_mm)
+
+    # ---- real-time clock
+
+    def start_realtime(self) -> None:
+        """Step the rig against the monotonic clock in a thread."""
+        self._thread = threading.Thread(target=self._run_realtime, name="sim-clock", daemon=True)
+        self._thread.start()
+
+    def _run_realtime(self) -> None:
+        step = self.sim.step_s
+        t0 = time.monotonic() - self.sim.t_s
+        while not self._stop.is_set():
+            due = t0 + self.sim.t_s + step
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            with self.group.lock:
+                self.sim.step()
+                self.publish()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI of ``tdcr sim`` / ``python -m simulator.sim_process``."""
+    from firmware_bridge.transport import open_bus_from_url, serve_remote_in_thread
+
+    p = argparse.ArgumentParser("tdcr sim", description="the emulated rig (drives + tracker)")
+    p.add_argument("--rig", help="rig file (default: the shipped example rig)")
+    p.add_argument("--bus", help="bus URL (remote://127.0.0.1:PORT, socketcan://vcan0); "
+                                 "default: serve a remote bus on 127.0.0.1 here")
+    p.add_argument("--port", type=int, default=0,
+                   help="port of the served remote bus (default: any free port)")
+    p.add_argument("--lockstep", action="store_true", help="advance time by one cycle per SYNC")
+    p.add_argument("--pty-link", help="also make this symlink to the tracker's pty")
+    args = p.parse_args(argv)
+    rig = load_rig(args.rig)
+    sys.setswitchinterval(0.0005)
+
+    server = None
+    url = args.bus
+    if url is None:
+        server, url = serve_remote_in_thread(args.port)
+    bus = open_bus_from_url(url, rig.bus.bitrate)
+    sim = SimulatedRig(rig)
+    # in lockstep the drives' timers (heartbeat producer and consumer) run on simulated time
+    clock = (lambda: sim.t_s) if args.lockstep else time.monotonic
+    group = Epos4EmulatorGroup(bus, rig.drives.node_ids, clock=clock)
+    bridge = SimBridge(rig, sim, group, args.lockstep)
+    group.on_sync = bridge.on_sync
+    ndi = NdiEmulator(_LockedFrames(sim, group.lock), clock=lambda: sim.t_s)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        group.start()
+        pty = ndi.start()
+        if args.pty_link:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(args.pty_link)
+            os.symlink(pty, args.pty_link)
+        if not args.lockstep:
+            bridge.start_realtime()
+        print(f"READY bus={url} pty={pty} lockstep={int(args.lockstep)}", flush=True)
+        with contextlib.suppress(KeyboardInterrupt):
+            while not stop.wait(0.2):
+                pass
+    finally:
+        bridge.stop()
+        group.stop()
+        ndi.close()
+        bus.shutdown()
+        if args.pty_link:
+            with contextlib.suppress(OSError):
+                os.unlink(args.pty_link)
+        if server is not None:
+            with contextlib.suppress(Exception):
+                server.shutdown()
+    print(f"STOPPED t={sim.t_s:.3f} syncs={bridge.syncs}", file=sys.stderr, flush=True)
+    return 0
+
+
+class SimProcess:
+    """``tdcr sim`` in its own process for tests and the demo; a context manager.
+
+    ``bus`` and ``pty`` are read from its READY line; on exit it gets SIGTERM (then SIGKILL).
+    """
+
+    def __init__(self, *args: str, ready_timeout_s: float = 60.0) -> None:
+        self.args = [sys.executable, "-m", "simulator.sim_process", *args]
+        self.ready_timeout_s = ready_timeout_s
+        self.bus = ""
+        self.pty = ""
+        self.proc: subprocess.Popen[str] | None = None
+        self.stderr_text = ""
+
+    def __enter__(self) -> SimProcess:
+        root = Path(__file__).resolve().parents[1]
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, cwd=root, env=env)
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], self.ready_timeout_s)
+        line = self.proc.stdout.readline() if ready else ""
+        if not line.startswith("READY "):
+            self.__exit__()
+            raise RuntimeError(f"tdcr sim did not start (got {line!r}): {self.stderr_text}")
+        fields = dict(kv.split("=", 1) for kv in line.split()[1:])
+        self.bus, self.pty = fields["bus"], fields["pty"]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5.0)
+        _, err = self.proc.communicate()
+        self.stderr_text = err or ""
+        self.proc = None
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
