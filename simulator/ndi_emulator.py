@@ -38,7 +38,6 @@ import os
 import select
 import signal
 import struct
-import subprocess
 import sys
 import termios
 import threading
@@ -46,7 +45,6 @@ import time
 import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -79,6 +77,7 @@ from firmware_bridge.ndi.protocol import (
     parse_pvwr_args,
     parse_reply_option,
 )
+from simulator.child_process import ChildService
 
 __all__ = [
     "CircleSource",
@@ -714,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-class EmulatorProcess:
+class EmulatorProcess(ChildService):
     """``python -m simulator.ndi_emulator ARGS`` in its own process; ``path`` is its pty.
 
     Use as a context manager: it waits for the ``PTY`` line (``ready_timeout_s``) and, on exit,
@@ -722,40 +721,15 @@ class EmulatorProcess:
     """
 
     def __init__(self, *args: str, ready_timeout_s: float = 20.0) -> None:
-        self.args = [sys.executable, "-m", "simulator.ndi_emulator", *args]
-        self.ready_timeout_s = ready_timeout_s
+        super().__init__("simulator.ndi_emulator", args, "PTY ", ready_timeout_s)
         self.path = ""
-        self.proc: subprocess.Popen[str] | None = None
-        self.stderr_text = ""
 
     def __enter__(self) -> EmulatorProcess:
-        root = Path(__file__).resolve().parents[1]
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, cwd=root, env=env)
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], self.ready_timeout_s)
-        line = self.proc.stdout.readline() if ready else ""
-        if not line.startswith("PTY "):
-            self.__exit__()
-            raise RuntimeError(f"NDI emulator did not start (got {line!r}): {self.stderr_text}")
-        self.path = line.split(None, 1)[1].strip()
+        self.path = self.start().split(None, 1)[1].strip()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.proc is None:
-            return
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5.0)
-        _, err = self.proc.communicate()
-        self.stderr_text = err or ""
-        self.proc = None
+        self.stop()
 
     def counters(self) -> dict[str, int]:
         """The STOPPED counters the process printed on exit (empty before exit)."""

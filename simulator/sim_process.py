@@ -22,17 +22,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import select
 import signal
-import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
 from controller.rig_config import RigConfig, load_rig
+from simulator.child_process import ChildService
 from simulator.epos4_emulator import Epos4EmulatorGroup
 from simulator.ndi_emulator import NdiEmulator
 from simulator.rig_sim import SimulatedRig
@@ -178,49 +176,24 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-class SimProcess:
+class SimProcess(ChildService):
     """``tdcr sim`` in its own process for tests and the demo; a context manager.
 
     ``bus`` and ``pty`` are read from its READY line; on exit it gets SIGTERM (then SIGKILL).
     """
 
     def __init__(self, *args: str, ready_timeout_s: float = 60.0) -> None:
-        self.args = [sys.executable, "-m", "simulator.sim_process", *args]
-        self.ready_timeout_s = ready_timeout_s
+        super().__init__("simulator.sim_process", args, "READY ", ready_timeout_s)
         self.bus = ""
         self.pty = ""
-        self.proc: subprocess.Popen[str] | None = None
-        self.stderr_text = ""
 
     def __enter__(self) -> SimProcess:
-        root = Path(__file__).resolve().parents[1]
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, cwd=root, env=env)
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], self.ready_timeout_s)
-        line = self.proc.stdout.readline() if ready else ""
-        if not line.startswith("READY "):
-            self.__exit__()
-            raise RuntimeError(f"tdcr sim did not start (got {line!r}): {self.stderr_text}")
-        fields = dict(kv.split("=", 1) for kv in line.split()[1:])
+        fields = dict(kv.split("=", 1) for kv in self.start().split()[1:])
         self.bus, self.pty = fields["bus"], fields["pty"]
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.proc is None:
-            return
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5.0)
-        _, err = self.proc.communicate()
-        self.stderr_text = err or ""
-        self.proc = None
+        self.stop()
 
 
 if __name__ == "__main__":
