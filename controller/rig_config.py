@@ -130,6 +130,12 @@ class LoopConfig:
     measurement_noise_mm: float = _f(0.25, 0.001, 10.0, "tracker noise, 1 sigma per axis")
     process_accel_mm_s2: float = _f(500.0, 0.1, 1e6, "white-acceleration spectral level")
     gate_sigma: float = _f(5.0, 1.0, 100.0, "Mahalanobis gate for tracker outliers")
+    spin_us: float = _f(150.0, 0.0, 2000.0, "spin this long before each deadline")
+    skip_policy: str = _f("skip", doc="ticks missed after an overrun: skip | catch_up",
+                          choices=("skip", "catch_up"))
+    rt_priority: int = _f(50, 1, 99, "SCHED_FIFO priority of the loop thread (when permitted)")
+    cpu: int = _f(-1, -1, 1023, "pin the loop thread to this CPU (-1: no pinning)")
+    gc_min_slack_ms: float = _f(1.0, 0.0, 100.0, "slack needed to collect garbage in a gap")
 
 
 @dataclass(frozen=True)
