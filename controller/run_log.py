@@ -1,0 +1,236 @@
+"""Run log: one CSV row per tick, written by a background thread.
+
+The loop fills a :class:`TickRecord` (a preallocated row with named views) and hands it to
+:meth:`RunLog.put`, which copies it into a preallocated ring and returns at once: no allocation,
+no lock, no waiting. When the ring is full the row is dropped and counted (:attr:`RunLog.dropped`).
+The writer thread drains the ring every ``write_interval_s`` (0.25 s), appends whole rows to the
+file with ``os.write`` (so the file only ever holds complete rows, and a crash of the process
+loses only what was not yet drained), and calls ``os.fsync`` at least every
+``fsync_interval_s`` (0.5 s), so even a crash of the machine loses at most the last second.
+:meth:`RunLog.close` drains, fsyncs and closes.
+
+CSV columns (header row first; units in the names; NaN written as ``nan``):
+
+==================================  ==========================================================
+``t_s``                             tick time, s (loop clock: monotonic, or the lockstep clock)
+``desired_x_mm, desired_y_mm``      desired tip in B
+``measured_x_mm .. measured_z_mm``  newest tracker tip in B (NaN when missing)
+``filtered_x_mm .. filtered_z_mm``  Kalman estimate in B at t_s
+``true_x_mm .. true_z_mm``          simulated true tip in B (NaN on the real rig)
+``cmd_p1_mm .. cmd_p4_mm``          commanded module positions after the safety filter
+``act_p1_mm .. act_p4_mm``          actual module positions from the encoders
+``mode``                            ``learning`` / ``application`` (controller.monitor.Mode),
+                                    else the code as a number
+``weights_version``                 version of the model weights in use
+``lateness_us``                     tick start lateness, microseconds
+==================================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.modes import Mode
+
+__all__ = [
+    "COLUMNS",
+    "DEFAULT_CAPACITY",
+    "RunLog",
+    "RunLogError",
+    "TickRecord",
+    "read_run_log",
+]
+
+COLUMNS: tuple[str, ...] = (
+    "t_s",
+    "desired_x_mm", "desired_y_mm",
+    "measured_x_mm", "measured_y_mm", "measured_z_mm",
+    "filtered_x_mm", "filtered_y_mm", "filtered_z_mm",
+    "true_x_mm", "true_y_mm", "true_z_mm",
+    "cmd_p1_mm", "cmd_p2_mm", "cmd_p3_mm", "cmd_p4_mm",
+    "act_p1_mm", "act_p2_mm", "act_p3_mm", "act_p4_mm",
+    "mode", "weights_version", "lateness_us",
+)
+NCOLS = len(COLUMNS)
+_MODE_COL = COLUMNS.index("mode")
+DEFAULT_CAPACITY = 4096  # rows: 8 s at 500 Hz, far more than one write interval
+_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"]) + "\n"
+_MODE_NAMES = {float(m.value): m.name.lower() for m in Mode}
+
+
+class RunLogError(RuntimeError):
+    """The run log cannot be created, is used after close, or a row is malformed."""
+
+
+class TickRecord:
+    """One preallocated row (``row``, float64) with named views to fill it in place."""
+
+    def __init__(self) -> None:
+        self.row = np.full(NCOLS, math.nan)
+        r = self.row
+        self.desired = r[1:3]
+        self.measured = r[3:6]
+        self.filtered = r[6:9]
+        self.true = r[9:12]
+        self.commanded = r[12:16]
+        self.actual = r[16:20]
+
+    def set_scalars(self, t_s: float, mode: int, weights_version: int,
+                    lateness_us: float) -> None:
+        """Set time (s), mode code, weights version and lateness (us)."""
+        r = self.row
+        r[0] = t_s
+        r[20] = mode
+        r[21] = weights_version
+        r[22] = lateness_us
+
+
+class RunLog:
+    """CSV run log fed through a lock-free ring by the loop thread, written by its own thread.
+
+    The file must not exist (one file per run). ``capacity`` is the ring size in rows. One
+    thread (the loop's) may call :meth:`put`; the ring is single-producer, single-consumer.
+    """
+
+    def __init__(self, path: str | Path, capacity: int = DEFAULT_CAPACITY, *,
+                 write_interval_s: float = 0.25, fsync_interval_s: float = 0.5) -> None:
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+            raise RunLogError(f"capacity = {capacity!r}: expected a whole number >= 1")
+        if not (0 < write_interval_s <= fsync_interval_s <= 1.0):
+            raise RunLogError(f"need 0 < write_interval_s ({write_interval_s}) <= "
+                              f"fsync_interval_s ({fsync_interval_s}) <= 1 s")
+        self.path = Path(path)
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            raise RunLogError(f"run log {self.path} already exists") from None
+        except OSError as exc:
+            raise RunLogError(f"cannot create run log {self.path}: {exc}") from None
+        self.capacity = capacity
+        self.write_interval_s = float(write_interval_s)
+        self.fsync_interval_s = float(fsync_interval_s)
+        self._ring = np.full((capacity, NCOLS), math.nan)
+        self._slots = [self._ring[i] for i in range(capacity)]  # row views, made once
+        self._head = 0  # rows put (written by the loop thread only)
+        self._tail = 0  # rows drained (written by the writer thread only)
+        self.dropped = 0  # rows refused because the ring was full
+        self.written = 0  # rows in the file (os.write done)
+        self.fsyncs = 0
+        self.error: BaseException | None = None  # the writer's failure, if any
+        self._closed = False
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._write_all((",".join(COLUMNS) + "\n").encode())
+        os.fsync(self._fd)
+        self._thread = threading.Thread(target=self._run, name="run-log-writer", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ loop thread side
+
+    def put(self, record: TickRecord | np.ndarray) -> bool:
+        """Copy one row (a TickRecord or a (NCOLS,) array) into the ring; False when dropped
+        (ring full, counted). Never blocks, never allocates."""
+        if self._closed:
+            raise RunLogError(f"run log {self.path} is closed")
+        row = record.row if isinstance(record, TickRecord) else record
+        head = self._head
+        if head - self._tail >= self.capacity:
+            self.dropped += 1
+            return False
+        np.copyto(self._slots[head % self.capacity], row)
+        self._head = head + 1  # publish after the copy (the writer reads up to _head)
+        return True
+
+    @property
+    def pending(self) -> int:
+        """Rows in the ring not yet written."""
+        return self._head - self._tail
+
+    # ---------------------------------------------------------------- writer thread side
+
+    def _write_all(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+
+    def _drain(self) -> None:
+        head = self._head
+        tail = self._tail
+        if head == tail:
+            return
+        cap = self.capacity
+        i, j = tail % cap, head % cap
+        if i < j:
+            block = self._ring[i:j].copy()
+        else:
+            block = np.concatenate([self._ring[i:], self._ring[:j]])
+        self._tail = head  # the slots are free again once copied
+        lines = []
+        for vals in block.tolist():
+            mode = vals[_MODE_COL]
+            vals[_MODE_COL] = _MODE_NAMES.get(mode, "nan" if mode != mode else f"{mode:g}")
+            lines.append(_ROW_FMT % tuple(vals))
+        self._write_all("".join(lines).encode())
+        self.written += len(lines)
+
+    def _run(self) -> None:
+        last_sync = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                self._wake.wait(self.write_interval_s)
+                self._wake.clear()
+                self._drain()
+                now = time.monotonic()
+                if now - last_sync >= self.fsync_interval_s - 1e-3:
+                    os.fsync(self._fd)
+                    self.fsyncs += 1
+                    last_sync = now
+            self._drain()
+            os.fsync(self._fd)
+            self.fsyncs += 1
+        except BaseException as exc:  # disk full, closed fd...: keep the loop running
+            self.error = exc
+
+    def close(self) -> None:
+        """Drain every row, fsync and close the file; raises RunLogError if writing failed."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._wake.set()
+        self._thread.join()
+        os.close(self._fd)
+        if self.error is not None:
+            raise RunLogError(f"run log {self.path}: writing failed: {self.error}") \
+                from self.error
+
+    def __enter__(self) -> RunLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a run log: float arrays, ``mode`` as str. A last line without its newline
+    (a crash during a write) is left out."""
+    text = Path(path).read_text()
+    lines = text.split("\n")
+    if not lines or lines[0] != ",".join(COLUMNS):
+        raise RunLogError(f"{path}: not a run log (header {lines[0][:60]!r})")
+    rows = [ln.split(",") for ln in lines[1:-1]]  # the last piece is "" or a partial line
+    for k, r in enumerate(rows):
+        if len(r) != NCOLS:
+            raise RunLogError(f"{path}: row {k + 1} has {len(r)} fields, expected {NCOLS}")
+    out: dict[str, np.ndarray] = {}
+    for c, name in enumerate(COLUMNS):
+        vals = [r[c] for r in rows]
+        out[name] = np.array(vals, dtype=str if c == _MODE_COL else float)
+    return out
