@@ -28,6 +28,7 @@ else:  # pragma: no cover
 __all__ = [
     "ActuationParams",
     "BusConfig",
+    "CalibrationConfig",
     "DrivesConfig",
     "LearningConfig",
     "LoopConfig",
@@ -119,7 +120,9 @@ class TrackerConfig:
                          choices=("BX", "TX"))
     request_timeout_s: float = _f(0.1, 0.005, 5.0, "unanswered tracking request resent after")
     marker_offset_mm: tuple[float, ...] = _f((0.0, 0.0, 10.0), -200.0, 200.0,
-                                             "nominal marker offset in the tip frame", length=3)
+                                             "marker offset in the tip frame; z (along the "
+                                             "tip axis) is taken as known, x and y are "
+                                             "calibrated", length=3)
 
 
 @dataclass(frozen=True)
@@ -157,12 +160,36 @@ class LearningConfig:
     pool_capacity: int = _f(100, 10, 100_000, "data cache pool size (points per loop)")
     threshold_pct: float = _f(1.0, 0.01, 50.0, "RMVDPE threshold, percent of the length")
     band_pct: float = _f(0.1, 0.0, 10.0, "hysteresis band around the threshold")
-    ftrl_alpha: float = _f(0.05, 1e-6, 10.0, "FTRL learning rate alpha")
+    ftrl_alpha: float = _f(1e-3, 1e-6, 10.0, "FTRL learning rate alpha")
     ftrl_beta: float = _f(1.0, 0.0, 100.0, "FTRL beta")
     ftrl_l1: float = _f(0.0, 0.0, 100.0, "FTRL L1 strength")
     ftrl_l2: float = _f(0.0, 0.0, 100.0, "FTRL L2 strength")
+    ftrl_initial_accum: float = _f(0.1, 0.0, 100.0, "FTRL initial accumulator value "
+                                   "(TensorFlow's initial_accumulator_value)")
+    ftrl_max_accum: float = _f(1e6, 1.0, 1e15, "FTRL per-coordinate accumulator cap, so steps "
+                               "do not vanish on a drifting plant")
+    limit_margin_mm: float = _f(0.5, 0.0, 10.0, "slack on the tendon limits when validating a "
+                                "candidate's outputs on the pool")
     epochs_per_update: int = _f(20, 1, 10_000, "passes over the pool per update")
     batch_size: int = _f(10, 1, 100_000, "minibatch size")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """The calibration routine (``tdcr calibrate``): zeroing, pretension, registration."""
+
+    pretension_mm: float = _f(0.2, 0.0, 5.0, "module travel past each taut point at the zero")
+    release_mm: float = _f(3.0, 0.2, 20.0, "release before zeroing (more than any over-tension)")
+    zero_rise_ma: float = _f(15.0, 2.0, 5000.0, "current rise above no-load ending a sweep")
+    zero_max_travel_mm: float = _f(15.0, 0.5, 100.0, "a tendon still slack after this much "
+                                   "reeling in is refused")
+    move_speed_mm_s: float = _f(5.0, 0.01, 500.0, "ramp rate of calibration moves")
+    registration_bend_rad: float = _f(1.2, 0.1, 2.5, "bend of the registration pose sweep")
+    registration_directions: int = _f(8, 4, 64, "held directions per turn (a multiple of 4)")
+    registration_max_rms_mm: float = _f(0.5, 0.01, 10.0, "refuse a registration whose pose "
+                                        "residual RMS exceeds this")
+    registration_outlier_k: float = _f(4.0, 1.0, 20.0, "robust-sigma threshold for dropping "
+                                       "frames and poses")
 
 
 @dataclass(frozen=True)
@@ -240,6 +267,7 @@ class RigConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     plant: PlantParams = field(default_factory=PlantParams)
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
@@ -366,6 +394,14 @@ def _check_cross(rig: RigConfig) -> RigConfig:
     g = rig.plant.gravity_dir
     if rig.plant.gravity_m_s2 > 0 and math.hypot(*g) < 1e-6:
         raise RigConfigError(f"plant.gravity_dir = {list(g)}: must not be the zero vector")
+    if rig.calibration.registration_directions % 4:
+        raise RigConfigError(
+            f"calibration.registration_directions = {rig.calibration.registration_directions}"
+            ": must be a multiple of 4 (the tendons' symmetry)")
+    if rig.calibration.move_speed_mm_s > rig.drives.max_velocity_mm_s:
+        raise RigConfigError(
+            f"calibration.move_speed_mm_s = {rig.calibration.move_speed_mm_s:g} is out of "
+            f"range: must not exceed drives.max_velocity_mm_s = {rig.drives.max_velocity_mm_s:g}")
     if rig.learning.band_pct >= rig.learning.threshold_pct:
         raise RigConfigError(
             f"learning.band_pct = {rig.learning.band_pct:g} is out of range: must be below "

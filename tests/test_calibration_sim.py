@@ -1,0 +1,129 @@
+"""Pre-flight, tendon zeroing and registration on ``tdcr sim`` in lockstep (separate process,
+cross-process CAN bus, tracker on a pty), against the simulator's hidden ground truth."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibration.pose_sweep import register
+from calibration.preflight import check_tracker, run_preflight
+from calibration.rig_io import RigIO
+from calibration.sim_check import truth_errors
+from calibration.zeroing import DEFAULT_PRETENSION_MM, zero_tendons
+from controller.rig_config import default_rig_path, load_rig
+from firmware_bridge.epos4 import Epos4Drives
+from firmware_bridge.ndi.client import connect_from_rig
+from firmware_bridge.transport import open_bus_from_url
+from simulator.plant import Plant
+from simulator.sim_process import SimProcess
+
+HIDDEN = {
+    "tendon_slack_mm = [0.0, 0.0, 0.0, 0.0]": "tendon_slack_mm = [0.8, -0.3, 0.5, 1.2]",
+    "base_in_tracker_mm = [35.0, -20.0, -1200.0]": "base_in_tracker_mm = [-60.0, 45.0, -1100.0]",
+    "base_in_tracker_rotvec = [0.05, -0.03, 0.2]": "base_in_tracker_rotvec = [0.12, 0.08, -0.6]",
+    "marker_offset_mm = [0.8, -0.5, 11.2]": "marker_offset_mm = [1.5, -1.0, 12.0]",
+    # what the controller is told: the along-axis offset from the mount's drawing, x/y unknown
+    "marker_offset_mm = [0.0, 0.0, 10.0]": "marker_offset_mm = [0.0, 0.0, 12.0]",
+}
+
+
+def _rig_file(tmp: Path, extra: dict[str, str] | None = None) -> Path:
+    text = default_rig_path().read_text()
+    for old, new in {**HIDDEN, **(extra or {})}.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+@contextlib.contextmanager
+def _rig_io(path: Path):
+    rig = load_rig(path)
+    with SimProcess("--lockstep", "--rig", str(path)) as sp:
+        bus = open_bus_from_url(sp.bus)
+        client = None
+        drives = None
+        try:
+            drives = Epos4Drives(bus, rig)
+            drives.bring_up()
+            client, handle = connect_from_rig(rig, port=sp.pty)
+            yield rig, RigIO(drives, client, rig, lockstep=True, handle=handle)
+        finally:
+            if drives is not None:
+                drives.shutdown()
+            if client is not None:
+                client.close()
+            bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """One calibration run: pre-flight, zeroing, registration (about 45 s of robot time)."""
+    path = _rig_file(tmp_path_factory.mktemp("calib"))
+    with _rig_io(path) as (rig, io):
+        pre = run_preflight(io)
+        zero = zero_tendons(io)
+        io.hold(0.3)
+        f = io.last_frame
+        reg = register(io, rig, zero.zero_mm)
+        yield {"rig": rig, "preflight": pre, "zero": zero, "reg": reg,
+               "robot_s": io.robot_time_s, "straight_marker": (f.position_mm, f.quaternion)}
+
+
+def test_preflight_passes_on_a_working_rig(calibrated):
+    pre = calibrated["preflight"]
+    assert pre.ok, pre.to_dict()
+    assert [c.name for c in pre.checks] == ["drives", "encoders", "tracker"]
+
+
+def test_zero_found_within_0_05_mm_of_the_hidden_truth(calibrated):
+    rig, zero = calibrated["rig"], calibrated["zero"]
+    pp = rig.plant
+    truth = np.asarray(pp.tendon_slack_mm) + pp.pretension_n / pp.tendon_stiffness_n_per_mm
+    assert np.allclose(truth, Plant(rig).zero_mm)
+    assert DEFAULT_PRETENSION_MM == pytest.approx(pp.pretension_n / pp.tendon_stiffness_n_per_mm)
+    err = np.asarray(zero.zero_mm) - truth
+    assert np.max(np.abs(err)) < 0.05, err
+    assert np.max(np.abs(np.asarray(zero.taut_mm) - pp.tendon_slack_mm)) < 0.05
+    # pretensioned at the zero: every current above its no-load value
+    assert all(c > n for c, n in zip(zero.current_at_zero_ma, zero.no_load_ma, strict=True))
+
+
+def test_registration_recovers_the_hidden_transform_and_marker_offset(calibrated):
+    rig, reg = calibrated["rig"], calibrated["reg"]
+    tp = rig.plant.tracker
+    R_true = Rotation.from_rotvec(tp.base_in_tracker_rotvec).as_matrix()
+    t_err = np.linalg.norm(reg.t_tb - np.asarray(tp.base_in_tracker_mm))
+    r_err = math.degrees(Rotation.from_matrix(reg.R_tb @ R_true.T).magnitude())
+    o_err = np.linalg.norm(np.asarray(reg.marker_offset_mm) - np.asarray(tp.marker_offset_mm))
+    assert t_err < 0.3 and r_err < 0.1 and o_err < 0.3, (t_err, r_err, o_err)
+    assert reg.residual_rms_mm < 0.3
+    assert reg.duration_s > 0
+    errs = truth_errors(rig, calibrated["zero"], reg)
+    assert errs["registration_error_mm"] == pytest.approx(t_err)
+    assert errs["registration_error_deg"] == pytest.approx(r_err)
+    assert errs["marker_offset_error_mm"] == pytest.approx(o_err)
+    # the whole routine is well inside the issue's 15 minutes of robot time
+    assert calibrated["robot_s"] < 15 * 60
+
+
+def test_registered_tip_matches_the_straight_pose(calibrated):
+    """The registration maps a straight-pose marker frame back to a tip near (0, 0, s)."""
+    rig, reg = calibrated["rig"], calibrated["reg"]
+    tip = reg.tip_in_base(calibrated["straight_marker"][0], calibrated["straight_marker"][1])
+    assert np.linalg.norm(tip - np.array([0.0, 0.0, rig.robot.length_mm])) < 1.0
+
+
+def test_preflight_names_a_tool_out_of_view(tmp_path):
+    path = _rig_file(tmp_path, {"dropout_prob = 0.0": "dropout_prob = 1.0"})
+    with _rig_io(path) as (_, io):
+        check = check_tracker(io, seconds=0.2)
+    assert not check.ok
+    assert "missing" in check.detail and "line of sight" in check.hint
