@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import tempfile
 import time
-from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table
+
+from controller.atomic_io import atomic_write_json
 
 __all__ = ["atomic_write_json", "machine_info", "parser", "print_rows"]
 
@@ -28,23 +27,6 @@ def machine_info() -> dict[str, Any]:
     """Where and when the figures were measured."""
     return {"host": platform.node(), "python": platform.python_version(),
             "cpus": os.cpu_count(), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-
-
-def atomic_write_json(path: str | Path, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsync and rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=False)
-            fh.write("\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def print_rows(title: str, rows: list[tuple[str, str, str, str]]) -> None:

@@ -1,0 +1,172 @@
+"""Modules whose parameters are views of one flat float32 buffer.
+
+The control loop adopts a new weight vector between two ticks with one ``copy_`` into that buffer
+(about a microsecond); no re-scripting, no allocation. This works for the TorchScript module too:
+``torch.jit.script`` keeps the very same tensors, so the scripted module's parameters still alias
+the buffer. A frozen or optimised module would fold them into constants, so export never freezes.
+
+A subclass calls ``FlatModule.__init__`` with its layout, a list of ``(name, shape)``; each name
+becomes an ``nn.Parameter`` (autograd and optimisers work on it as usual, and their in-place
+updates land in the buffer) and ``self.flat`` is the buffer (a registered buffer, not a parameter).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "FlatModule",
+    "FlatSwapper",
+    "Layout",
+    "copy_flat",
+    "layout_size",
+    "script_and_warm",
+]
+
+Layout = Sequence[tuple[str, tuple[int, ...]]]
+
+
+def layout_size(layout: Layout) -> int:
+    """Number of float32 values a layout holds."""
+    return int(sum(math.prod(shape) for _, shape in layout))
+
+
+class FlatModule(nn.Module):
+    """Base class: parameters are views of ``self.flat`` (float32, 1-D, contiguous).
+
+    Subclasses set the class attribute ``architecture`` (a name stored with saved weights) and
+    the geometry attributes ``s_mm`` and ``D_mm`` they were built for.
+    """
+
+    architecture = "flat"
+    __jit_ignored_attributes__ = ["layout"]  # noqa: RUF012 - torch reads this name
+
+    def __init__(self, layout: Layout) -> None:
+        super().__init__()
+        names = [name for name, _ in layout]
+        if len(set(names)) != len(names):
+            raise ValueError(f"layout has duplicate names: {names}")
+        self.layout: list[tuple[str, tuple[int, ...]]] = [
+            (str(n), tuple(int(d) for d in shape)) for n, shape in layout]
+        flat = torch.zeros(layout_size(self.layout), dtype=torch.float32)
+        self.register_buffer("flat", flat)
+        offset = 0
+        for name, shape in self.layout:
+            k = math.prod(shape)
+            # nn.Parameter of a view shares its storage: the parameter *is* part of ``flat``
+            self.register_parameter(name, nn.Parameter(flat[offset:offset + k].view(shape)))
+            offset += k
+
+    @property
+    def n_params(self) -> int:
+        """Length of the flat weight vector."""
+        return int(self.flat.numel())
+
+    def get_flat(self) -> np.ndarray:
+        """A copy of the weight vector (float32, (n_params,))."""
+        return self.flat.detach().numpy().copy()
+
+    def set_flat(self, vec: np.ndarray | torch.Tensor) -> None:
+        """Copy a weight vector into the buffer (checked; see :func:`copy_flat`)."""
+        copy_flat(self, vec)
+
+    def grad_vector(self) -> np.ndarray:
+        """The parameters' gradients laid out like the flat vector (zeros where none)."""
+        out = np.zeros(self.n_params, dtype=np.float32)
+        offset = 0
+        for name, shape in self.layout:
+            k = math.prod(shape)
+            g = getattr(self, name).grad
+            if g is not None:
+                out[offset:offset + k] = g.detach().reshape(-1).numpy()
+            offset += k
+        return out
+
+    def check_aliasing(self) -> None:
+        """Raise RuntimeError unless every parameter still lives inside ``flat``.
+
+        ``.to()``, ``.double()`` or ``load_state_dict(assign=True)`` would silently break it.
+        """
+        base = self.flat.data_ptr()
+        offset = 0
+        for name, shape in self.layout:
+            p = getattr(self, name)
+            if p.data_ptr() != base + 4 * offset or p.dtype != torch.float32:
+                raise RuntimeError(f"parameter {name!r} no longer aliases the flat buffer")
+            offset += math.prod(shape)
+
+
+def _as_vector(module: nn.Module, vec: np.ndarray | torch.Tensor) -> torch.Tensor:
+    flat: torch.Tensor = module.flat  # type: ignore[assignment]
+    t = torch.from_numpy(np.ascontiguousarray(vec)) if isinstance(vec, np.ndarray) else vec
+    if t.ndim != 1 or t.numel() != flat.numel():
+        raise ValueError(f"weight vector has shape {tuple(t.shape)}, the model needs "
+                         f"({flat.numel()},)")
+    if not torch.is_floating_point(t):
+        raise ValueError(f"weight vector has dtype {t.dtype}, expected a float dtype")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError("weight vector holds NaN or infinite values")
+    return t
+
+
+def copy_flat(module: nn.Module, vec: np.ndarray | torch.Tensor) -> None:
+    """Copy ``vec`` (n_params,) into ``module.flat`` in place (eager or scripted module).
+
+    Refuses a vector of the wrong length, a non-float or a non-finite one (ValueError).
+    """
+    t = _as_vector(module, vec)
+    with torch.no_grad():
+        module.flat.copy_(t)  # type: ignore[operator]
+
+
+class FlatSwapper:
+    """Hot swap for the loop: ``adopt(vec)`` is one numpy copy into the live buffer.
+
+    Built once (checks done here); ``adopt`` only checks the length, so the caller (the learner's
+    publisher) must hand finite float32 vectors, as it validates before publishing.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        flat: torch.Tensor = module.flat  # type: ignore[assignment]
+        if flat.dtype != torch.float32 or not flat.is_contiguous():
+            raise ValueError("module.flat must be a contiguous float32 tensor")
+        self._view = flat.detach().numpy()  # shares memory with the buffer
+        self.n = int(self._view.shape[0])
+
+    def adopt(self, vec: np.ndarray) -> None:
+        """Copy a float32 vector of length ``n`` into the live weights."""
+        if vec.shape != self._view.shape:
+            raise ValueError(f"weight vector has shape {vec.shape}, expected ({self.n},)")
+        np.copyto(self._view, vec, casting="same_kind")
+
+
+def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
+                    ) -> torch.jit.ScriptModule:
+    """Script ``module`` (never frozen) and run ``warmup`` calls on ``example``.
+
+    The first calls of a scripted module profile and optimise its graph (tens of ms); they must
+    happen before the module goes live. The result shares the flat buffer (and the parameter
+    objects) with ``module``, whose parameters are set to ``requires_grad=False``: export a
+    module that is not being trained (the learner trains its own copy). Returns the scripted
+    module in eval mode; raises RuntimeError if aliasing was lost.
+    """
+    module.eval()
+    for p in module.parameters():
+        p.requires_grad_(False)  # the live module only infers; autograd bookkeeping costs ~10 us
+    with warnings.catch_warnings():
+        # torch 2.x marks TorchScript deprecated; it is still the one way to a mutable,
+        # parameter-sharing graph without Python in the loop
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.script(module)
+    if scripted.flat.data_ptr() != module.flat.data_ptr():  # pragma: no cover - torch guarantee
+        raise RuntimeError("scripting copied the flat buffer; hot swap would not reach it")
+    with torch.no_grad():
+        for _ in range(max(int(warmup), 2)):
+            scripted(example)
+    return scripted
