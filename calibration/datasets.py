@@ -32,8 +32,6 @@ import dataclasses
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +40,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from controller.atomic_io import atomic_write_bytes
 from controller.kinematics import (
     cable_lengths_from_angles,
     cable_lengths_from_tip,
@@ -177,7 +176,7 @@ class Dataset:
         buf = io.BytesIO()
         meta = json.dumps({**self.meta, "version": DATASET_VERSION})
         np.savez(buf, **{k: getattr(self, k) for k in _KEYS}, meta=np.array(meta))
-        _atomic_write(path, buf.getvalue())
+        atomic_write_bytes(path, buf.getvalue())
         return path
 
     @classmethod
@@ -221,22 +220,6 @@ class Dataset:
         cols["group"] = self.group
         cols["train"] = self.train
         return pd.DataFrame(cols)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            os.fchmod(fh.fileno(), 0o644)  # mkstemp makes 0600; this is a shareable data file
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def random_split(n: int, train_fraction: float = 0.8, seed: int = 0) -> np.ndarray:

@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +27,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
+from controller.atomic_io import atomic_write_bytes
 from controller.models.flat import FlatModule, copy_flat
 
 __all__ = [
@@ -111,33 +110,8 @@ def save_weights(path: str | Path, model: FlatModule, extra: dict[str, Any] | No
         "checksum": checksum(flat),
     })
     data = st_save({"flat": flat.astype("<f4")}, metadata=meta)
-    _atomic_write(path, data)
+    atomic_write_bytes(path, data)
     return path
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Temp file in the target folder, fsync, rename over the target, fsync the folder."""
-    folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            os.fchmod(fh.fileno(), 0o644)  # mkstemp makes 0600; this is a shareable data file
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dfd = os.open(folder, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 def read_weights(path: str | Path) -> WeightsFile:
