@@ -1,0 +1,223 @@
+"""One online-learning update on a data cache pool (Duan et al. 2025, sec. 2.3), in-process.
+
+The learner process (``controller.learner``) runs a :class:`Trainer`; it is separate so that the
+update and its validation can be tested and measured without processes.
+
+An update: shuffle the pool, ``epochs_per_update`` passes in minibatches of ``batch_size``, MAPE
+loss (eq. 10), FTRL-Proximal steps (``controller.ftrl``) on the model's flat weight vector. The
+candidate is then validated (:func:`validate_candidate`); a refused candidate is rolled back and
+FTRL is warm-started again from the kept weights (the accumulator keeps what it learned, so the
+next attempt takes smaller steps).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from controller.ccminn_grad import CCMINNGrad
+from controller.ftrl import FtrlParams, FtrlProximal
+from controller.models import CCMINN, make_inverse_model
+
+__all__ = [
+    "DEFAULT_LIMIT_MARGIN_MM",
+    "Trainer",
+    "TrainerSpec",
+    "UpdateResult",
+    "mape",
+    "validate_candidate",
+]
+
+#: largest difference (mm) between the numpy CCMINN forward and the model's own before the
+#: trainer stops trusting the numpy gradient and uses autograd
+FAST_PATH_TOLERANCE_MM = 1e-3
+
+#: slack on the tendon limits when checking a candidate's outputs on the pool (mm); rig field
+#: wanted: learning.limit_margin_mm
+DEFAULT_LIMIT_MARGIN_MM = 0.5
+
+
+def mape(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """Eq. (10): 100/n sum |pred - true| / |true| over all entries (percent)."""
+    return 100.0 * torch.mean(torch.abs(pred - true) / torch.abs(true))
+
+
+@dataclass(frozen=True)
+class TrainerSpec:
+    """What an online update needs; picklable (it is handed to the spawned learner).
+
+    Lengths in mm; tendon limits on the module position p = s - l (+ = pulled in), as
+    ``SafetyConfig.tendon_min_mm`` / ``tendon_max_mm``.
+    """
+
+    model_name: str
+    s_mm: float
+    D_mm: float
+    tendon_min_mm: float
+    tendon_max_mm: float
+    ftrl: FtrlParams = field(default_factory=FtrlParams)
+    epochs_per_update: int = 20
+    batch_size: int = 10
+    limit_margin_mm: float = DEFAULT_LIMIT_MARGIN_MM
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.epochs_per_update < 1:
+            raise ValueError(f"epochs_per_update = {self.epochs_per_update} must be >= 1")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size = {self.batch_size} must be >= 1")
+        if not self.tendon_min_mm < self.tendon_max_mm:
+            raise ValueError(f"tendon limits [{self.tendon_min_mm}, {self.tendon_max_mm}] mm "
+                             "must satisfy min < max")
+        if not (self.limit_margin_mm >= 0 and math.isfinite(self.limit_margin_mm)):
+            raise ValueError(f"limit_margin_mm = {self.limit_margin_mm} must be >= 0")
+
+    @classmethod
+    def from_rig(cls, rig: object, model_name: str = "ccminn", **overrides: object
+                 ) -> TrainerSpec:
+        """From a ``RigConfig``: geometry, safety limits, the learning section."""
+        lc = rig.learning  # type: ignore[attr-defined]
+        kw: dict[str, object] = {
+            "model_name": model_name,
+            "s_mm": float(rig.robot.length_mm),  # type: ignore[attr-defined]
+            "D_mm": float(rig.robot.tendon_radius_mm),  # type: ignore[attr-defined]
+            "tendon_min_mm": float(rig.safety.tendon_min_mm),  # type: ignore[attr-defined]
+            "tendon_max_mm": float(rig.safety.tendon_max_mm),  # type: ignore[attr-defined]
+            "ftrl": FtrlParams.from_config(lc),
+            "epochs_per_update": int(lc.epochs_per_update),
+            "batch_size": int(lc.batch_size),
+            "limit_margin_mm": float(lc.limit_margin_mm),
+        }
+        kw.update(overrides)
+        return cls(**kw)  # type: ignore[arg-type]
+
+
+@dataclass
+class UpdateResult:
+    """Outcome of one update. Losses: MAPE (%) on the pool before and after."""
+
+    accepted: bool
+    reason: str  # "" when accepted
+    loss_before: float
+    loss_after: float
+    elapsed_ms: float
+    steps: int
+
+
+def validate_candidate(weights: np.ndarray, pred_mm: np.ndarray, loss_before: float,
+                       loss_after: float, spec: TrainerSpec) -> str:
+    """Why a candidate must be refused ("" if it is fine).
+
+    ``weights``: candidate flat vector; ``pred_mm``: its cable lengths (n, 4) on the pool's tips;
+    refused if anything is not finite, a module position s - l leaves the tendon limits by more
+    than ``limit_margin_mm``, or the loss on the pool is worse than the current weights'.
+    """
+    if not np.all(np.isfinite(weights)):
+        return "non-finite weights"
+    if not np.all(np.isfinite(pred_mm)) or not math.isfinite(loss_after):
+        return "non-finite outputs on the pool"
+    p = spec.s_mm - pred_mm
+    lo, hi = float(p.min()), float(p.max())
+    m = spec.limit_margin_mm
+    if lo < spec.tendon_min_mm - m or hi > spec.tendon_max_mm + m:
+        return (f"outputs outside the tendon limits: module positions [{lo:.2f}, {hi:.2f}] mm, "
+                f"limits [{spec.tendon_min_mm:g}, {spec.tendon_max_mm:g}] mm")
+    if not loss_after <= loss_before:
+        return f"pool loss rose from {loss_before:.4f} % to {loss_after:.4f} %"
+    return ""
+
+
+class Trainer:
+    """A model, its FTRL state and the update; weights start from ``weights`` (flat, float32)."""
+
+    def __init__(self, spec: TrainerSpec, weights: np.ndarray) -> None:
+        self.spec = spec
+        self.model = make_inverse_model(spec.model_name, spec.s_mm, spec.D_mm, seed=spec.seed)
+        self.model.set_flat(weights)
+        self.model.train()
+        self._flat = self.model.flat.detach().numpy()  # shares memory with the parameters
+        self.ftrl = FtrlProximal(self._flat, spec.ftrl)
+        self._rng = np.random.default_rng(spec.seed)
+        self.updates = 0
+        # numpy loss and gradient for CCMINN (see controller.ccminn_grad), else autograd
+        self._fast = CCMINNGrad(self.model, self._flat) if isinstance(self.model, CCMINN) \
+            else None
+        self.fast_path_failures = 0
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The current (last accepted) weights, float32 copy."""
+        return self._flat.copy()
+
+    def loss(self, x: torch.Tensor, y: torch.Tensor) -> tuple[float, np.ndarray]:
+        """(MAPE %, predictions (n, 4) mm) of the current weights on tips x (n, 2), lengths y."""
+        with torch.no_grad():
+            pred = self.model(x)
+            return float(mape(pred, y)), pred.numpy().copy()
+
+    def reset_accumulator(self) -> None:
+        """Restart FTRL's accumulator (bigger steps again, e.g. after the plant changed)."""
+        self.ftrl.reset(self._flat)
+
+    def _train(self, x: torch.Tensor, y: torch.Tensor, X: np.ndarray | None,
+               k: np.ndarray | None) -> int:
+        """The epochs of one update; returns the number of FTRL steps."""
+        n = x.shape[0]
+        bs = self.spec.batch_size
+        model = self.model
+        fast = self._fast
+        yn = y.numpy().astype(np.float64)
+        steps = 0
+        for _ in range(self.spec.epochs_per_update):
+            perm = self._rng.permutation(n)
+            for i in range(0, n, bs):
+                idx = perm[i:i + bs]
+                if fast is not None:
+                    fast.loss_and_grad(X[idx], k[idx], yn[idx])  # type: ignore[index]
+                    grad = fast.grad
+                else:
+                    model.zero_grad(set_to_none=True)
+                    ti = torch.from_numpy(idx)
+                    mape(model(x[ti]), y[ti]).backward()
+                    grad = model.grad_vector()
+                self._flat[:] = self.ftrl.step(grad)
+                steps += 1
+        return steps
+
+    def update(self, tips_mm: np.ndarray, lengths_mm: np.ndarray) -> UpdateResult:
+        """Train on one pool: tips (n, 2) x, y mm in frame B, cable lengths (n, 4) mm."""
+        t0 = time.perf_counter()
+        x = torch.as_tensor(np.ascontiguousarray(tips_mm[:, :2], dtype=np.float32))
+        y = torch.as_tensor(np.ascontiguousarray(lengths_mm, dtype=np.float32))
+        if x.shape[0] != y.shape[0] or y.shape[1:] != (4,) or x.shape[0] == 0:
+            raise ValueError(f"pool needs tips (n, 2) and lengths (n, 4), got {tuple(x.shape)} "
+                             f"and {tuple(y.shape)}")
+        loss0, pred0 = self.loss(x, y)
+        kept = self._flat.copy()
+        fast = self._fast
+        X = k = None
+        if fast is not None:
+            X, k = fast.inputs(tips_mm)
+            if not np.allclose(fast.forward(X, k), pred0, rtol=0.0,
+                               atol=FAST_PATH_TOLERANCE_MM, equal_nan=True):
+                self.fast_path_failures += 1
+                self._fast = None
+        with np.errstate(all="ignore"):  # a non-finite candidate is refused below
+            steps = self._train(x, y, X, k)
+        cand = self._flat.copy()
+        loss1, pred = self.loss(x, y)
+        reason = validate_candidate(cand, pred, loss0, loss1, self.spec)
+        if reason:
+            self._flat[:] = kept
+            if np.all(np.isfinite(self.ftrl.accum)):
+                self.ftrl.warm_start(kept)
+            else:  # an infinite gradient poisoned the accumulator
+                self.ftrl.reset(kept)
+        self.updates += 1
+        return UpdateResult(accepted=not reason, reason=reason, loss_before=loss0,
+                            loss_after=loss1, elapsed_ms=(time.perf_counter() - t0) * 1e3,
+                            steps=steps)

@@ -1,0 +1,107 @@
+"""One online update: numpy CCMINN gradient, FTRL training on a pool, candidate validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.learner import ALPHA, distorted_cc_pool, pretrained_weights
+from controller.ccminn_grad import CCMINNGrad
+from controller.ftrl import FtrlParams
+from controller.models import make_inverse_model
+from controller.online_training import Trainer, TrainerSpec, mape, validate_candidate
+
+
+@pytest.fixture(scope="module")
+def pretrained(rig) -> np.ndarray:
+    """CCMINN after the paper's pretraining: one epoch on 100 constant-curvature pairs."""
+    return pretrained_weights(rig)
+
+
+@pytest.fixture
+def spec(rig) -> TrainerSpec:
+    return TrainerSpec.from_rig(rig, ftrl=FtrlParams.from_config(rig.learning, alpha=ALPHA))
+
+
+def test_numpy_gradient_matches_autograd(rig) -> None:
+    m = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm, seed=5)
+    tips, lengths = distorted_cc_pool(12, diameter_mm=150.0)
+    fast = CCMINNGrad(m, m.flat.detach().numpy())
+    X, k = fast.inputs(tips)
+    loss = fast.loss_and_grad(X, k, lengths.astype(np.float64))
+    m.zero_grad()
+    ref = mape(m(torch.from_numpy(tips)), torch.from_numpy(lengths))
+    ref.backward()
+    assert loss == pytest.approx(float(ref.detach()), rel=1e-5)
+    g = m.grad_vector()
+    np.testing.assert_allclose(fast.grad, g, rtol=1e-4, atol=1e-5 * np.abs(g).max())
+
+
+def test_update_reduces_pool_loss_and_keeps_going(spec: TrainerSpec, pretrained) -> None:
+    tr = Trainer(spec, pretrained)
+    first = None
+    for j in range(4):
+        tips, lengths = distorted_cc_pool(100, phase=0.02 * j)
+        res = tr.update(tips, lengths)
+        assert res.accepted, res.reason
+        assert res.loss_after < res.loss_before
+        assert res.steps == spec.epochs_per_update * 100 // spec.batch_size
+        first = first if first is not None else res.loss_before
+    assert res.loss_after < 0.6 * first
+    assert tr.fast_path_failures == 0
+
+
+def test_numpy_and_autograd_paths_give_the_same_update(spec: TrainerSpec, pretrained) -> None:
+    tips, lengths = distorted_cc_pool(40)
+    fast, slow = Trainer(spec, pretrained), Trainer(spec, pretrained)
+    slow._fast = None  # force the generic autograd path
+    a, b = fast.update(tips, lengths), slow.update(tips, lengths)
+    assert a.accepted and b.accepted
+    assert a.loss_after == pytest.approx(b.loss_after, rel=2e-3)
+    np.testing.assert_allclose(fast.weights, slow.weights, atol=2e-4)
+
+
+def test_validation_refuses_bad_candidates(spec: TrainerSpec) -> None:
+    w = np.zeros(10, dtype=np.float32)
+    good = np.full((5, 4), spec.s_mm)
+    assert validate_candidate(w, good, 1.0, 0.9, spec) == ""
+    assert "non-finite weights" in validate_candidate(np.r_[w, np.nan], good, 1.0, 0.9, spec)
+    bad = good.copy()
+    bad[2, 1] = np.inf
+    assert "non-finite outputs" in validate_candidate(w, bad, 1.0, 0.9, spec)
+    out = good.copy()
+    out[0, 0] = spec.s_mm - spec.tendon_max_mm - 2 * spec.limit_margin_mm - 0.1  # pulled too far
+    assert "tendon limits" in validate_candidate(w, out, 1.0, 0.9, spec)
+    assert "pool loss rose" in validate_candidate(w, good, 1.0, 1.1, spec)
+
+
+def test_nan_candidate_is_refused_and_weights_kept(spec: TrainerSpec, pretrained) -> None:
+    tr = Trainer(spec, pretrained)
+    tips, lengths = distorted_cc_pool(100)
+    lengths[7, 2] = 0.0  # a zero target makes eq. (10) infinite: the steps turn NaN
+    res = tr.update(tips, lengths)
+    assert not res.accepted and "non-finite" in res.reason
+    np.testing.assert_array_equal(tr.weights, pretrained)
+    good = tr.update(*distorted_cc_pool(100))  # the trainer recovered (accumulator reset)
+    assert good.accepted and good.loss_after < good.loss_before
+
+
+def test_worse_candidate_is_rolled_back(rig, pretrained) -> None:
+    hot = TrainerSpec.from_rig(rig, ftrl=FtrlParams(alpha=1.0))  # far too large: loss explodes
+    tr = Trainer(hot, pretrained)
+    res = tr.update(*distorted_cc_pool(100))
+    assert not res.accepted
+    assert "pool loss rose" in res.reason or "tendon limits" in res.reason
+    np.testing.assert_array_equal(tr.weights, pretrained)
+    assert tr.ftrl.step(np.zeros(tr.ftrl.n)) == pytest.approx(pretrained, abs=1e-6)
+
+
+def test_bad_pool_and_spec_are_named(spec: TrainerSpec, pretrained) -> None:
+    tr = Trainer(spec, pretrained)
+    with pytest.raises(ValueError, match="pool needs tips"):
+        tr.update(np.zeros((5, 2)), np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainerSpec("ccminn", 200.0, 8.0, -20.0, 20.0, batch_size=0)
+    with pytest.raises(ValueError, match="tendon limits"):
+        TrainerSpec("ccminn", 200.0, 8.0, 20.0, -20.0)
