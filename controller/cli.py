@@ -1,6 +1,7 @@
 """The ``tdcr`` command line.
 
     tdcr demo  [--rig PATH] [--trajectory NAME] [--loops N]   the plant along a trajectory
+    tdcr run   [--rig PATH] (--calibration F | --calibrate) ...   the controller, learning online
     tdcr sim   [--rig PATH] [--bus URL] [--lockstep]            the emulated rig (drives, tracker)
     tdcr check-rig PATH                                        validate a rig file
 
@@ -64,13 +65,26 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _guarded(fn, argv: list[str]) -> int:
+    """Run a sub-command; a bad input ends with its message and exit code 2."""
+    try:
+        return fn(argv)
+    except RigConfigError as exc:
+        print(f"tdcr: bad rig file: {exc}", file=sys.stderr)
+        return 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``tdcr``."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["sim"]:  # its own parser, so that ``tdcr sim --help`` shows its options
+    if argv[:1] == ["sim"]:  # own parsers, so that ``tdcr sim --help`` shows their options
         from simulator.sim_process import main as sim_main
 
         return sim_main(argv[1:])
+    if argv[:1] == ["run"]:
+        from controller.run import main as run_main
+
+        return _guarded(run_main, argv[1:])
     args = _parser().parse_args(argv)
     try:
         return args.func(args)

@@ -85,8 +85,12 @@ class TrainerSpec:
             "model_name": model_name,
             "s_mm": float(rig.robot.length_mm),  # type: ignore[attr-defined]
             "D_mm": float(rig.robot.tendon_radius_mm),  # type: ignore[attr-defined]
-            "tendon_min_mm": float(rig.safety.tendon_min_mm),  # type: ignore[attr-defined]
-            "tendon_max_mm": float(rig.safety.tendon_max_mm),  # type: ignore[attr-defined]
+            # a candidate is refused beyond the modules' travel; within it the loop's safety
+            # filter clamps to the tendon limits. Refusing at the tendon limits froze learning:
+            # the released (slack) tendons' outputs are not seen in the tip, drift, and every
+            # later candidate was refused (measured with a replica of the loop on the plant)
+            "tendon_min_mm": float(rig.drives.position_min_mm),  # type: ignore[attr-defined]
+            "tendon_max_mm": float(rig.drives.position_max_mm),  # type: ignore[attr-defined]
             "ftrl": FtrlParams.from_config(lc),
             "epochs_per_update": int(lc.epochs_per_update),
             "batch_size": int(lc.batch_size),

@@ -160,7 +160,7 @@ class LearningConfig:
     pool_capacity: int = _f(100, 10, 100_000, "data cache pool size (points per loop)")
     threshold_pct: float = _f(1.0, 0.01, 50.0, "RMVDPE threshold, percent of the length")
     band_pct: float = _f(0.1, 0.0, 10.0, "hysteresis band around the threshold")
-    ftrl_alpha: float = _f(1e-3, 1e-6, 10.0, "FTRL learning rate alpha")
+    ftrl_alpha: float = _f(3e-3, 1e-6, 10.0, "FTRL learning rate alpha")
     ftrl_beta: float = _f(1.0, 0.0, 100.0, "FTRL beta")
     ftrl_l1: float = _f(0.0, 0.0, 100.0, "FTRL L1 strength")
     ftrl_l2: float = _f(0.0, 0.0, 100.0, "FTRL L2 strength")
@@ -170,7 +170,7 @@ class LearningConfig:
                                "do not vanish on a drifting plant")
     limit_margin_mm: float = _f(0.5, 0.0, 10.0, "slack on the tendon limits when validating a "
                                 "candidate's outputs on the pool")
-    epochs_per_update: int = _f(20, 1, 10_000, "passes over the pool per update")
+    epochs_per_update: int = _f(50, 1, 10_000, "passes over the pool per update")
     batch_size: int = _f(10, 1, 100_000, "minibatch size")
 
 

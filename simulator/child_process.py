@@ -6,6 +6,7 @@ waits for it, and on exit sends SIGTERM, waits, then SIGKILL, so nothing is left
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import subprocess
@@ -28,13 +29,15 @@ class ChildService:
         self.ready_line = ""
         self.proc: subprocess.Popen[str] | None = None
         self.stderr_text = ""
+        self.stdin_pipe = False  # set before start() to talk to the service on its stdin
 
     def start(self) -> str:
         """Start the process and return its ready line (RuntimeError if it does not come)."""
         env = dict(os.environ)
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, cwd=ROOT, env=env)
+                                     stdin=subprocess.PIPE if self.stdin_pipe else None,
+                                     text=True, cwd=ROOT, env=env, bufsize=1)
         assert self.proc.stdout is not None
         ready, _, _ = select.select([self.proc.stdout], [], [], self.ready_timeout_s)
         line = self.proc.stdout.readline() if ready else ""
@@ -45,10 +48,25 @@ class ChildService:
         self.ready_line = line.strip()
         return self.ready_line
 
+    def request(self, line: str, timeout_s: float = 10.0) -> str:
+        """Write one line to the service's stdin and return its next stdout line."""
+        if self.proc is None or self.proc.stdin is None or self.proc.stdout is None:
+            raise RuntimeError("the service is not running with a stdin pipe")
+        self.proc.stdin.write(line.rstrip("\n") + "\n")
+        self.proc.stdin.flush()
+        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        if not ready:
+            raise TimeoutError(f"no answer to {line!r} within {timeout_s} s")
+        return self.proc.stdout.readline().strip()
+
     def stop(self) -> None:
         """SIGTERM, wait, SIGKILL; keeps what it wrote on stderr in ``stderr_text``."""
         if self.proc is None:
             return
+        if self.proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+            self.proc.stdin = None  # communicate() must not flush it again
         if self.proc.poll() is None:
             self.proc.terminate()
             try:

@@ -14,13 +14,15 @@ Clocks:
 
 The drives follow their ``target_counts`` only while operation enabled; otherwise the module
 holds where it is. Prints ``READY bus=URL pty=PATH lockstep=0|1`` on stdout when both are up;
-SIGTERM or Ctrl-C stops it.
+SIGTERM or Ctrl-C stops it. Faults can be injected through stdin (``FaultInjector``).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import math
 import os
 import signal
 import sys
@@ -36,19 +38,81 @@ from simulator.ndi_emulator import NdiEmulator
 from simulator.rig_sim import SimulatedRig
 from simulator.tracker_model import TrackerFrame
 
-__all__ = ["SimBridge", "SimProcess", "main"]
+__all__ = ["FaultInjector", "SimBridge", "SimProcess", "main"]
 
 
 class _LockedFrames:
-    """The tracker model as the NDI emulator's frame source, read under the rig's lock."""
+    """The tracker model as the NDI emulator's frame source, read under the rig's lock.
+
+    ``hide_until_s``: until this simulated time the marker is reported missing (occluded).
+    """
 
     def __init__(self, sim: SimulatedRig, lock: threading.RLock) -> None:
         self._sim = sim
         self._lock = lock
+        self.hide_until_s = -1.0
 
     def latest(self, t_s: float) -> TrackerFrame | None:
         with self._lock:
-            return self._sim.tracker.latest(t_s)
+            frame = self._sim.tracker.latest(t_s)
+        if frame is not None and frame.t_s < self.hide_until_s:
+            nan = np.full(3, np.nan)
+            frame = dataclasses.replace(frame, visible=False, position_mm=nan,
+                                        quaternion=np.full(4, np.nan), error_mm=math.nan)
+        return frame
+
+
+class FaultInjector:
+    """Commands on the simulator's stdin, one per line, for fault tests and demos.
+
+    ``hide SECONDS`` (marker occluded), ``corrupt N`` (the next N tracking replies damaged),
+    ``fault NODE CODE`` (drive NODE enters FAULT with EMCY CODE, hex), ``mute NODE`` (drive NODE
+    stops its heartbeat). Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on stdout.
+    """
+
+    def __init__(self, sim: SimulatedRig, group: Epos4EmulatorGroup, frames: _LockedFrames,
+                 ndi: NdiEmulator) -> None:
+        self.sim = sim
+        self.group = group
+        self.frames = frames
+        self.ndi = ndi
+        self._corrupt_left = 0
+
+    def handle(self, line: str) -> str:
+        words = line.split()
+        try:
+            cmd = words[0]
+            if cmd == "hide":
+                self.frames.hide_until_s = self.sim.t_s + float(words[1])
+            elif cmd == "corrupt":
+                n = int(words[1])
+                if n < 1:
+                    raise ValueError("N must be >= 1")
+                start = self.ndi.counters["tracking_replies"]
+                self.ndi.corrupt_every = 1
+                self._corrupt_left = start + n
+            elif cmd == "fault":
+                self.group[int(words[1])].inject_fault(int(words[2], 16))
+            elif cmd == "mute":
+                self.group[int(words[1])].heartbeat_muted = True
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+        except (IndexError, ValueError, KeyError) as exc:
+            return f"ERR {line.strip()}: {exc}"
+        return f"OK {line.strip()}"
+
+    def poll(self) -> None:
+        """End a burst of corrupted replies once it has been served."""
+        if self._corrupt_left and self.ndi.counters["tracking_replies"] >= self._corrupt_left:
+            self.ndi.corrupt_every = 0
+            self._corrupt_left = 0
+
+    def serve_stdin(self, stop: threading.Event) -> None:
+        for line in sys.stdin:
+            if stop.is_set():
+                return
+            if line.strip():
+                print(self.handle(line), flush=True)
 
 
 class SimBridge:
@@ -145,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     group = Epos4EmulatorGroup(bus, rig.drives.node_ids, clock=clock)
     bridge = SimBridge(rig, sim, group, args.lockstep)
     group.on_sync = bridge.on_sync
-    ndi = NdiEmulator(_LockedFrames(sim, group.lock), clock=lambda: sim.t_s)
+    frames = _LockedFrames(sim, group.lock)
+    ndi = NdiEmulator(frames, clock=lambda: sim.t_s)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
@@ -157,10 +222,13 @@ def main(argv: list[str] | None = None) -> int:
             os.symlink(pty, args.pty_link)
         if not args.lockstep:
             bridge.start_realtime()
+        injector = FaultInjector(sim, group, frames, ndi)
+        threading.Thread(target=injector.serve_stdin, args=(stop,), name="sim-commands",
+                         daemon=True).start()
         print(f"READY bus={url} pty={pty} lockstep={int(args.lockstep)}", flush=True)
         with contextlib.suppress(KeyboardInterrupt):
-            while not stop.wait(0.2):
-                pass
+            while not stop.wait(0.05):
+                injector.poll()
     finally:
         bridge.stop()
         group.stop()
@@ -188,12 +256,17 @@ class SimProcess(ChildService):
         self.pty = ""
 
     def __enter__(self) -> SimProcess:
+        self.stdin_pipe = True
         fields = dict(kv.split("=", 1) for kv in self.start().split()[1:])
         self.bus, self.pty = fields["bus"], fields["pty"]
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def command(self, line: str, timeout_s: float = 10.0) -> str:
+        """Send a fault-injection command (see ``FaultInjector``); returns its answer line."""
+        return self.request(line, timeout_s)
 
 
 if __name__ == "__main__":

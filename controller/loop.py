@@ -1,0 +1,411 @@
+"""The control loop (Duan et al. 2025, sec. 2.3, Fig. 5): one thread owns the cycle.
+
+Per tick, in this order (docs/controller.md):
+
+1. wait: real time, to the tick's absolute deadline (``CyclicTimer``); lockstep, until the
+   drives' TPDOs of the last SYNC are in (each SYNC is one cycle of simulated time);
+2. read the drives (TPDO, EMCY, heartbeat; non-blocking);
+3. read the tracker (the pipelined reply, if one has arrived; a new request when none is out);
+4. Kalman filter: fuse the frame (timed by its frame number), predict to now;
+5. trajectory setpoint; at each trajectory point: the quality monitor, and in learning mode the
+   data cache pool (full pool -> the learner); at the end of a loop: the mode decision;
+6. inverse model (TorchScript CCMINN) -> cable lengths -> module positions;
+7. safety filter -> RPDO + SYNC;
+8. the tick's record to the run log's ring (written by its own thread).
+
+New weights from the learner are adopted between two ticks (one copy into the live model's flat
+buffer). Nothing in the tick blocks, pickles or allocates numpy arrays; the one exception is the
+monitor's end of a loop (once per 100 points).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from controller.cache_pool import CachePool
+from controller.clock import LockstepClock, RealClock
+from controller.loop_timing import CyclicTimer, GcPause
+from controller.modes import Mode
+from controller.monitor import LoopRecord, QualityMonitor
+from controller.rig_config import RigConfig
+from controller.run_log import RunLog, TickRecord
+from controller.safety import (
+    STOP_ACTIONS,
+    SafetyFilter,
+    Stop,
+    StopAction,
+    StopReason,
+    StraightRamp,
+    Verdict,
+)
+from controller.tip_filter import Registration, TipFilter
+from controller.trajectories import Trajectory
+
+__all__ = ["ControlLoop", "LoopStatus", "RunResult"]
+
+log = logging.getLogger(__name__)
+
+LOCKSTEP_TPDO_TIMEOUT_S = 2.0  # a lockstep simulator that does not answer a SYNC is lost
+LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
+
+
+@dataclass
+class LoopStatus:
+    """What the supervising thread shows; written by the loop thread, read without a lock."""
+
+    tick: int = 0
+    t_s: float = 0.0
+    loop_index: int = 0
+    mode: Mode = Mode.LEARNING
+    weights_version: int = 0
+    last_rmvdpe_pct: float = math.nan
+    overruns: int = 0
+    lateness_p99_us: float = math.nan
+    learner_restarts: int = 0
+    tracker_lost: bool = False
+    stopping: str = ""
+
+
+@dataclass
+class RunResult:
+    """How a run ended."""
+
+    stop: Stop
+    loops: list[LoopRecord] = field(default_factory=list)
+    ticks: int = 0
+    overruns: int = 0
+    lateness_us: dict[str, float] = field(default_factory=dict)
+    weights_versions: list[tuple[int, float]] = field(default_factory=list)
+    learner_restarts: int = 0
+    safety_counts: dict[str, int] = field(default_factory=dict)
+    filter_counts: dict[str, int] = field(default_factory=dict)
+    tracker_counts: dict[str, int] = field(default_factory=dict)
+
+
+class ControlLoop:
+    """The cycle. ``run()`` in the loop thread; ``request_stop(reason)`` from any thread.
+
+    ``drives``: :class:`firmware_bridge.epos4.Epos4Drives`, enabled. ``tracker``:
+    :class:`firmware_bridge.ndi.client.NdiClient`, tracking. ``model``: the scripted inverse
+    model, tip (1, 2) mm -> cable lengths (1, 4) mm, whose parameters view ``weights`` (its
+    float32 flat buffer as numpy). ``zero_mm``: module positions of the straight pose;
+    ``registration``: tracker -> base. ``learner``: a started ``LearnerHandle`` or None.
+    """
+
+    def __init__(self, rig: RigConfig, drives, tracker, model: torch.jit.ScriptModule,
+                 weights: np.ndarray, zero_mm: np.ndarray, registration: Registration,
+                 trajectory: Trajectory, loops: int, *, learner=None, learning: bool = True,
+                 lockstep: bool = False, run_log: RunLog | None = None) -> None:
+        if loops < 1:
+            raise ValueError(f"loops = {loops}: must be >= 1")
+        self.rig = rig
+        self.drives = drives
+        self.tracker = tracker
+        self.model = model
+        self.weights = weights
+        self.zero_mm = np.asarray(zero_mm, dtype=float).copy()
+        self.registration = registration
+        self.traj = trajectory
+        self.loops = int(loops)
+        self.learner = learner
+        self.learning = bool(learning and learner is not None)
+        self.lockstep = lockstep
+        self.run_log = run_log
+        self.s = rig.robot.length_mm
+        self.rate_hz = rig.loop.rate_hz
+        self.cycle_s = 1.0 / self.rate_hz
+        self.clock = LockstepClock() if lockstep else RealClock(spin_s=rig.loop.spin_us * 1e-6)
+        self.timer = CyclicTimer(self.rate_hz, self.clock, spin_s=rig.loop.spin_us * 1e-6,
+                                 skip_policy=rig.loop.skip_policy)
+        self.filter = TipFilter.from_rig(rig)
+        self.safety = SafetyFilter(rig, zero_mm=self.zero_mm,
+                                   initial_mm=np.asarray(drives.position_mm, dtype=float))
+        n = trajectory.n_points
+        self.monitor = QualityMonitor.from_rig(rig, n, learning_enabled=self.learning)
+        self.pool = CachePool.from_rig(rig, self.zero_mm)
+        self.ticks_per_point = trajectory.sample_period_s * self.rate_hz
+        self.total_points = self.loops * n
+        self.desired_z = _desired_z(trajectory, self.s)
+        self.status = LoopStatus(mode=Mode.LEARNING if self.learning else Mode.APPLICATION)
+        self.mode = self.status.mode
+        self.result: RunResult | None = None
+        self._stop: Stop | None = None
+        self._stop_lock = threading.Lock()
+        # preallocated tick buffers
+        self._xy = np.empty(2)
+        self._tip_in = torch.zeros((1, 2), dtype=torch.float32)
+        self._tip_in_np = self._tip_in.numpy()
+        self._cmd = np.empty(4)
+        self._zero_plus_s = self.zero_mm + self.s
+        self._p_B = np.empty(3)
+        self._rec = TickRecord()
+        self._versions: list[tuple[int, float]] = []
+        self._learner_restarts = 0
+        self._tracker_lost_since: float | None = None
+        self.gc: GcPause | None = None  # set by the runner around run()
+        torch.set_num_threads(1)
+
+    # ------------------------------------------------------------------ control
+
+    def request_stop(self, reason: StopReason, detail: str = "") -> None:
+        """Ask the loop to stop (thread-safe); the first reason wins."""
+        with self._stop_lock:
+            if self._stop is None:
+                self._stop = Stop.of(reason, detail)
+
+    def run(self) -> RunResult:
+        """Run the trajectory for the configured loops, then ramp to straight and stop."""
+        torch.set_grad_enabled(False)  # per thread: the loop thread never needs autograd
+        points = 0
+        k = 0
+        last_learner_check = 0.0
+        next_point_tick = 0.0
+        self.timer.start()
+        t_start = self.clock.now_s()
+        stop: Stop | None = None
+        while stop is None:
+            lateness = self._wait(k)
+            now = self.clock.now_s()
+            t = now - t_start
+            stop = self._read_inputs(now)
+            if stop is not None:
+                self._done()
+                break
+            # trajectory point boundary: monitor, pool, mode
+            if k >= next_point_tick:
+                if points > 0:
+                    self._point_done(points - 1, now)
+                if points >= self.total_points:
+                    stop = Stop.of(StopReason.RUN_COMPLETE, f"{self.loops} loops done")
+                    self._done()
+                    break
+                points += 1
+                next_point_tick = points * self.ticks_per_point
+            self.traj.position_at(t, out=self._xy)
+            self._command(now)
+            self.drives.tick(self.safety.setpoint)
+            self._log(t, lateness)
+            self._adopt_weights(t)
+            if self.learner is not None and now - last_learner_check > LEARNER_CHECK_EVERY_S:
+                last_learner_check = now
+                self._check_learner()
+            with self._stop_lock:
+                if self._stop is not None:
+                    stop = self._stop
+            if stop is None and self.safety.stop_requested:
+                stop = self.safety.stop_request
+            self._done()
+            k += 1
+            self.status.tick = k
+            self.status.t_s = t
+            self.status.overruns = self.timer.overruns
+        self.status.stopping = str(stop)
+        log.warning("stopping: %s", stop)
+        self._finish(stop, k)
+        assert self.result is not None
+        return self.result
+
+    # ------------------------------------------------------------------ the tick's parts
+
+    def _wait(self, k: int) -> float:
+        """Wait for tick k; returns its lateness (us)."""
+        if self.lockstep and k > 0:
+            self.clock.advance(self.cycle_s)
+            if not self.drives.wait_for_tpdos(LOCKSTEP_TPDO_TIMEOUT_S):
+                log.warning("lockstep: TPDOs of SYNC %d missing", k)
+        deadline = self.timer.wait()
+        return (self.clock.now_s() - deadline) * 1e6
+
+    def _done(self) -> None:
+        """End of a tick: overrun accounting, and garbage collection when there is slack."""
+        slack = self.timer.done()
+        if self.gc is not None:
+            self.gc.gap(slack)
+
+    def _read_inputs(self, now: float) -> Stop | None:
+        """Drives, tracker, filter. Returns a stop when a drive or the tracker demands one."""
+        d = self.drives
+        d.poll()
+        if d.safe_state:
+            return _drive_stop(d)
+        sample = self.tracker.poll()
+        if sample is not None:
+            h = sample.reply.handles[0]
+            if h.missing or not math.isfinite(h.position_mm[0]):
+                self.filter.fuse(h.frame_number, None, now)
+            else:
+                self.registration.tracker_to_base(h.position_mm, h.quaternion, out=self._p_B)
+                self.filter.fuse(h.frame_number, self._p_B, now)
+        self.tracker.request(self.rig.tracker.reply_mode)
+        self.filter.predict(now)
+        self.pool.push_encoders(now, d.position_mm)
+        lost = self.filter.lost
+        if lost and self._tracker_lost_since is None:
+            self._tracker_lost_since = now
+            log.warning("tracker lost: holding the pose, learning paused")
+        elif not lost and self._tracker_lost_since is not None:
+            log.warning("tracker back after %.2f s", now - self._tracker_lost_since)
+            self._tracker_lost_since = None
+            self.monitor.discard_loop()  # a loop with a gap says nothing about the model
+        self.status.tracker_lost = lost
+        return None
+
+    def _command(self, now: float) -> None:
+        """Model and safety: fills ``safety.setpoint`` for this tick."""
+        x, y = float(self._xy[0]), float(self._xy[1])
+        if self._tracker_lost_since is not None:
+            self.safety.hold(Verdict.HELD)
+            return
+        if not self.safety.check_desired(x, y):
+            self.safety.hold(Verdict.HELD_DESIRED_OUTSIDE)
+            return
+        self._tip_in_np[0, 0] = x
+        self._tip_in_np[0, 1] = y
+        lengths = self.model(self._tip_in)
+        out = lengths.numpy()[0]
+        # module position p = zero - (l - s): + pulls the tendon in
+        np.subtract(self._zero_plus_s, out, out=self._cmd)
+        self.safety.apply(self._cmd)
+
+    def _point_done(self, index: int, now: float) -> None:
+        """Trajectory point ``index`` (over the run) is due now: measure and record it."""
+        n = self.traj.n_points
+        j = index % n
+        pt = self.traj.points[j]
+        if self._tracker_lost_since is None:
+            complete = self.monitor.add_point(float(pt[0]), float(pt[1]), self.filter.position,
+                                              float(self.desired_z[j]))
+        else:
+            complete = self.monitor.loop_complete
+        if self.mode is Mode.LEARNING and self._tracker_lost_since is None:
+            self.pool.record(self.filter.fused_time_s, self.filter.fused_position, self.mode)
+            if self.pool.full:
+                tips, lengths = self.pool.snapshot()
+                self.learner.submit(tips, lengths)
+                self.pool.clear()
+        if j == n - 1 and complete:
+            rec = self.monitor.end_loop()
+            self.mode = rec.mode_after
+            self.status.mode = self.mode
+            self.status.loop_index = rec.index + 1
+            self.status.last_rmvdpe_pct = rec.rmvdpe_pct
+            log.info("loop %d: RMVDPE %.3f %% (MVDPE %.2f mm), mode %s -> %s", rec.index + 1,
+                     rec.rmvdpe_pct, rec.metrics.mvdpe_mm, rec.mode_before.name,
+                     rec.mode_after.name)
+            if rec.switched and self.mode is Mode.APPLICATION:
+                self.pool.clear()
+        elif j == n - 1:
+            self.monitor.discard_loop()
+
+    def _adopt_weights(self, t: float) -> None:
+        if self.learner is None:
+            return
+        v = self.learner.poll_new_weights(self.weights)
+        if v is not None:
+            self._versions.append((v, t))
+            self.status.weights_version = v
+            log.info("adopted weights version %d at t = %.3f s", v, t)
+
+    def _check_learner(self) -> None:
+        if not self.learner.is_alive():
+            log.error("the learner died (exit code %s); restarting it from the last good "
+                      "weights", self.learner.last_exitcode)
+            self._learner_restarts += 1
+            self.status.learner_restarts = self._learner_restarts
+            try:
+                self.learner.restart(wait=False)
+            except Exception as exc:  # the loop goes on with its weights
+                log.error("learner restart failed: %s", exc)
+
+    def _log(self, t: float, lateness_us: float) -> None:
+        if self.run_log is None:
+            return
+        rec = self._rec
+        rec.desired[:] = self._xy
+        f = self.filter
+        rec.filtered[:] = f.position
+        rec.measured[:] = self._p_B
+        rec.commanded[:] = self.safety.setpoint
+        rec.actual[:] = self.drives.position_mm
+        rec.set_scalars(t, int(self.mode.value), self.status.weights_version, lateness_us)
+        self.run_log.put(rec)
+
+    # ------------------------------------------------------------------ stopping
+
+    def _finish(self, stop: Stop, ticks: int) -> None:
+        """Bring the rig to the safe state the stop's action names, then close down."""
+        action = STOP_ACTIONS.get(stop.reason, StopAction.QUICK_STOP)
+        d = self.drives
+        if action in (StopAction.RAMP, StopAction.HOLD) and not d.safe_state:
+            self._ramp_to_straight()
+        try:
+            d.shutdown()
+            log.warning("drives quick-stopped and disabled")
+        except Exception as exc:
+            log.error("drive shutdown: %s", exc)
+        if self.run_log is not None:
+            self.run_log.close()
+        lat = self.timer.lateness
+        self.result = RunResult(
+            stop=stop, loops=list(self.monitor.history), ticks=ticks,
+            overruns=self.timer.overruns,
+            lateness_us={"p50": lat.percentile(50), "p99": lat.percentile(99),
+                         "max": lat.max_us} if lat.count else {},
+            weights_versions=list(self._versions), learner_restarts=self._learner_restarts,
+            safety_counts={v.name: self.safety.count(v) for v in Verdict},
+            filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
+                           "stale": self.filter.stale, "missing": self.filter.missing},
+            tracker_counts=dataclasses.asdict(self.tracker.stats))
+
+    def _ramp_to_straight(self) -> None:
+        """Ramp the setpoint to the straight pose at the rate limit, ticking as usual."""
+        ramp = StraightRamp.from_filter(self.safety, self.rig.safety)
+        out = np.empty(4)
+        k = 0
+        while True:
+            done = ramp.step(out)
+            self._wait(k + 1)
+            self.drives.poll()
+            if self.drives.safe_state:
+                return
+            self.drives.tick(out)
+            self._done()
+            k += 1
+            if done:
+                break
+        for _ in range(round(0.2 * self.rate_hz)):  # let the modules arrive
+            self._wait(k + 1)
+            self.drives.poll()
+            self.drives.tick(out)
+            self._done()
+            k += 1
+
+
+def _desired_z(traj: Trajectory, s: float) -> np.ndarray:
+    from controller.kinematics import z_exact
+
+    return z_exact(traj.points[:, 0], traj.points[:, 1], s)
+
+
+def _drive_stop(drives) -> Stop:
+    """The stop a drive's safe state stands for, named."""
+    reason_text = drives.safe_reason or "drive safe state"
+    for i, fault in enumerate(drives.fault):
+        if fault is not None:
+            return Stop.emcy(drives.node_ids[i], fault.code)
+    text = reason_text.lower()
+    if "heartbeat" in text:
+        return Stop.of(StopReason.HEARTBEAT_LOST, reason_text)
+    if "tpdo" in text:
+        return Stop.of(StopReason.TPDO_LOST, reason_text)
+    if "following" in text:
+        return Stop.of(StopReason.FOLLOWING_ERROR, reason_text)
+    return Stop.of(StopReason.DRIVE_FAULT, reason_text)
+

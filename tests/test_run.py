@@ -1,0 +1,199 @@
+"""``tdcr run`` end to end: controller, learner and ``tdcr sim --lockstep`` as separate processes.
+
+One calibration is made per module (in its own simulator process) and reused: the simulated rig
+starts in the same state every time, so its zero and registration stay valid.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.pose_sweep import register
+from calibration.result import CalibrationResult
+from calibration.rig_io import RigIO
+from calibration.zeroing import zero_tendons
+from controller.rig_config import load_rig
+from controller.run_log import read_run_log
+from firmware_bridge.epos4 import Epos4Drives
+from firmware_bridge.ndi.client import connect_from_rig
+from firmware_bridge.transport import open_bus_from_url
+from simulator.sim_process import SimProcess
+
+ROOT = Path(__file__).resolve().parents[1]
+LOOP_S = 4.0  # short loops: the tests are about the framework, not accuracy
+
+
+@pytest.fixture(scope="module")
+def calibration_file(tmp_path_factory) -> Path:
+    rig = load_rig()
+    path = tmp_path_factory.mktemp("calib") / "calibration.json"
+    with SimProcess("--lockstep") as sp:
+        bus = open_bus_from_url(sp.bus)
+        drives = Epos4Drives(bus, rig)
+        client = None
+        try:
+            drives.bring_up()
+            client, _ = connect_from_rig(rig, port=sp.pty)
+            io = RigIO(drives, client, rig, lockstep=True)
+            zero = zero_tendons(io)
+            reg = register(io, rig, zero.zero_mm)
+            CalibrationResult.of(rig, zero, reg).save(path)
+            drives.shutdown()
+        finally:
+            if client is not None:
+                client.close()
+            bus.shutdown()
+    return path
+
+
+def _start_run(sp: SimProcess, calibration: Path, out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "controller.cli", "run", "--calibration", str(calibration),
+           "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep", "--quiet",
+           "--loop-period-s", str(LOOP_S), "--out", str(out), *extra]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_run_time(out: Path, proc: subprocess.Popen, t_s: float, timeout_s: float = 120.0):
+    """Wait until the run log holds a row at run time >= t_s (flushed at least every 0.5 s)."""
+    deadline = time.monotonic() + timeout_s
+    log_path = out / "run_log.csv"
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        if log_path.exists():
+            data = read_run_log(log_path)
+            if len(data["t_s"]) and data["t_s"][-1] >= t_s:
+                return
+        time.sleep(0.2)
+    raise AssertionError(f"the run did not reach t = {t_s} s")
+
+
+def _finish(proc: subprocess.Popen, timeout_s: float = 240.0) -> tuple[int, str, str]:
+    out, err = proc.communicate(timeout=timeout_s)
+    return proc.returncode, out, err
+
+
+def _summary(out: Path) -> dict:
+    import json
+
+    return json.loads((out / "summary.json").read_text())
+
+
+def _log_intact(out: Path) -> dict[str, np.ndarray]:
+    data = read_run_log(out / "run_log.csv")
+    t = data["t_s"]
+    assert len(t) > 100 and np.all(np.diff(t) > 0)
+    return data
+
+
+def test_online_learning_reduces_the_error(calibration_file, tmp_path):
+    """From the pretrained CCMINN the loop learns online: new weights adopted every loop, the
+    error falls loop by loop. (Issue 5 asks for RMVDPE < 1 % and application mode: measured
+    2.9 % after 14 loops on this rig, see docs/controller.md.)"""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "6")
+        code, _, err = _finish(proc)
+    assert code == 0, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    rmvdpe = [r["rmvdpe_pct"] for r in s["loops"]]
+    assert len(rmvdpe) == 6
+    assert len(s["weights_versions"]) >= 5  # one update per loop
+    assert rmvdpe[-1] < 0.6 * rmvdpe[0]
+    _log_intact(out)
+    assert (out / "weights_final.safetensors").exists()
+
+
+def test_killed_learner_is_restarted_and_the_loop_goes_on(calibration_file, tmp_path):
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "4")
+        _wait_run_time(out, proc, LOOP_S * 1.5)
+        children = subprocess.run(["pgrep", "-f", "-P", str(proc.pid), "spawn_main"],
+                                  capture_output=True, text=True).stdout.split()
+        assert children, "no learner process found"
+        os.kill(int(children[0]), signal.SIGKILL)
+        code, _, err = _finish(proc)
+    assert code == 0, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    assert s["learner_restarts"] >= 1
+    assert "learner died" in err
+    _log_intact(out)
+
+
+@pytest.mark.parametrize("command, reason, text", [
+    ("fault 2 2310", "EMCY", "overcurrent"),
+    ("mute 3", "HEARTBEAT_LOST", "heartbeat"),
+])
+def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command, reason, text):
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
+        _wait_run_time(out, proc, 2.0)
+        assert sp.command(command).startswith("OK")
+        code, _, err = _finish(proc)
+    assert code == 1  # a fault is not a normal end
+    s = _summary(out)
+    assert s["stop"]["reason"] == reason
+    assert text in s["stop"]["text"].lower()
+    assert f"stopping: {s['stop']['text']}" in err
+    data = _log_intact(out)
+    assert data["t_s"][-1] < 5 * LOOP_S  # it did stop early
+
+
+def test_hidden_marker_holds_then_resumes(calibration_file, tmp_path):
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "3")
+        _wait_run_time(out, proc, 2.0)
+        assert sp.command("hide 2").startswith("OK")
+        code, _, err = _finish(proc)
+    assert code == 0, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    assert "tracker lost: holding the pose, learning paused" in err
+    assert "tracker back after" in err
+    assert s["filter"]["missing"] > 60  # two seconds of 60 Hz frames, at least
+    assert s["safety"]["HELD"] > 100  # held while lost
+    _log_intact(out)
+
+
+def test_corrupt_tracker_replies_are_rejected_and_counted(calibration_file, tmp_path):
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "2", "--no-learning")
+        _wait_run_time(out, proc, 2.0)
+        assert sp.command("corrupt 30").startswith("OK")
+        code, _, err = _finish(proc)
+    assert code == 0, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    assert s["tracker"]["crc_errors"] + s["tracker"]["framing_errors"] >= 20
+    _log_intact(out)
+
+
+def test_sigterm_ramps_to_straight_and_disables(calibration_file, tmp_path):
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
+        _wait_run_time(out, proc, 3.0)
+        proc.send_signal(signal.SIGTERM)
+        code, _, err = _finish(proc)
+    assert code == 0, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "SIGTERM"
+    assert s["stop"]["action"] == "RAMP"
+    assert "disabled" in err  # the drives were shut down
+    data = _log_intact(out)
+    assert data["t_s"][-1] < 5 * LOOP_S
