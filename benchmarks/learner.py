@@ -163,6 +163,56 @@ def swap_cost_us(reads: int = 20000) -> dict[str, float]:
             "swap_reaches_live_model": float(adopted_ok), "n_params": float(into.shape[0])}
 
 
+def loop_benchmark_hooks(rig: Any = None) -> tuple[Any, Any, Any]:
+    """(swap, learner_update, close) for ``benchmarks.loop``: ``swap()`` publishes a new weight
+    vector and adopts it into a live scripted CCMINN through the learner's shared memory (what
+    the loop does between two ticks); ``learner_update()`` is one FTRL update of a 100-pair
+    pool from the pretrained CCMINN (one torch thread, as in the learner); ``close()`` frees."""
+    import torch
+
+    from controller.learner import LearnerHandle
+    from controller.models import make_inverse_model, script_and_warm
+    from controller.online_training import Trainer, TrainerSpec
+    from controller.rig_config import load_rig
+    from controller.weight_share import SharedVector
+
+    rig = rig or load_rig()
+    spec = TrainerSpec.from_rig(rig)
+    w0 = pretrained_weights(rig)
+    live = make_inverse_model("ccminn", spec.s_mm, spec.D_mm)
+    live.set_flat(w0)
+    scripted = script_and_warm(live, torch.tensor([[40.0, -10.0]]))
+    into = scripted.flat.numpy()
+    handle = LearnerHandle(spec, w0)
+    sv = SharedVector.attach(handle.weights_name)
+    writer = sv.writer()
+    vecs = [w0 * 1.001, w0 * 0.999]
+    state = {"i": 0}
+
+    def swap() -> None:
+        state["i"] += 1
+        writer.publish(vecs[state["i"] & 1])
+        if handle.poll_new_weights(into) is None:  # pragma: no cover - one writer, one reader
+            raise RuntimeError("a published weight version was not adopted")
+
+    trainer = Trainer(spec, w0)
+    tips, lengths = distorted_cc_pool(100, s_mm=spec.s_mm, D_mm=spec.D_mm)
+
+    def learner_update() -> None:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            trainer.update(tips, lengths)
+        finally:
+            torch.set_num_threads(threads)
+
+    def close() -> None:
+        sv.close()
+        handle.close()
+
+    return swap, learner_update, close
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; see the module docstring."""
     from controller.weight_share import adoption_cost_us

@@ -280,18 +280,26 @@ def run_reference_chunk(exe: Path, rate_hz: float, seconds: float, tally: LoopTa
 
 # --- hooks for the learner's figures ----------------------------------------------------------
 
+SWAP_TICK_OVERRUNS: list[int] = []  # overruns of the ticks right after a swap, per swap run
+
 def measure_swap_overruns(tick: Tick, swap: Callable[[], object], rate_hz: float,
                           seconds: float, rt: RtOptions, spin_s: float,
                           every_s: float = 1.0) -> int:
     """Overruns of the project loop while ``swap()`` runs at the start of a tick every_s s."""
     every = max(1, round(every_s * rate_hz))
     tally = LoopTally()
+    attributed = {"n": 0, "before": -1}
 
     def between(k: int) -> None:
+        if attributed["before"] >= 0:  # the tick after a swap has ended
+            attributed["n"] += tally.overruns > attributed["before"]
+            attributed["before"] = -1
         if k % every == 0:
+            attributed["before"] = tally.overruns
             swap()
 
     run_project_chunk(tick, rate_hz, seconds, tally, rt, spin_s, warn=False, between=between)
+    SWAP_TICK_OVERRUNS.append(attributed["n"])
     return tally.overruns
 
 
@@ -400,6 +408,9 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
     if swap is not None:
         out["swap_overruns"] = measure_swap_overruns(tick, swap, RATES_HZ[0], args.swap_seconds,
                                                      rt, spin_s)
+        out["swap_tick_overruns"] = SWAP_TICK_OVERRUNS[-1]
+        notes["swap_overruns"] = ("all overruns of the run; swap_tick_overruns: those of the ticks "
+                                  "right after a swap (a VM stall elsewhere is not the swap's)")
     else:
         out["swap_overruns"] = None
         notes["swap_overruns"] = ("no weight-swap hook given (main(swap=...)): needs the "
@@ -446,6 +457,9 @@ def _rows(out: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     sw = out["swap_overruns"]
     rows.append(("swap_overruns", "n/a" if sw is None else str(sw), "0",
                  "" if sw is None else ("yes" if sw == 0 else "NO")))
+    if "swap_tick_overruns" in out:
+        rows.append(("swap_tick_overruns (ticks after a swap)", str(out["swap_tick_overruns"]),
+                     "0", "yes" if out["swap_tick_overruns"] == 0 else "NO"))
     lu = out["learner_update_ms_median"]
     rows.append(("learner_update_ms_median", _fmt(lu), f"< {GOAL_LEARNER_MS:g}",
                  "" if lu is None else ("yes" if lu < GOAL_LEARNER_MS else "NO")))
@@ -453,4 +467,11 @@ def _rows(out: dict[str, Any]) -> list[tuple[str, str, str, str]]:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchmarks.learner import loop_benchmark_hooks
+
+    _swap, _update, _close = loop_benchmark_hooks()
+    try:
+        code = main(swap=_swap, learner_update=_update)
+    finally:
+        _close()
+    sys.exit(code)
