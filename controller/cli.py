@@ -1,7 +1,8 @@
 """The ``tdcr`` command line.
 
-    tdcr demo  [--rig PATH] [--trajectory NAME] [--loops N]   the plant along a trajectory
-    tdcr run   [--rig PATH] (--calibration F | --calibrate) ...   the controller, learning online
+    tdcr demo  [--rig PATH] [--trajectory NAME] [--loops N]   calibrate + learn on tdcr sim
+    tdcr run   [--rig PATH] (--bundle DIR | --calibration F | --calibrate) ...   the controller
+    tdcr calibrate [--rig PATH] [--bus URL] [--lockstep] [--out DIR] ...   the calibration bundle
     tdcr sim   [--rig PATH] [--bus URL] [--lockstep]            the emulated rig (drives, tracker)
     tdcr check-rig PATH                                        validate a rig file
 
@@ -33,10 +34,15 @@ def _cmd_check_rig(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from simulator.demo import run_open_loop_demo
+    import logging
 
-    rig = load_rig(args.rig)
-    run_open_loop_demo(rig, args.trajectory, args.loops)
+    from simulator.demo import run_learning_demo, run_open_loop_demo
+
+    if args.open_loop:
+        run_open_loop_demo(load_rig(args.rig), args.trajectory, args.loops or 2)
+        return 0
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    run_learning_demo(args.rig, args.trajectory, args.loops or 8)
     return 0
 
 
@@ -49,11 +55,13 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tdcr", description="tendon-driven continuum robot control")
     sub = p.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="run the simulated rig along a trajectory")
+    demo = sub.add_parser("demo", help="the learning controller on the emulated rig")
     demo.add_argument("--rig", help="rig file (default: the shipped example rig)")
     demo.add_argument("--trajectory", default="circle",
                       help="circle | rectangle | triangle | figure-eight (default circle)")
-    demo.add_argument("--loops", type=int, default=2, help="loops to run (default 2)")
+    demo.add_argument("--loops", type=int, help="loops to run (default 8; open loop 2)")
+    demo.add_argument("--open-loop", action="store_true",
+                      help="only the CC model open loop on the plant (no protocols, seconds)")
     demo.set_defaults(func=_cmd_demo)
     sim = sub.add_parser("sim", help="run the emulated rig (EPOS4 drives + NDI tracker)",
                          add_help=False)
@@ -85,6 +93,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from controller.run import main as run_main
 
         return _guarded(run_main, argv[1:])
+    if argv[:1] == ["calibrate"]:
+        from calibration.calibrate import main as calibrate_main
+
+        return _guarded(calibrate_main, argv[1:])
     args = _parser().parse_args(argv)
     try:
         return args.func(args)

@@ -53,6 +53,7 @@ __all__ = ["ControlLoop", "LoopStatus", "RunResult"]
 log = logging.getLogger(__name__)
 
 LOCKSTEP_TPDO_TIMEOUT_S = 2.0  # a lockstep simulator that does not answer a SYNC is lost
+LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
 
 
@@ -235,6 +236,10 @@ class ControlLoop:
         d.poll()
         if d.safe_state:
             return _drive_stop(d)
+        if self.lockstep and self.tracker.outstanding:
+            # simulated time only moves with our SYNCs: wait for the reply of the last tick's
+            # request, or a loaded machine would starve the filter of frames in simulated time
+            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         sample = self.tracker.poll()
         if sample is not None:
             h = sample.reply.handles[0]

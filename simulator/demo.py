@@ -1,10 +1,15 @@
-"""Demo: the simulated rig driven along a trajectory by the constant-curvature inverse model.
+"""Demos on the simulated rig.
 
-This is the open-loop baseline the learning controller starts from: it shows how far a pure CC
-model is from the simulated robot (the error the online learning removes, once it is in place).
+* ``run_learning_demo``: the whole system: ``tdcr sim --lockstep`` in its own process, the
+  controller (this process) calibrating the rig, then tracking a trajectory while its learner
+  process updates CCMINN online, loop by loop.
+* ``run_open_loop_demo``: the baseline the learning starts from: the constant-curvature inverse
+  model driven open loop on the simulated plant (no protocols).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 from rich.console import Console
@@ -17,7 +22,32 @@ from controller.trajectories import make_trajectory
 from simulator.plant_figures import cc_module_positions
 from simulator.rig_sim import SimulatedRig
 
-__all__ = ["run_open_loop_demo"]
+__all__ = ["run_learning_demo", "run_open_loop_demo"]
+
+
+def run_learning_demo(rig_path: str | None, trajectory: str = "circle", loops: int = 8,
+                      loop_period_s: float = 10.0, out: Path | None = None) -> dict:
+    """Calibrate and run the learning controller on ``tdcr sim --lockstep``; the summary."""
+    import tempfile
+
+    from controller.rig_config import load_rig
+    from controller.run import RunOptions, _print_summary, run
+    from simulator.sim_process import SimProcess
+
+    rig = load_rig(rig_path)
+    out = out or Path(tempfile.mkdtemp(prefix="tdcr-demo-"))
+    console = Console()
+    console.print("[bold]tdcr demo[/]: starting the emulated rig (tdcr sim --lockstep) ...")
+    args = ("--lockstep",) + (("--rig", str(rig_path)) if rig_path else ())
+    with SimProcess(*args) as sp:
+        console.print(f"  drives on {sp.bus}, tracker on {sp.pty}; calibrating, then "
+                      f"{loops} loops of the {trajectory} with online learning")
+        summary = run(RunOptions(rig=rig, out=out, trajectory=trajectory, loops=loops,
+                                 loop_period_s=loop_period_s, calibrate=True, bus=sp.bus,
+                                 tracker_port=sp.pty, lockstep=True))
+    _print_summary(summary)
+    console.print(f"run folder: {out}")
+    return summary
 
 
 def run_open_loop_demo(rig: RigConfig, trajectory: str = "circle", loops: int = 2) -> None:

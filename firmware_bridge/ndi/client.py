@@ -317,6 +317,13 @@ class NdiClient:
         """True while a tracking request waits for its reply."""
         return self._pending is not None
 
+    def wait_reply(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` until reply bytes are readable (lockstep simulation only:
+        a real-time loop never waits on the line). True when something arrived."""
+        if self._pending is None:
+            return False
+        return self._wait_readable(time.monotonic() + timeout_s)
+
     def request(self, mode: str = "BX", option: int = TRACKING_OPTION) -> bool:
         """Write a tracking request unless one is outstanding; return True if written.
 
