@@ -37,6 +37,7 @@ __all__ = [
 ]
 
 DEFAULT_MOVE_SPEED_MM_S = 5.0  # ramp rate of calibration moves (want: calibration.move_speed_mm_s)
+LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 SETTLE_TICKS = 3  # ticks held after a ramp so the position loop has caught up
 TPDO_WAIT_S = 0.5  # lockstep: longest wait for the TPDOs of one SYNC
 # lockstep: the driver declares a drive lost after heartbeat_ms / cycle + timeout_cycles cycles
@@ -146,6 +147,9 @@ class RigIO:
     def _read_tracker(self) -> None:
         if self.tracker is None:
             return
+        if self.lockstep and self.tracker.outstanding:
+            # simulated time only moves with our SYNCs: wait for the reply of the last request
+            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         sample = self.tracker.poll()
         self.tracker.request(self.reply_mode)
         if sample is None:

@@ -67,6 +67,7 @@ class Plant:
         self.J = np.zeros((m, m))
         self.sigma = np.zeros(4)
         self._q = np.zeros(4)
+        self._q_in = np.zeros(4)
         self._u_prev = np.zeros(m)
         self._dq_prev = np.zeros(4)
         self._path = np.full(4, self.s)
@@ -174,12 +175,15 @@ class Plant:
         return self.state
 
     def _step(self, q: np.ndarray) -> None:
-        if not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.shape != (4,):
+        if not isinstance(q, np.ndarray) or q.shape != (4,):
             q = np.asarray(q, dtype=np.float64)
             if q.shape != (4,):
                 raise ValueError(f"module positions must have shape (4,), got {q.shape}")
         if not math.isfinite(q[0] + q[1] + q[2] + q[3]):
             raise ValueError(f"module positions must be finite, got {q.tolist()} mm")
+        # one array type for the kernel (a read-only view would compile another version)
+        self._q_in[:] = q
+        q = self._q_in
         args = (self.sigma, self._path, self.slack, self.holes, self.masses, self.p, self.tol)
         tail = (self._tb, self._frames_R, self._frames_p, self.params.friction_transition_mm)
         it = st.step(self.u, self._u_prev, q, self._q, self._dq_prev, *args, self.max_iter,

@@ -33,6 +33,7 @@ class SimulatedRig:
         self.step_s = float(step_s)
         self.plant = Plant(rig)
         self.actuators = TendonActuators(rig.drives, rig.plant.actuation)
+        self.actuators.step(self.step_s, np.zeros(4))  # compile the kernel now (reset below)
         self.tracker = TrackerModel(rig.plant.tracker, rig.tracker.frame_rate_hz)
         self.t_s = 0.0
         self.steps = 0
