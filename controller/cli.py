@@ -4,6 +4,8 @@
     tdcr run   [--rig PATH] (--bundle DIR | --calibration F | --calibrate) ...   the controller
     tdcr calibrate [--rig PATH] [--bus URL] [--lockstep] [--out DIR] ...   the calibration bundle
     tdcr sim   [--rig PATH] [--bus URL] [--lockstep]            the emulated rig (drives, tracker)
+    tdcr doctor [--rig PATH] [--json PATH|-]                   is this PC ready for the rig?
+    tdcr runs [--dir runs] | tdcr report RUN                   recorded runs, paper-style report
     tdcr check-rig PATH                                        validate a rig file
 
 Exit codes: 0 success, 2 bad input (rig file, arguments), 1 a run that failed.
@@ -93,6 +95,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from controller.run import main as run_main
 
         return _guarded(run_main, argv[1:])
+    if argv[:1] == ["doctor"]:
+        from controller.doctor import main as doctor_main
+
+        return _guarded(doctor_main, argv[1:])
+    if argv[:1] in (["runs"], ["report"]):
+        from controller.records import report_main, runs_main
+
+        return _guarded(runs_main if argv[0] == "runs" else report_main, argv[1:])
     if argv[:1] == ["calibrate"]:
         from calibration.calibrate import main as calibrate_main
 

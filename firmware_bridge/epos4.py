@@ -182,7 +182,7 @@ class Epos4Drives:
             for node_id in self.node_ids:
                 node = canopen.RemoteNode(node_id, self.eds_path)
                 node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
-                node.sdo.MAX_RETRIES = 0
+                node.sdo.MAX_RETRIES = 1  # one try (0 would count down past zero: forever)
                 self.network.add_node(node)
                 self._nodes[node_id] = node
         self.network.notifier = can.Notifier(self.bus, self.network.listeners, 0.02)
