@@ -125,7 +125,6 @@ def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inb
             except Exception:  # a bad pool must not crash-loop the learner
                 status[_S["errors"]] += 1
                 continue
-            status[_S["updates"]] += 1
             status[_S["last_loss_before"]] = res.loss_before
             status[_S["last_loss_after"]] = res.loss_after
             status[_S["last_update_ms"]] = res.elapsed_ms
@@ -138,6 +137,8 @@ def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inb
                 key = ("rejected_nonfinite" if "non-finite" in res.reason else
                        "rejected_limits" if "limits" in res.reason else "rejected_loss")
                 status[_S[key]] += 1
+            # last: whoever sees the count rise also sees the candidate published or refused
+            status[_S["updates"]] += 1
     finally:
         out_sv.close()
         in_sv.close()

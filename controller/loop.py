@@ -181,12 +181,12 @@ class ControlLoop:
                 break
             # trajectory point boundary: monitor, pool, mode
             if k >= next_point_tick:
-                if points > 0:
-                    self._point_done(points - 1, now)
                 if points >= self.total_points:
                     stop = Stop.of(StopReason.RUN_COMPLETE, f"{self.loops} loops done")
                     self._done()
                     break
+                # point ``points`` is due now: the setpoint is on it, measure the tip there
+                self._point_done(points, now)
                 points += 1
                 next_point_tick = points * self.ticks_per_point
             self.traj.position_at(t, out=self._xy)
@@ -280,7 +280,8 @@ class ControlLoop:
         self.safety.apply(self._cmd)
 
     def _point_done(self, index: int, now: float) -> None:
-        """Trajectory point ``index`` (over the run) is due now: measure and record it."""
+        """Trajectory point ``index`` (over the run) is due now: measure and record it (the
+        tip estimate at the point's due time, when the setpoint passes through the point)."""
         n = self.traj.n_points
         j = index % n
         pt = self.traj.points[j]

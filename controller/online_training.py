@@ -3,9 +3,11 @@
 The learner process (``controller.learner``) runs a :class:`Trainer`; it is separate so that the
 update and its validation can be tested and measured without processes.
 
-An update: shuffle the pool, ``epochs_per_update`` passes in minibatches of ``batch_size``, MAPE
-loss (eq. 10), FTRL-Proximal steps (``controller.ftrl``) on the model's flat weight vector. The
-candidate is then validated (:func:`validate_candidate`); a refused candidate is rolled back and
+An update: the released tendon's cable length of each antagonistic pair is replaced by its
+partner's mirror (:func:`antagonist_targets`, ``released_target = "antagonist"``), then shuffle
+the pool, ``epochs_per_update`` passes in minibatches of ``batch_size``, MAPE loss (eq. 10),
+FTRL-Proximal steps (``controller.ftrl``) on the model's flat weight vector. The candidate is then
+validated (:func:`validate_candidate`); a refused candidate is rolled back and
 FTRL is warm-started again from the kept weights (the accumulator keeps what it learned, so the
 next attempt takes smaller steps).
 """
@@ -25,9 +27,11 @@ from controller.models import CCMINN, make_inverse_model
 
 __all__ = [
     "DEFAULT_LIMIT_MARGIN_MM",
+    "RELEASED_TARGETS",
     "Trainer",
     "TrainerSpec",
     "UpdateResult",
+    "antagonist_targets",
     "mape",
     "validate_candidate",
 ]
@@ -39,6 +43,40 @@ FAST_PATH_TOLERANCE_MM = 1e-3
 #: slack on the tendon limits when checking a candidate's outputs on the pool (mm); rig field
 #: wanted: learning.limit_margin_mm
 DEFAULT_LIMIT_MARGIN_MM = 0.5
+
+
+#: what a released tendon's cable length in the pool is trained towards: "antagonist" (the
+#: mirror of its pulled partner, see antagonist_targets) or "encoder" (its measured length)
+RELEASED_TARGETS = ("antagonist", "encoder")
+
+#: antagonistic tendon pairs (0-based): tendons 1/3 and 2/4 sit at 180 deg from each other
+ANTAGONIST_PAIRS = ((0, 2), (1, 3))
+
+
+def antagonist_targets(lengths_mm: np.ndarray, s_mm: float) -> np.ndarray:
+    """Pool targets with each pair's released tendon set to the mirror of its pulled partner.
+
+    ``lengths_mm`` (n, 4): cable lengths l_i in mm from the encoders. In each antagonistic pair
+    the longer cable is the released one; its target becomes l_rel = 2 s - l_pulled (eq. (1):
+    delta_3 = -delta_1, i.e. module positions p_rel = -p_pulled). The pulled tendons are kept as
+    measured. Returns a new float64 array; a pair of equal lengths is left as it is.
+
+    Why: a released tendon is slack, the tip does not depend on its length, so its encoder
+    reading is just what the model commanded. Trained on that, its outputs have no target but
+    their own past; they drift (to the travel limits), and through the shared layers they
+    disturb the pulled outputs: online learning stalled at ~3 % RMVDPE. The pulled tendon
+    carries its own stretch, so p_rel = -p_pulled releases at least as far as the geometry needs
+    and the released tendon stays slack.
+    """
+    lengths = np.array(lengths_mm, dtype=np.float64)
+    if lengths.ndim != 2 or lengths.shape[1] != 4:
+        raise ValueError(f"cable lengths must have shape (n, 4), got {lengths.shape}")
+    out = lengths.copy()
+    for i, j in ANTAGONIST_PAIRS:
+        a, b = lengths[:, i], lengths[:, j]
+        out[:, i] = np.where(a > b, 2.0 * s_mm - b, a)
+        out[:, j] = np.where(b > a, 2.0 * s_mm - a, b)
+    return out
 
 
 def mape(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
@@ -63,6 +101,7 @@ class TrainerSpec:
     epochs_per_update: int = 20
     batch_size: int = 10
     limit_margin_mm: float = DEFAULT_LIMIT_MARGIN_MM
+    released_target: str = "antagonist"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -75,6 +114,9 @@ class TrainerSpec:
                              "must satisfy min < max")
         if not (self.limit_margin_mm >= 0 and math.isfinite(self.limit_margin_mm)):
             raise ValueError(f"limit_margin_mm = {self.limit_margin_mm} must be >= 0")
+        if self.released_target not in RELEASED_TARGETS:
+            raise ValueError(f"released_target = {self.released_target!r} must be one of "
+                             f"{', '.join(RELEASED_TARGETS)}")
 
     @classmethod
     def from_rig(cls, rig: object, model_name: str = "ccminn", **overrides: object
@@ -95,6 +137,7 @@ class TrainerSpec:
             "epochs_per_update": int(lc.epochs_per_update),
             "batch_size": int(lc.batch_size),
             "limit_margin_mm": float(lc.limit_margin_mm),
+            "released_target": str(lc.released_target),
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -192,14 +235,23 @@ class Trainer:
                 steps += 1
         return steps
 
+    def targets(self, lengths_mm: np.ndarray) -> np.ndarray:
+        """The cable lengths (n, 4) mm an update trains towards (``spec.released_target``)."""
+        if self.spec.released_target == "antagonist":
+            return antagonist_targets(lengths_mm, self.spec.s_mm)
+        return np.asarray(lengths_mm)
+
     def update(self, tips_mm: np.ndarray, lengths_mm: np.ndarray) -> UpdateResult:
-        """Train on one pool: tips (n, 2) x, y mm in frame B, cable lengths (n, 4) mm."""
+        """Train on one pool: tips (n, 2) x, y mm in frame B, cable lengths (n, 4) mm from the
+        encoders (released tendons' targets per ``spec.released_target``); losses in the result
+        are on those targets."""
         t0 = time.perf_counter()
         x = torch.as_tensor(np.ascontiguousarray(tips_mm[:, :2], dtype=np.float32))
-        y = torch.as_tensor(np.ascontiguousarray(lengths_mm, dtype=np.float32))
-        if x.shape[0] != y.shape[0] or y.shape[1:] != (4,) or x.shape[0] == 0:
+        if x.shape[0] != np.shape(lengths_mm)[0] or np.shape(lengths_mm)[1:] != (4,) \
+                or x.shape[0] == 0:
             raise ValueError(f"pool needs tips (n, 2) and lengths (n, 4), got {tuple(x.shape)} "
-                             f"and {tuple(y.shape)}")
+                             f"and {np.shape(lengths_mm)}")
+        y = torch.as_tensor(np.ascontiguousarray(self.targets(lengths_mm), dtype=np.float32))
         loss0, pred0 = self.loss(x, y)
         kept = self._flat.copy()
         fast = self._fast

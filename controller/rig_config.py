@@ -172,6 +172,10 @@ class LearningConfig:
                                 "candidate's outputs on the pool")
     epochs_per_update: int = _f(50, 1, 10_000, "passes over the pool per update")
     batch_size: int = _f(10, 1, 100_000, "minibatch size")
+    released_target: str = _f("antagonist", doc="what a released (slack) tendon's cable length "
+                              "is trained towards: antagonist (2 s - its pulled partner's "
+                              "length) | encoder (as measured)",
+                              choices=("antagonist", "encoder"))
 
 
 @dataclass(frozen=True)

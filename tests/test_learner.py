@@ -15,7 +15,7 @@ from benchmarks.learner import ALPHA, distorted_cc_pool, pretrained_weights
 from controller.ftrl import FtrlParams
 from controller.learner import LearnerHandle, LearnerOptions
 from controller.models import make_inverse_model
-from controller.online_training import TrainerSpec, mape
+from controller.online_training import TrainerSpec, antagonist_targets, mape
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition") -> None:
@@ -101,7 +101,9 @@ def test_killed_learner_is_detected_and_restarted_from_last_good(setup) -> None:
     handle.restart()
     assert handle.is_alive() and handle.pid != old_pid
     tips, lengths = distorted_cc_pool(100, phase=0.3)
-    expected_before = pool_loss(live, tips, lengths)  # the live model holds last_good
+    # the live model holds last_good; the learner's loss is on its training targets
+    targets = antagonist_targets(lengths, handle.spec.s_mm).astype(np.float32)
+    expected_before = pool_loss(live, tips, targets)
     v = submit_and_adopt(handle, live, tips, lengths)
     assert v is not None and v > last_version
     st = handle.stats()
