@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 LOCKSTEP_TPDO_TIMEOUT_S = 2.0  # a lockstep simulator that does not answer a SYNC is lost
 LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
+PREROLL_S = 2.0  # longest hold at the start waiting for the first tracker frame (loop time)
 
 
 @dataclass
@@ -150,6 +151,7 @@ class ControlLoop:
         self._versions: list[tuple[int, float]] = []
         self._learner_restarts = 0
         self._tracker_lost_since: float | None = None
+        self._preroll_ticks = 0
         self.gc: GcPause | None = None  # set by the runner around run()
         torch.set_num_threads(1)
 
@@ -165,12 +167,13 @@ class ControlLoop:
         """Run the trajectory for the configured loops, then ramp to straight and stop."""
         torch.set_grad_enabled(False)  # per thread: the loop thread never needs autograd
         points = 0
-        k = 0
         last_learner_check = 0.0
-        next_point_tick = 0.0
         self.timer.start()
-        t_start = self.clock.now_s()
-        stop: Stop | None = None
+        stop = self._preroll()
+        # the trajectory's clock starts with the first tick after the pre-roll
+        k = self._preroll_ticks
+        t_start = self.clock.now_s() + (self.cycle_s if self.lockstep else 0.0)
+        next_point_tick = float(k)
         while stop is None:
             lateness = self._wait(k)
             now = self.clock.now_s()
@@ -188,7 +191,7 @@ class ControlLoop:
                 # point ``points`` is due now: the setpoint is on it, measure the tip there
                 self._point_done(points, now)
                 points += 1
-                next_point_tick = points * self.ticks_per_point
+                next_point_tick = self._preroll_ticks + points * self.ticks_per_point
             self.traj.position_at(t, out=self._xy)
             self._command(now)
             self.drives.tick(self.safety.setpoint)
@@ -213,6 +216,30 @@ class ControlLoop:
         assert self.result is not None
         return self.result
 
+    def _preroll(self) -> Stop | None:
+        """Hold the pose, ticking, until the tip filter has its first frame (at most
+        ``PREROLL_S`` of loop time): the trajectory clock starts on a tracked robot."""
+        limit = round(PREROLL_S * self.rate_hz)
+        k = 0
+        while k < limit:
+            self._wait(k)
+            stop = self._read_inputs(self.clock.now_s(), quiet=True)
+            if stop is None:
+                self.drives.tick(self.safety.setpoint)
+            self._done()
+            k += 1
+            if stop is not None:
+                self._preroll_ticks = k
+                return stop
+            if not self.filter.lost:
+                break
+        self._preroll_ticks = k
+        self._tracker_lost_since = None
+        if self.filter.lost:
+            return Stop.of(StopReason.TRACKER_LOST,
+                           f"no tracker frame within {PREROLL_S:g} s of the start")
+        return None
+
     # ------------------------------------------------------------------ the tick's parts
 
     def _wait(self, k: int) -> float:
@@ -230,7 +257,7 @@ class ControlLoop:
         if self.gc is not None:
             self.gc.gap(slack)
 
-    def _read_inputs(self, now: float) -> Stop | None:
+    def _read_inputs(self, now: float, quiet: bool = False) -> Stop | None:
         """Drives, tracker, filter. Returns a stop when a drive or the tracker demands one."""
         d = self.drives
         d.poll()
@@ -252,6 +279,8 @@ class ControlLoop:
         self.filter.predict(now)
         self.pool.push_encoders(now, d.position_mm)
         lost = self.filter.lost
+        if quiet:
+            return None
         if lost and self._tracker_lost_since is None:
             self._tracker_lost_since = now
             log.warning("tracker lost: holding the pose, learning paused")

@@ -95,21 +95,25 @@ def _log_intact(out: Path) -> dict[str, np.ndarray]:
     return data
 
 
-def test_online_learning_reduces_the_error(calibration_file, tmp_path):
-    """From the pretrained CCMINN the loop learns online: new weights adopted every loop, the
-    error falls loop by loop. (Issue 5 asks for RMVDPE < 1 % and application mode: measured
-    2.9 % after 14 loops on this rig, see docs/controller.md.)"""
+def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
+    """Issue 5's end-to-end run: from the 100-sample pretrained CCMINN, online learning on the
+    circle brings RMVDPE below 1 % and the controller switches to application mode."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "6")
+        proc = _start_run(sp, calibration_file, out, "--loops", "6", "--loop-period-s", "10")
         code, _, err = _finish(proc)
     assert code == 0, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
-    rmvdpe = [r["rmvdpe_pct"] for r in s["loops"]]
-    assert len(rmvdpe) == 6
-    assert len(s["weights_versions"]) >= 5  # one update per loop
-    assert rmvdpe[-1] < 0.6 * rmvdpe[0]
+    loops = s["loops"]
+    assert len(loops) == 6
+    assert loops[0]["rmvdpe_pct"] > 5.0  # the pretrained model is far off on this rig
+    assert s["application_mode_reached"]
+    switched = next(r for r in loops if r["mode_after"] == "APPLICATION")
+    assert switched["rmvdpe_pct"] < 1.0
+    assert loops[-1]["rmvdpe_pct"] < 1.0  # and it stays there with the learned weights
+    versions = [v["version"] for v in s["weights_versions"]]
+    assert len(versions) >= switched["loop"] - 1 and versions == sorted(versions)
     _log_intact(out)
     assert (out / "weights_final.safetensors").exists()
 
