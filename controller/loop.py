@@ -295,7 +295,7 @@ class ControlLoop:
         """Model and safety: fills ``safety.setpoint`` for this tick."""
         x, y = float(self._xy[0]), float(self._xy[1])
         if self._tracker_lost_since is not None:
-            self.safety.hold(Verdict.HELD)
+            self.safety.hold(Verdict.HELD_TRACKER_LOST)
             return
         if not self.safety.check_desired(x, y):
             self.safety.hold(Verdict.HELD_DESIRED_OUTSIDE)

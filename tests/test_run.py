@@ -169,7 +169,7 @@ def test_hidden_marker_holds_then_resumes(calibration_file, tmp_path):
     assert "tracker lost: holding the pose, learning paused" in err
     assert "tracker back after" in err
     assert s["filter"]["missing"] > 60  # two seconds of 60 Hz frames, at least
-    assert s["safety"]["HELD"] > 100  # held while lost
+    assert s["safety"]["HELD_TRACKER_LOST"] > 100  # held while lost
     _log_intact(out)
 
 
@@ -201,3 +201,52 @@ def test_sigterm_ramps_to_straight_and_disables(calibration_file, tmp_path):
     assert "disabled" in err  # the drives were shut down
     data = _log_intact(out)
     assert data["t_s"][-1] < 5 * LOOP_S
+
+
+def test_non_finite_model_output_holds_then_stops(calibration_file, tmp_path):
+    """The loop in this process against the simulator; the model turns to NaN after 2 s."""
+    import torch
+
+    from controller.loop import ControlLoop
+    from controller.run import prepare_model
+    from controller.run_log import RunLog
+    from controller.tip_filter import Registration
+    from controller.trajectories import make_trajectory
+
+    rig = load_rig()
+    _, scripted, weights, _ = prepare_model(rig, None)
+
+    class TurnsNaN:
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def __call__(self, tip: torch.Tensor) -> torch.Tensor:
+            self.calls += 1
+            out = scripted(tip)
+            return out * float("nan") if self.calls > 2 * rig.loop.rate_hz else out
+
+    calib = CalibrationResult.load(calibration_file, rig)
+    with SimProcess("--lockstep") as sp:
+        bus = open_bus_from_url(sp.bus)
+        client = None
+        try:
+            drives = Epos4Drives(bus, rig)
+            drives.bring_up()
+            client, _ = connect_from_rig(rig, port=sp.pty)
+            log = RunLog(tmp_path / "run_log.csv")
+            loop = ControlLoop(rig, drives, client, TurnsNaN(), weights, calib.zero_mm,
+                               Registration.from_calibration(calib.registration),
+                               make_trajectory("circle", loop_period_s=LOOP_S), 3,
+                               learning=False, lockstep=True, run_log=log)
+            result = loop.run()
+        finally:
+            if client is not None:
+                client.close()
+            bus.shutdown()
+    assert result.stop.reason.name == "NON_FINITE_OUTPUT"
+    assert result.safety_counts["HELD_NON_FINITE"] >= 25
+    data = read_run_log(tmp_path / "run_log.csv")
+    t = data["t_s"]
+    held = data["cmd_p1_mm"][t > 2.01]  # NaN from 2 s on (500 calls at 250 Hz)
+    assert held.size >= 20 and np.all(held == held[0])  # the last safe setpoint was held
+    assert t[-1] < 2.5  # 25 held ticks (0.1 s), then the stop
