@@ -16,25 +16,13 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from benchmarks.report import atomic_write_json, machine_info, parser, print_rows
+from benchmarks.report import atomic_write_json, machine_info, parser, per_call_us, print_rows
 
 GOALS_US = {"torchscript_us_p99": 50.0, "hotswap_us_median": 10.0}
-
-
-def per_call_us(fn: Callable[[], object], calls: int) -> np.ndarray:
-    """Wall time of each of ``calls`` calls, in microseconds."""
-    out = np.empty(calls)
-    clock = time.perf_counter
-    for i in range(calls):
-        t0 = clock()
-        fn()
-        out[i] = clock() - t0
-    return out * 1e6
 
 
 def measure(name: str, calls: int, weights: str | None) -> dict[str, Any]:

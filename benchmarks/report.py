@@ -6,14 +6,16 @@ import argparse
 import os
 import platform
 import time
+from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
 from controller.atomic_io import atomic_write_json
 
-__all__ = ["atomic_write_json", "machine_info", "parser", "print_rows"]
+__all__ = ["atomic_write_json", "machine_info", "parser", "per_call_us", "print_rows"]
 
 
 def parser(description: str) -> argparse.ArgumentParser:
@@ -37,3 +39,14 @@ def print_rows(title: str, rows: list[tuple[str, str, str, str]]) -> None:
     for row in rows:
         table.add_row(*row)
     Console().print(table)
+
+
+def per_call_us(fn: Callable[[], object], calls: int) -> np.ndarray:
+    """Wall time of each of ``calls`` calls, in microseconds."""
+    out = np.empty(calls)
+    clock = time.perf_counter
+    for i in range(calls):
+        t0 = clock()
+        fn()
+        out[i] = clock() - t0
+    return out * 1e6

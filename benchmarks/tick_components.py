@@ -16,24 +16,12 @@ from __future__ import annotations
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks.report import atomic_write_json, machine_info, parser, print_rows
-
-
-def per_call_us(fn: Callable[[], object], calls: int) -> np.ndarray:
-    """Wall time of each of ``calls`` calls, in microseconds."""
-    out = np.empty(calls)
-    clock = time.perf_counter
-    for i in range(calls):
-        t0 = clock()
-        fn()
-        out[i] = clock() - t0
-    return out * 1e6
+from benchmarks.report import atomic_write_json, machine_info, parser, per_call_us, print_rows
 
 
 def _stats(us: np.ndarray) -> dict[str, float]:
