@@ -1,6 +1,7 @@
 """``tdcr run``: the controller a lab runs, learning online while it tracks a trajectory.
 
-    tdcr run [--rig PATH] (--calibration FILE | --calibrate) [--trajectory circle] [--loops 10]
+    tdcr run [--rig PATH] (--bundle DIR | --calibration FILE | --calibrate) [--trajectory circle]
+             [--loops 10]
              [--weights FILE | --pretrain] [--no-learning] [--bus URL] [--tracker-port PATH]
              [--lockstep] [--out DIR] [--quiet]
 
@@ -8,11 +9,14 @@ Order of work: the inverse model is prepared first (loaded, or the paper's de no
 epoch on 100 constant-curvature samples; scripted and warmed up) and the learner process started,
 because the drives expect SYNC and the master heartbeat without pause once they are enabled;
 then the drives are brought up, the tracker starts, the calibration is loaded (or made now), and
-the loop thread runs. The main thread shows the live view and turns SIGINT / SIGTERM into a
-stop: ramp to the straight pose, disable the drives, flush the run log.
+the loop thread runs. ``--bundle`` (from ``tdcr calibrate``) gives the calibration and, unless
+``--weights`` is given, the initial weights; a bundle that fails its checksums or is for another
+rig geometry is refused before anything starts. The main thread shows the live view and turns
+SIGINT / SIGTERM into a stop: ramp to the straight pose, disable the drives, flush the run log.
 
-Everything the run produces goes to ``--out`` (default ``runs/<time>``): ``run_log.csv``,
-``summary.json``, ``calibration.json`` (when made now), ``weights_final.safetensors``.
+Everything the run produces goes to ``--out`` (default ``runs/YYYYmmdd-HHMMSS-<rig>-<trajectory>``):
+``rig.toml`` (the rig file used), ``run_log.csv``, ``summary.json``, ``calibration.json`` (when
+made now), ``weights_final.safetensors``; ``tdcr runs`` lists them, ``tdcr report`` reports one.
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ class RunOptions:
     loop_period_s: float | None = None
     weights: Path | None = None
     calibration: Path | None = None
+    bundle: Path | None = None
     calibrate: bool = False
     learning: bool = True
     bus: str | None = None
@@ -68,8 +73,8 @@ def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0):
     From ``weights`` (safetensors, checked against the rig), else the paper's de novo start:
     CCMINN pretrained for one epoch on 100 constant-curvature samples.
     """
-    from calibration.train import TrainConfig, pretrain_cc
-    from controller.models import make_inverse_model, script_and_warm
+    from calibration.train import pretrain_de_novo
+    from controller.models import script_and_warm
     from controller.weights import model_from_file
 
     s, D = rig.robot.length_mm, rig.robot.tendon_radius_mm
@@ -77,11 +82,7 @@ def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0):
         model, wf = model_from_file(weights, s, D)
         source = f"weights {wf.path} ({wf.architecture})"
     else:
-        torch.manual_seed(seed)
-        model = make_inverse_model("ccminn", s, D, seed=seed)
-        # one epoch, one sample per step: a batch of 32 would leave 4 steps, too few to move
-        # the network near the CC model (measured: MAPE 3.1 % with 32, 1.0 % with 1)
-        loss = pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
+        model, loss = pretrain_de_novo(rig, seed)
         source = f"CCMINN pretrained on 100 CC samples (one epoch, MAPE {loss:.3f} %)"
     example = torch.tensor([[30.0, -20.0]], dtype=torch.float32)
     scripted = script_and_warm(model, example)
@@ -90,11 +91,10 @@ def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0):
 
 def run(opts: RunOptions) -> dict[str, Any]:
     """Run the controller; returns the summary (also written to ``out/summary.json``)."""
-    from calibration.pose_sweep import register
+    from calibration.calibrate import zero_and_register
     from calibration.preflight import run_preflight
     from calibration.result import CalibrationResult
     from calibration.rig_io import RigIO
-    from calibration.zeroing import zero_tendons
     from controller.learner import LearnerHandle, LearnerOptions
     from controller.loop import ControlLoop
     from controller.online_training import TrainerSpec
@@ -108,15 +108,32 @@ def run(opts: RunOptions) -> dict[str, Any]:
     rig = opts.rig
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
-    if opts.calibration is None and not opts.calibrate:
-        raise ValueError("give --calibration FILE (from tdcr calibrate) or --calibrate")
+    started_at = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if rig.source and Path(rig.source).is_file():  # the configuration this run used
+        from controller.atomic_io import atomic_write_bytes
+
+        atomic_write_bytes(out / "rig.toml", Path(rig.source).read_bytes())
+    given = [n for n, v in (("--bundle", opts.bundle), ("--calibration", opts.calibration),
+                            ("--calibrate", opts.calibrate)) if v]
+    if len(given) != 1:
+        raise ValueError("give one of --bundle DIR or --calibration FILE (from tdcr calibrate) "
+                         f"or --calibrate, not {' and '.join(given) or 'none'}")
     calib = CalibrationResult.load(opts.calibration, rig) if opts.calibration else None
+    weights_path = opts.weights
+    if opts.bundle is not None:
+        from calibration.bundle import load_bundle
+
+        bundle = load_bundle(opts.bundle, rig)
+        calib = bundle.calibration
+        if weights_path is None:
+            weights_path = bundle.weights_path
+        log.info("bundle %s", bundle.path)
     size = {}
     if opts.loop_period_s is not None:
         size["loop_period_s"] = opts.loop_period_s
     traj = make_trajectory(opts.trajectory, **size)
 
-    model, scripted, weights, source = prepare_model(rig, opts.weights, opts.seed)
+    model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed)
     log.info("model: %s", source)
     learner = None
     if opts.learning:
@@ -133,14 +150,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
         client, _ = connect_from_rig(rig, port=opts.tracker_port)
         if calib is None:
             io = RigIO(drives, client, rig, lockstep=opts.lockstep)
-            c = rig.calibration
             run_preflight(io).raise_if_failed()
-            zero = zero_tendons(io, pretension_mm=c.pretension_mm, release_mm=c.release_mm,
-                                rise_ma=c.zero_rise_ma, max_travel_mm=c.zero_max_travel_mm,
-                                speed_mm_s=c.move_speed_mm_s)
-            reg = register(io, rig, zero.zero_mm, max_residual_mm=c.registration_max_rms_mm,
-                           bend_rad=c.registration_bend_rad,
-                           directions=c.registration_directions)
+            zero, reg = zero_and_register(io, rig)
             calib = CalibrationResult.of(rig, zero, reg)
             calib.save(out / "calibration.json")
             log.info("calibrated: registration residual %.3f mm",
@@ -165,6 +176,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
     save_weights(out / "weights_final.safetensors", model,
                  extra={"source": source, "versions": str(len(result.weights_versions))})
     summary = _summary(opts, traj, result, source)
+    summary["started_at"] = started_at
+    summary["length_mm"] = rig.robot.length_mm
     atomic_write_json(out / "summary.json", summary)
     return summary
 
@@ -283,11 +296,22 @@ def _print_summary(summary: dict[str, Any]) -> None:
     c.print(f"stopped: {summary['stop']['text']}; overruns {summary['overruns']}")
 
 
+def _unique(path: Path) -> Path:
+    """``path``, or ``path-2``, ``path-3`` ... when it exists (two runs in one second)."""
+    candidate, n = path, 1
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.name}-{n}")
+    return candidate
+
+
 def main(argv: list[str] | None = None) -> int:
     """CLI of ``tdcr run``."""
     p = argparse.ArgumentParser("tdcr run", description=__doc__.splitlines()[0])
     p.add_argument("--rig", help="rig file (default: the shipped example rig)")
-    p.add_argument("--calibration", type=Path, help="calibration.json from tdcr calibrate")
+    p.add_argument("--bundle", type=Path, help="calibration bundle from tdcr calibrate (its "
+                   "folder, or the --out folder whose 'current' bundle is used)")
+    p.add_argument("--calibration", type=Path, help="calibration.json (e.g. in a bundle)")
     p.add_argument("--calibrate", action="store_true",
                    help="calibrate now (pre-flight, zeroing, registration) before the run")
     p.add_argument("--trajectory", default="circle")
@@ -306,14 +330,25 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     rig = load_rig(args.rig)
-    out = args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    from controller.records import run_dir_name
+
+    out = args.out or _unique(Path("runs") / run_dir_name(rig.name, args.trajectory))
     opts = RunOptions(rig=rig, out=out, trajectory=args.trajectory, loops=args.loops,
                       loop_period_s=args.loop_period_s, weights=args.weights,
-                      calibration=args.calibration, calibrate=args.calibrate,
+                      calibration=args.calibration, bundle=args.bundle,
+                      calibrate=args.calibrate,
                       learning=not args.no_learning, bus=args.bus,
                       tracker_port=args.tracker_port, lockstep=args.lockstep,
                       quiet=args.quiet, seed=args.seed)
-    summary = run(opts)
+    from calibration.bundle import BundleError
+    from calibration.result import CalibrationError
+    from controller.weights import WeightsError
+
+    try:
+        summary = run(opts)
+    except (BundleError, CalibrationError, WeightsError) as exc:
+        print(f"tdcr run: {exc}", file=sys.stderr)
+        return 2
     _print_summary(summary)
     print(f"run folder: {out}")
     return 0 if StopReason[summary["stop"]["reason"]] in USER_STOPS else 1
