@@ -1,6 +1,6 @@
 """Loop timing at 250 and 500 Hz: this project's CyclicTimer with a tick workload vs a C loop.
 
-    python -m benchmarks.loop [--json PATH] [--seconds 20] [--chunk 2.5] [--workload mlp|ccminn]
+    python -m benchmarks.loop [--json PATH] [--seconds 20] [--chunk 2.5] [--workload ccminn|mlp]
                               [--cpu N] [--priority 50] [--no-rt] [--spin-us 150]
 
 For each rate, the project's loop (a thread running :class:`controller.loop_timing.CyclicTimer`
@@ -356,7 +356,7 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
                    help="run time of each loop at each rate, s (default 20)")
     p.add_argument("--chunk", type=float, default=2.5,
                    help="length of one alternation chunk, s (default 2.5)")
-    p.add_argument("--workload", choices=sorted(WORKLOADS), default="mlp")
+    p.add_argument("--workload", choices=sorted(WORKLOADS), default="ccminn")
     p.add_argument("--cpu", type=int, default=None, help="pin both loops to this CPU")
     p.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority (1..99)")
     p.add_argument("--no-rt", action="store_true", help="ask for no real-time measures")
