@@ -165,7 +165,10 @@ class ControlLoop:
 
     def run(self) -> RunResult:
         """Run the trajectory for the configured loops, then ramp to straight and stop."""
-        torch.set_grad_enabled(False)  # per thread: the loop thread never needs autograd
+        with torch.no_grad():  # the loop never needs autograd; the caller's mode is restored
+            return self._run()
+
+    def _run(self) -> RunResult:
         points = 0
         last_learner_check = 0.0
         self.timer.start()
