@@ -78,14 +78,13 @@ from firmware_bridge.ndi.protocol import (
     parse_reply_option,
 )
 from simulator.child_process import ChildService
+from simulator.tracker_model import TrackerFrame
 
 __all__ = [
     "CircleSource",
     "EmulatorProcess",
     "FrameSource",
-    "MarkerFrame",
     "NdiEmulator",
-    "TrackerFrameLike",
     "TrackerState",
     "main",
 ]
@@ -96,42 +95,10 @@ FIRST_HANDLE = 0x01
 MAX_HANDLES = 12
 
 
-class TrackerFrameLike(Protocol):
-    """What the emulator reads from a frame (simulator.tracker_model.TrackerFrame has it).
-
-    Positions are in the tracker frame T in mm; ``quaternion`` is (q0, qx, qy, qz); ``t_s`` is
-    the measurement time and ``available_s`` when the tracker can first report it (s, on the
-    emulator's clock); ``frame_number`` counts at the tracker's frame rate.
-    """
-
-    frame_number: int
-    t_s: float
-    available_s: float
-    visible: bool
-    out_of_volume: bool
-    position_mm: np.ndarray
-    quaternion: np.ndarray
-    error_mm: float
-
-
 class FrameSource(Protocol):
     """Supplies the newest tracker frame available at time ``t_s`` (s), or None if none yet."""
 
-    def latest(self, t_s: float) -> TrackerFrameLike | None: ...
-
-
-@dataclass(frozen=True)
-class MarkerFrame:
-    """A tracker frame of the built-in source (same fields as the plant's TrackerFrame)."""
-
-    frame_number: int
-    t_s: float
-    available_s: float
-    visible: bool
-    out_of_volume: bool
-    position_mm: np.ndarray
-    quaternion: np.ndarray
-    error_mm: float
+    def latest(self, t_s: float) -> TrackerFrame | None: ...
 
 
 @dataclass
@@ -167,7 +134,7 @@ class CircleSource:
     def _in_window(t: float, period: float, span: float) -> bool:
         return period > 0 and span > 0 and (t % period) >= period - span
 
-    def latest(self, t_s: float) -> MarkerFrame | None:
+    def latest(self, t_s: float) -> TrackerFrame | None:
         """The newest frame measured no later than ``t_s - latency_s``."""
         k = math.floor((t_s - self.latency_s) * self.rate_hz + 1e-9)
         if k < 0:
@@ -179,7 +146,7 @@ class CircleSource:
                         c[1] + self.radius_mm * math.sin(phase), c[2]])
         yaw = phase / 2.0  # tool turns about z with the motion: q = (cos(phase/2), 0, 0, sin)
         quat = np.array([math.cos(yaw), 0.0, 0.0, math.sin(yaw)])
-        return MarkerFrame(
+        return TrackerFrame(
             frame_number=k, t_s=t, available_s=t + self.latency_s,
             visible=not self._in_window(t, self.hide_period_s, self.hide_s),
             out_of_volume=self._in_window(t, self.oov_period_s, self.oov_s),

@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from firmware_bridge.ndi import protocol as p
 from firmware_bridge.ndi.crc import crc16, crc16_hex
-from simulator.ndi_emulator import CircleSource, MarkerFrame, TrackerState
+from simulator.ndi_emulator import CircleSource, TrackerState
+from simulator.tracker_model import TrackerFrame
 
 # ---------------------------------------------------------------------------------------------
 # CRC and framing
@@ -298,7 +299,7 @@ class _FixedSource:
 
 
 def _frame(visible=True, oov=False, n=7):
-    return MarkerFrame(n, n / 60, n / 60, visible, oov, np.array([1.0, 2.0, -900.0]),
+    return TrackerFrame(n, n / 60, n / 60, visible, oov, np.array([1.0, 2.0, -900.0]),
                        np.array([1.0, 0.0, 0.0, 0.0]), 0.1)
 
 
@@ -343,7 +344,7 @@ def test_emulator_state_reports_visible_hidden_and_out_of_volume():
     assert r.handle(h).position_mm == (1.0, 2.0, -900.0)
     state.source = _FixedSource(_frame(visible=False))
     assert state.tracking_reply().handle(h).missing
-    nan_frame = MarkerFrame(8, 0.1, 0.1, True, False, np.full(3, np.nan), np.full(4, np.nan),
+    nan_frame = TrackerFrame(8, 0.1, 0.1, True, False, np.full(3, np.nan), np.full(4, np.nan),
                             float("nan"))
     state.source = _FixedSource(nan_frame)
     assert state.tracking_reply().handle(h).missing and _send(state, "TX", "0801")[2:4] == "01"
