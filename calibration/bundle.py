@@ -35,7 +35,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calibration.result import GEOMETRY_KEYS, CalibrationError, CalibrationResult
+from calibration.result import (
+    CalibrationError,
+    CalibrationResult,
+    geometry_mismatch,
+    json_digest,
+    rig_geometry,
+)
 from controller.atomic_io import atomic_write_json, fsync_dir
 from controller.rig_config import RigConfig
 
@@ -71,9 +77,7 @@ class Bundle:
     manifest: dict[str, Any]
 
 
-def bundle_geometry(rig: RigConfig) -> dict[str, float]:
-    """The robot geometry a bundle is bound to (``robot.*`` keys, mm / count)."""
-    return {k: float(getattr(rig.robot, k)) for k in GEOMETRY_KEYS}
+bundle_geometry = rig_geometry  # the robot geometry a bundle is bound to
 
 
 def _sha256(path: Path) -> str:
@@ -82,10 +86,6 @@ def _sha256(path: Path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _digest(body: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def _files(root: Path) -> list[str]:
@@ -139,7 +139,7 @@ def write_bundle(root: str | Path, rig: RigConfig, build: Callable[[Path], None]
                 "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "rig": rig.name, "geometry": bundle_geometry(rig), "files": files,
                 "info": info or {}}
-        atomic_write_json(tmp / MANIFEST, {**body, "manifest_sha256": _digest(body)})
+        atomic_write_json(tmp / MANIFEST, {**body, "manifest_sha256": json_digest(body)})
         _fsync_tree(tmp)
         final = bundles / name
         os.rename(tmp, final)
@@ -179,18 +179,15 @@ def _read_manifest(bdir: Path) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{mpath}: not a {BUNDLE_FORMAT} manifest")
     want = data.pop("manifest_sha256", None)
-    if want != _digest(data):
+    if want != json_digest(data):
         raise BundleError(f"{mpath}: the manifest fails its own checksum (changed or damaged)")
     return data
 
 
 def _check_geometry(where: Path, geometry: dict[str, Any], rig: RigConfig) -> None:
-    have = bundle_geometry(rig)
-    for key in GEOMETRY_KEYS:
-        want = float(geometry.get(key, float("nan")))
-        if not abs(want - have[key]) <= 1e-9 * max(1.0, abs(have[key])):
-            raise BundleError(f"{where}: bundle made for robot.{key} = {want:g}, the rig has "
-                              f"{have[key]:g}; calibrate this rig (tdcr calibrate)")
+    mismatch = geometry_mismatch(geometry, rig)
+    if mismatch:
+        raise BundleError(f"{where}: bundle {mismatch}; calibrate this rig (tdcr calibrate)")
 
 
 def load_bundle(path: str | Path, rig: RigConfig) -> Bundle:

@@ -29,8 +29,24 @@ class CalibrationError(ValueError):
     """A calibration file is missing, corrupt, tampered with or for another rig."""
 
 
-def _digest(body: dict[str, Any]) -> str:
+def json_digest(body: dict[str, Any]) -> str:
+    """sha256 of a JSON body with sorted keys (the self-checksum of calibration files)."""
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def rig_geometry(rig: RigConfig) -> dict[str, float]:
+    """The robot geometry a calibration is bound to (``robot.*`` keys, mm / count)."""
+    return {k: float(getattr(rig.robot, k)) for k in GEOMETRY_KEYS}
+
+
+def geometry_mismatch(geometry: dict[str, Any], rig: RigConfig) -> str | None:
+    """``made for robot.KEY = X, the rig has Y`` for the first key that differs, else None."""
+    have = rig_geometry(rig)
+    for key in GEOMETRY_KEYS:
+        want = float(geometry.get(key, float("nan")))
+        if not abs(want - have[key]) <= 1e-9 * max(1.0, abs(have[key])):
+            return f"made for robot.{key} = {want:g}, the rig has {have[key]:g}"
+    return None
 
 
 @dataclass
@@ -48,12 +64,12 @@ class CalibrationResult:
     @classmethod
     def of(cls, rig: RigConfig, zeroing: ZeroingResult,
            registration: Registration) -> CalibrationResult:
-        return cls(zeroing, registration, _geometry(rig))
+        return cls(zeroing, registration, rig_geometry(rig))
 
     def to_dict(self) -> dict[str, Any]:
         body = {"format": FORMAT, "geometry": self.geometry, "zeroing": self.zeroing.to_dict(),
                 "registration": self.registration.to_dict()}
-        return {**body, "sha256": _digest(body)}
+        return {**body, "sha256": json_digest(body)}
 
     def save(self, path: str | Path) -> None:
         """Write atomically (temporary file, fsync, rename)."""
@@ -72,20 +88,13 @@ class CalibrationResult:
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise CalibrationError(f"{path}: not a {FORMAT} file")
         want = data.pop("sha256", None)
-        if want != _digest(data):
+        if want != json_digest(data):
             raise CalibrationError(f"{path}: checksum mismatch: the file was changed or is "
                                    "damaged; calibrate again")
         geometry = data["geometry"]
-        have = _geometry(rig)
-        for key in GEOMETRY_KEYS:
-            if abs(float(geometry[key]) - float(have[key])) > 1e-9 * max(1.0, abs(have[key])):
-                raise CalibrationError(
-                    f"{path}: made for robot.{key} = {geometry[key]:g}, the rig has "
-                    f"{have[key]:g}; calibrate this rig")
+        mismatch = geometry_mismatch(geometry, rig)
+        if mismatch:
+            raise CalibrationError(f"{path}: {mismatch}; calibrate this rig")
         return cls(ZeroingResult.from_dict(data["zeroing"]),
                    Registration.from_dict(data["registration"]), geometry)
 
-
-def _geometry(rig: RigConfig) -> dict[str, float]:
-    r = rig.robot
-    return {k: float(getattr(r, k)) for k in GEOMETRY_KEYS}
