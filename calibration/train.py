@@ -216,8 +216,10 @@ def pretrain_cc(model: FlatModule, rig: RigConfig, config: TrainConfig = TrainCo
     return evaluate(model, (x, y))
 
 
-def pretrain_de_novo(rig: RigConfig, seed: int = 0) -> tuple[FlatModule, float]:
-    """The paper's de novo start (sec. 3.1.1): a new CCMINN trained one epoch on 100 CC samples.
+def pretrain_de_novo(rig: RigConfig, seed: int = 0, model_name: str = "ccminn"
+                     ) -> tuple[FlatModule, float]:
+    """The paper's de novo start (sec. 3.1.1): a new CCMINN (or, for the baseline, the FNN)
+    trained one epoch on 100 CC samples.
 
     One sample per step (Adam 1e-3): a batch of 32 would leave 4 steps, too few to move the
     network near the CC model (measured: MAPE 3.1 % with 32, 1.0 % with 1). Returns the model
@@ -226,7 +228,7 @@ def pretrain_de_novo(rig: RigConfig, seed: int = 0) -> tuple[FlatModule, float]:
     from controller.models import make_inverse_model
 
     torch.manual_seed(seed)
-    model = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm,
+    model = make_inverse_model(model_name, rig.robot.length_mm, rig.robot.tendon_radius_mm,
                                seed=seed)
     loss = pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
     return model, loss

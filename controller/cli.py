@@ -6,6 +6,7 @@
     tdcr sim   [--rig PATH] [--bus URL] [--lockstep]            the emulated rig (drives, tracker)
     tdcr doctor [--rig PATH] [--json PATH|-]                   is this PC ready for the rig?
     tdcr runs [--dir runs] | tdcr report RUN                   recorded runs, paper-style report
+    tdcr experiment NAME|all [--repeats 3] [--out DIR]         the paper's experiments on the sim
     tdcr check-rig PATH                                        validate a rig file
 
 Exit codes: 0 success, 2 bad input (rig file, arguments), 1 a run that failed.
@@ -90,7 +91,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[:1] == ["sim"]:  # own parsers, so that ``tdcr sim --help`` shows their options
         from simulator.sim_process import main as sim_main
 
-        return sim_main(argv[1:])
+        return _guarded(sim_main, argv[1:])
+    if argv[:1] == ["experiment"]:
+        from simulator.experiments.cli import main as experiment_main
+
+        return _guarded(experiment_main, argv[1:])
     if argv[:1] == ["run"]:
         from controller.run import main as run_main
 

@@ -9,7 +9,8 @@ Per tick, in this order (docs/controller.md):
 4. Kalman filter: fuse the frame (timed by its frame number), predict to now;
 5. trajectory setpoint; at each trajectory point: the quality monitor, and in learning mode the
    data cache pool (full pool -> the learner); at the end of a loop: the mode decision;
-6. inverse model (TorchScript CCMINN) -> cable lengths -> module positions;
+6. inverse model (TorchScript CCMINN) -> cable lengths (+ in closed-loop mode the tracker
+   feedback's correction, ``controller.feedback``) -> module positions;
 7. safety filter -> RPDO + SYNC;
 8. the tick's record to the run log's ring (written by its own thread).
 
@@ -25,6 +26,7 @@ import logging
 import math
 import threading
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -48,6 +50,9 @@ from controller.safety import (
 from controller.tip_filter import Registration, TipFilter
 from controller.trajectories import Trajectory
 
+if TYPE_CHECKING:  # the corrector pulls in the forward models; the loop only calls it
+    from controller.feedback import FeedbackCorrector
+
 __all__ = ["ControlLoop", "LoopStatus", "RunResult"]
 
 log = logging.getLogger(__name__)
@@ -56,6 +61,9 @@ LOCKSTEP_TPDO_TIMEOUT_S = 2.0  # a lockstep simulator that does not answer a SYN
 LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
 PREROLL_S = 2.0  # longest hold at the start waiting for the first tracker frame (loop time)
+APPROACH_MAX_S = 5.0  # longest move to the first trajectory point before the clock starts
+APPROACH_SETTLE_S = 0.5  # time held at the first point before the trajectory starts
+APPROACH_TOLERANCE_MM = 0.01  # the setpoint has arrived when within this of the command
 
 
 @dataclass
@@ -89,6 +97,7 @@ class RunResult:
     safety_counts: dict[str, int] = field(default_factory=dict)
     filter_counts: dict[str, int] = field(default_factory=dict)
     tracker_counts: dict[str, int] = field(default_factory=dict)
+    feedback_counts: dict[str, int] = field(default_factory=dict)  # closed-loop mode only
 
 
 class ControlLoop:
@@ -99,14 +108,20 @@ class ControlLoop:
     model, tip (1, 2) mm -> cable lengths (1, 4) mm, whose parameters view ``weights`` (its
     float32 flat buffer as numpy). ``zero_mm``: module positions of the straight pose;
     ``registration``: tracker -> base. ``learner``: a started ``LearnerHandle`` or None.
+    ``corrector``: closed-loop mode, a :class:`FeedbackCorrector` (None: pure feed-forward).
     """
 
     def __init__(self, rig: RigConfig, drives, tracker, model: torch.jit.ScriptModule,
                  weights: np.ndarray, zero_mm: np.ndarray, registration: Registration,
                  trajectory: Trajectory, loops: int, *, learner=None, learning: bool = True,
-                 lockstep: bool = False, run_log: RunLog | None = None) -> None:
+                 lockstep: bool = False, run_log: RunLog | None = None,
+                 stop_after_application_loops: int = 0,
+                 corrector: FeedbackCorrector | None = None) -> None:
         if loops < 1:
             raise ValueError(f"loops = {loops}: must be >= 1")
+        if stop_after_application_loops < 0:
+            raise ValueError(f"stop_after_application_loops = {stop_after_application_loops}: "
+                             "must be >= 0 (0: run all loops)")
         self.rig = rig
         self.drives = drives
         self.tracker = tracker
@@ -120,6 +135,10 @@ class ControlLoop:
         self.learning = bool(learning and learner is not None)
         self.lockstep = lockstep
         self.run_log = run_log
+        self.corrector = corrector  # closed-loop mode: tracker feedback on the feed-forward
+        # the paper's protocol: learn until the threshold, then this many open-loop loops
+        self.stop_after_application_loops = int(stop_after_application_loops)
+        self._application_loops = 0
         self.s = rig.robot.length_mm
         self.rate_hz = rig.loop.rate_hz
         self.cycle_s = 1.0 / self.rate_hz
@@ -146,6 +165,7 @@ class ControlLoop:
         self._tip_in_np = self._tip_in.numpy()
         self._cmd = np.empty(4)
         self._zero_plus_s = self.zero_mm + self.s
+        self._lengths_now = np.empty(4)
         self._p_B = np.empty(3)
         self._rec = TickRecord()
         self._versions: list[tuple[int, float]] = []
@@ -173,6 +193,8 @@ class ControlLoop:
         last_learner_check = 0.0
         self.timer.start()
         stop = self._preroll()
+        if stop is None:
+            stop = self._approach()
         # the trajectory's clock starts with the first tick after the pre-roll
         k = self._preroll_ticks
         t_start = self.clock.now_s() + (self.cycle_s if self.lockstep else 0.0)
@@ -243,6 +265,36 @@ class ControlLoop:
                            f"no tracker frame within {PREROLL_S:g} s of the start")
         return None
 
+    def _approach(self) -> Stop | None:
+        """Move to the trajectory's first point (the model's command for it, through the
+        safety filter's rate limit) and settle there before the trajectory clock starts, so
+        the first loop measures tracking rather than the way from the straight pose. At most
+        ``APPROACH_MAX_S``; nothing is measured or learned on the way."""
+        k = self._preroll_ticks
+        limit = k + round(APPROACH_MAX_S * self.rate_hz)
+        settle = round(APPROACH_SETTLE_S * self.rate_hz)
+        arrived = -1
+        self._xy[:] = self.traj.points[0]
+        stop = None
+        while k < limit and stop is None:
+            self._wait(k)
+            now = self.clock.now_s()
+            stop = self._read_inputs(now)
+            if stop is None:
+                self._command(now)
+                self.drives.tick(self.safety.setpoint)
+                if arrived < 0 and float(np.max(np.abs(self.safety.setpoint - self._cmd))) \
+                        < APPROACH_TOLERANCE_MM:
+                    arrived = k
+            with self._stop_lock:
+                stop = stop or self._stop
+            self._done()
+            k += 1
+            if arrived >= 0 and k - arrived >= settle:
+                break
+        self._preroll_ticks = k
+        return stop
+
     # ------------------------------------------------------------------ the tick's parts
 
     def _wait(self, k: int) -> float:
@@ -309,7 +361,24 @@ class ControlLoop:
         out = lengths.numpy()[0]
         # module position p = zero - (l - s): + pulls the tendon in
         np.subtract(self._zero_plus_s, out, out=self._cmd)
-        self.safety.apply(self._cmd)
+        if self.corrector is None:
+            self.safety.apply(self._cmd)
+            return
+        self._correct(now)
+        if self.safety.apply(self._cmd) is not Verdict.OK:
+            self.corrector.limited()  # anti-windup: the filter clamped or held the command
+
+    def _correct(self, now: float) -> None:
+        """Closed-loop mode: add the corrector's cable-length correction dl to the command
+        (p = zero + s - (l + dl)), taken from the error of the filtered tip."""
+        c = self.corrector
+        if self.mode is Mode.LEARNING and not self.rig.feedback.in_learning:
+            corr = c.release()
+        else:
+            np.subtract(self._zero_plus_s, self.drives.position_mm, out=self._lengths_now)
+            corr = c.step(self._xy, self.filter.position, now - self.filter.last_accepted_s,
+                          self._lengths_now)
+        np.subtract(self._cmd, corr, out=self._cmd)
 
     def _point_done(self, index: int, now: float) -> None:
         """Trajectory point ``index`` (over the run) is due now: measure and record it (the
@@ -339,6 +408,12 @@ class ControlLoop:
                      rec.mode_after.name)
             if rec.switched and self.mode is Mode.APPLICATION:
                 self.pool.clear()
+            if rec.mode_before is Mode.APPLICATION:
+                self._application_loops += 1
+                n_app = self.stop_after_application_loops
+                if n_app and self._application_loops >= n_app:
+                    self.request_stop(StopReason.RUN_COMPLETE,
+                                      f"{n_app} loop(s) in application mode done")
         elif j == n - 1:
             self.monitor.discard_loop()
 
@@ -372,6 +447,8 @@ class ControlLoop:
         rec.measured[:] = self._p_B
         rec.commanded[:] = self.safety.setpoint
         rec.actual[:] = self.drives.position_mm
+        if self.corrector is not None:
+            rec.correction[:] = self.corrector.correction_mm
         rec.set_scalars(t, int(self.mode.value), self.status.weights_version, lateness_us)
         self.run_log.put(rec)
 
@@ -400,7 +477,8 @@ class ControlLoop:
             safety_counts={v.name: self.safety.count(v) for v in Verdict},
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
                            "stale": self.filter.stale, "missing": self.filter.missing},
-            tracker_counts=dataclasses.asdict(self.tracker.stats))
+            tracker_counts=dataclasses.asdict(self.tracker.stats),
+            feedback_counts=dict(self.corrector.counts) if self.corrector is not None else {})
 
     def _ramp_to_straight(self) -> None:
         """Ramp the setpoint to the straight pose at the rate limit, ticking as usual."""

@@ -7,9 +7,11 @@ up in the paper's terms.
 Run folders: ``runs/YYYYmmdd-HHMMSS-<rig>-<trajectory>/`` (local start time, then the rig name
 and the trajectory, each reduced to ``[a-z0-9-]``; see :func:`run_dir_name`). Folders named by
 the time alone (``runs/YYYYmmdd-HHMMSS``, what ``tdcr run`` wrote before) are read as well. A
-folder holds ``run_log.csv`` (one row per tick, :mod:`controller.run_log`), ``summary.json``
+folder holds ``run_log.csv`` (one row per tick, :mod:`controller.run_log`), ``can.log`` (every
+CAN frame, ``candump -L`` format, :mod:`firmware_bridge.can_log`), ``rig.toml``, ``summary.json``
 (written at the end of the run, so a folder without one is a run still going or one that
 crashed), ``weights_final.safetensors`` and, when the run calibrated, ``calibration.json``.
+``tdcr report`` counts the CAN log's frames by CANopen object (SYNC, RPDO, TPDO, ...).
 ``tdcr report`` adds ``report.md`` and ``figures/tip_path.png``, ``figures/error_per_loop.png``,
 each written atomically.
 
@@ -34,6 +36,7 @@ __all__ = [
     "RUN_DIR_RE",
     "RecordsError",
     "RunInfo",
+    "can_log_line",
     "list_runs",
     "loop_table",
     "main",
@@ -191,8 +194,32 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def render_markdown(summary: dict[str, Any], run_dir: Path, figures: list[str]) -> str:
-    """report.md: the run, the per-loop table, the paper's row, the figures."""
+def can_log_line(summary: dict[str, Any], run_dir: Path) -> str | None:
+    """One line on the run's ``can.log``: frames by CANopen object, and what the run's capture
+    counted (dropped frames mean the log is incomplete); None when there is no CAN log."""
+    from firmware_bridge.can_log import can_log_counts
+
+    path = run_dir / "can.log"
+    if not path.is_file():
+        return None
+    c = can_log_counts(path)
+    kinds = ", ".join(f"{k} {v}" for k, v in sorted(c.items())
+                      if k not in ("total", "tx", "rx", "bad_lines"))
+    text = f"can.log: {c['total']} frames ({c['tx']} sent, {c['rx']} received; {kinds})"
+    if c["bad_lines"]:
+        text += f"; {c['bad_lines']} lines that do not parse"
+    cap = summary.get("can_log")
+    if isinstance(cap, dict):
+        dropped = cap.get("dropped", 0)
+        text += ("; complete (no frame dropped)" if dropped == 0 and cap.get("complete", True)
+                 else f"; INCOMPLETE: {dropped} frames dropped by the capture")
+    return text
+
+
+def render_markdown(summary: dict[str, Any], run_dir: Path, figures: list[str],
+                    can_line: str | None = None) -> str:
+    """report.md: the run, the per-loop table, the paper's row, the figures; ``can_line`` from
+    :func:`can_log_line`."""
     s = summary
     lines = [f"# Run {run_dir.name}", "",
              f"- rig: {s.get('rig')}; trajectory: {s.get('trajectory')} "
@@ -203,8 +230,10 @@ def render_markdown(summary: dict[str, Any], run_dir: Path, figures: list[str]) 
              f"- weights versions adopted: {len(s.get('weights_versions', []))}; learner "
              f"restarts: {s.get('learner_restarts')}; ticks: {s.get('ticks')}; overruns: "
              f"{s.get('overruns')}",
-             f"- files: {', '.join(sorted(p.name for p in run_dir.iterdir() if p.is_file()))}",
-             "", "## Error per loop (x-y, the paper's terms)", ""]
+             f"- files: {', '.join(sorted(p.name for p in run_dir.iterdir() if p.is_file()))}"]
+    if can_line:
+        lines.append(f"- {can_line}")
+    lines += ["", "## Error per loop (x-y, the paper's terms)", ""]
     rows = loop_table(s)
     cols = ["loop", "MVDPE", "RMVDPE", "MaxVDPE", "RMaxVDPE", "MVDPE 3D", "mode after"]
     head = [c + (f" ({_unit(c)})" if _unit(c) else "") for c in cols]
@@ -243,7 +272,8 @@ def write_report(run_dir: str | Path) -> dict[str, Path]:
         written["error_per_loop"] = path
         figures.append("figures/error_per_loop.png")
     path = run_dir / "report.md"
-    atomic_write_text(path, render_markdown(summary, run_dir, figures))
+    atomic_write_text(path, render_markdown(summary, run_dir, figures,
+                                            can_log_line(summary, run_dir)))
     written["report"] = path
     return written
 
@@ -314,6 +344,9 @@ def report_main(argv: list[str] | None = None) -> int:
         t2.add_row(*(_fmt(v) for v in row.values()))
         c.print(t2)
     c.print(f"stopped: {summary['stop'].get('text', summary['stop'].get('reason'))}")
+    can_line = can_log_line(summary, run_dir)
+    if can_line:
+        c.print(can_line)
     for path in written.values():
         c.print(f"wrote {path}")
     return 0

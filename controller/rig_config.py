@@ -30,6 +30,7 @@ __all__ = [
     "BusConfig",
     "CalibrationConfig",
     "DrivesConfig",
+    "FeedbackConfig",
     "LearningConfig",
     "LoopConfig",
     "PlantParams",
@@ -151,6 +152,10 @@ class SafetyConfig:
     workspace_radius_mm: float = _f(130.0, 1.0, 2000.0, "largest desired tip distance from axis")
     tracker_lost_s: float = _f(0.5, 0.01, 60.0, "tracker outage before hold and stop learning")
     stop_ramp_s: float = _f(2.0, 0.1, 60.0, "ramp time to the straight pose on stop")
+    out_of_travel: str = _f("hold", doc="a model output beyond the modules' travel: hold (the "
+                            "last safe setpoint; a run stops when it lasts) | clamp (to the "
+                            "tendon limits: the paper's limit protection, for experiments "
+                            "with an unconverged model)", choices=("hold", "clamp"))
 
 
 @dataclass(frozen=True)
@@ -176,6 +181,31 @@ class LearningConfig:
                               "is trained towards: antagonist (2 s - its pulled partner's "
                               "length) | encoder (as measured)",
                               choices=("antagonist", "encoder"))
+
+
+@dataclass(frozen=True)
+class FeedbackConfig:
+    """Closed-loop mode (``tdcr run --closed-loop``, ``controller.feedback``): tracker feedback
+    corrects the feed-forward cable lengths through the learned forward model's Jacobian.
+    Corrections are cable lengths per antagonistic pair (mm, tendon i and i + 2 opposite)."""
+
+    gain_per_s: float = _f(8.0, 0.0, 100.0, "integral gain: the tip error decays at this rate "
+                           "(1/s) where the forward model's Jacobian is right")
+    proportional: float = _f(0.0, 0.0, 2.0, "proportional gain on the same mapped error "
+                             "(dimensionless; 0: integral only)")
+    max_correction_mm: float = _f(2.0, 0.0, 20.0, "authority: largest correction of a "
+                                  "tendon's cable length")
+    max_rate_mm_s: float = _f(3.0, 0.01, 100.0, "largest rate of change of a tendon's "
+                              "correction")
+    damping: float = _f(1.0, 0.0, 100.0, "damped least squares lambda (mm of tip per mm of "
+                        "cable)")
+    jacobian_every_n_ticks: int = _f(10, 1, 100_000, "the Jacobian is recomputed at the actual "
+                                     "cable lengths every this many ticks")
+    freeze_s: float = _f(0.1, 0.0, 60.0, "without an accepted tracker frame the correction is "
+                         "frozen; after this long it decays to zero at max_rate_mm_s (pure "
+                         "feed-forward)")
+    in_learning: bool = _f(False, doc="also correct in learning mode (false: the feed-forward "
+                           "learns alone, feedback in application mode only)")
 
 
 @dataclass(frozen=True)
@@ -271,6 +301,7 @@ class RigConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
+    feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     plant: PlantParams = field(default_factory=PlantParams)
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
@@ -439,6 +470,30 @@ def load_rig(path: str | Path | None = None, *, overrides: dict[str, Any] | None
         return _check_cross(rig)
     except RigConfigError as exc:
         raise RigConfigError(f"{path}: {exc}") from None
+
+
+def overrides_from_assignments(items: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """``["plant.payload_g=50", "plant.payload_mode=\"pulley\""]`` -> a nested overrides dict
+    for :func:`load_rig`. A value is read as TOML (numbers, booleans, arrays, quoted strings);
+    a bare word that is not TOML is taken as a string (``plant.payload_mode=pulley``)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise RigConfigError(f"override {item!r}: expected SECTION.KEY=VALUE, "
+                                 "e.g. plant.payload_g=50")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise RigConfigError(f"override {item!r}: {p} is set twice")
+        node[parts[-1]] = value
+    return out
 
 
 def rig_from_dict(data: dict[str, Any]) -> RigConfig:

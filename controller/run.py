@@ -3,7 +3,7 @@
     tdcr run [--rig PATH] (--bundle DIR | --calibration FILE | --calibrate) [--trajectory circle]
              [--loops 10]
              [--weights FILE | --pretrain] [--no-learning] [--bus URL] [--tracker-port PATH]
-             [--lockstep] [--out DIR] [--quiet]
+             [--lockstep] [--out DIR] [--quiet] [--closed-loop --fkm FILE]
 
 Order of work: the inverse model is prepared first (loaded, or the paper's de novo start: one
 epoch on 100 constant-curvature samples; scripted and warmed up) and the learner process started,
@@ -15,8 +15,14 @@ rig geometry is refused before anything starts. The main thread shows the live v
 SIGINT / SIGTERM into a stop: ramp to the straight pose, disable the drives, flush the run log.
 
 Everything the run produces goes to ``--out`` (default ``runs/YYYYmmdd-HHMMSS-<rig>-<trajectory>``):
-``rig.toml`` (the rig file used), ``run_log.csv``, ``summary.json``, ``calibration.json`` (when
-made now), ``weights_final.safetensors``; ``tdcr runs`` lists them, ``tdcr report`` reports one.
+``rig.toml`` (the rig file used), ``run_log.csv``, ``can.log`` (every CAN frame sent and
+received, ``candump -L`` format: :mod:`firmware_bridge.can_log`), ``summary.json``,
+``calibration.json`` (when made now), ``weights_final.safetensors``; ``tdcr runs`` lists them,
+``tdcr report`` reports one.
+
+Exit status (:data:`EXIT_CODES`): 0 the run completed or was stopped by SIGINT / SIGTERM; 3 a
+safety stop (its reason on stderr and in summary.json); 2 bad input (rig file, arguments,
+bundle, calibration, weights, bus address); 1 a crash (an unexpected error, traceback on stderr).
 """
 
 from __future__ import annotations
@@ -35,15 +41,25 @@ from typing import Any
 import torch
 
 from controller.atomic_io import atomic_write_json
-from controller.rig_config import RigConfig, load_rig
+from controller.rig_config import RigConfig, RigConfigError, load_rig
 from controller.safety import StopReason
 from controller.trajectories import make_trajectory
 
-__all__ = ["RunOptions", "main", "prepare_model", "run"]
+__all__ = ["EXIT_CODES", "RunInputError", "RunOptions", "main", "prepare_model", "run"]
 
 log = logging.getLogger("tdcr.run")
 
 USER_STOPS = (StopReason.RUN_COMPLETE, StopReason.SIGINT, StopReason.SIGTERM)
+EXIT_OK, EXIT_CRASH, EXIT_BAD_INPUT, EXIT_SAFETY_STOP = 0, 1, 2, 3
+EXIT_CODES = {EXIT_OK: "run complete, or stopped by SIGINT / SIGTERM",
+              EXIT_CRASH: "crash: an unexpected error (traceback on stderr)",
+              EXIT_BAD_INPUT: "bad input: rig file, arguments, bundle, calibration, weights, bus",
+              EXIT_SAFETY_STOP: "safety stop (drive fault, lost link, tracker lost, model "
+                                "output...): its reason on stderr and in summary.json"}
+
+
+class RunInputError(ValueError):
+    """The options of a run contradict each other (the message says which)."""
 
 
 @dataclass
@@ -65,13 +81,20 @@ class RunOptions:
     lockstep: bool = False
     quiet: bool = False
     seed: int = 0
+    stop_after_application_loops: int = 0
+    model: str = "ccminn"
+    rig_overrides: dict[str, Any] | None = None  # --set values over the rig file (recorded)
+    closed_loop: bool = False  # tracker feedback through the forward model (controller.feedback)
+    fkm: Path | None = None  # the forward model for closed_loop (controller.models.fkm_file)
 
 
-def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0):
+def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0,
+                  model_name: str = "ccminn"):
     """The live inverse model: (eager module, scripted module, numpy view of its weights, text).
 
     From ``weights`` (safetensors, checked against the rig), else the paper's de novo start:
-    CCMINN pretrained for one epoch on 100 constant-curvature samples.
+    ``model_name`` (CCMINN, or the FNN baseline) pretrained for one epoch on 100
+    constant-curvature samples.
     """
     from calibration.train import pretrain_de_novo
     from controller.models import script_and_warm
@@ -82,8 +105,9 @@ def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0):
         model, wf = model_from_file(weights, s, D)
         source = f"weights {wf.path} ({wf.architecture})"
     else:
-        model, loss = pretrain_de_novo(rig, seed)
-        source = f"CCMINN pretrained on 100 CC samples (one epoch, MAPE {loss:.3f} %)"
+        model, loss = pretrain_de_novo(rig, seed, model_name)
+        source = (f"{model_name.upper()} pretrained on 100 CC samples (one epoch, "
+                  f"MAPE {loss:.3f} %)")
     example = torch.tensor([[30.0, -20.0]], dtype=torch.float32)
     scripted = script_and_warm(model, example)
     return model, scripted, model.flat.detach().numpy(), source
@@ -101,6 +125,7 @@ def run(opts: RunOptions) -> dict[str, Any]:
     from controller.run_log import RunLog
     from controller.tip_filter import Registration
     from controller.weights import save_weights
+    from firmware_bridge.can_log import LoggedBus
     from firmware_bridge.epos4 import Epos4Drives
     from firmware_bridge.ndi.client import connect_from_rig
     from firmware_bridge.transport import open_bus_from_rig, open_bus_from_url
@@ -113,10 +138,12 @@ def run(opts: RunOptions) -> dict[str, Any]:
         from controller.atomic_io import atomic_write_bytes
 
         atomic_write_bytes(out / "rig.toml", Path(rig.source).read_bytes())
+    if opts.rig_overrides:
+        atomic_write_json(out / "rig_overrides.json", opts.rig_overrides)
     given = [n for n, v in (("--bundle", opts.bundle), ("--calibration", opts.calibration),
                             ("--calibrate", opts.calibrate)) if v]
     if len(given) != 1:
-        raise ValueError("give one of --bundle DIR or --calibration FILE (from tdcr calibrate) "
+        raise RunInputError("give one of --bundle DIR or --calibration FILE (from tdcr calibrate) "
                          f"or --calibrate, not {' and '.join(given) or 'none'}")
     calib = CalibrationResult.load(opts.calibration, rig) if opts.calibration else None
     weights_path = opts.weights
@@ -133,7 +160,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
         size["loop_period_s"] = opts.loop_period_s
     traj = make_trajectory(opts.trajectory, **size)
 
-    model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed)
+    corrector = _prepare_corrector(opts)
+    model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed, opts.model)
     log.info("model: %s", source)
     learner = None
     if opts.learning:
@@ -144,7 +172,10 @@ def run(opts: RunOptions) -> dict[str, Any]:
     bus = open_bus_from_url(opts.bus, rig.bus.bitrate) if opts.bus else open_bus_from_rig(rig.bus)
     client = None
     drives = None
+    can_log = None
     try:
+        can_log = _open_can_log(out, opts)
+        bus = LoggedBus(bus, can_log)  # every frame of the drives' bus into can.log
         drives = Epos4Drives(bus, rig)
         drives.bring_up()
         client, _ = connect_from_rig(rig, port=opts.tracker_port)
@@ -160,7 +191,9 @@ def run(opts: RunOptions) -> dict[str, Any]:
         loop = ControlLoop(rig, drives, client, scripted, weights, calib.zero_mm,
                            Registration.from_calibration(calib.registration), traj, opts.loops,
                            learner=learner, learning=opts.learning, lockstep=opts.lockstep,
-                           run_log=run_log)
+                           run_log=run_log,
+                           stop_after_application_loops=opts.stop_after_application_loops,
+                           corrector=corrector)
         result = _run_loop_thread(loop, opts)
     finally:
         if client is not None:
@@ -171,6 +204,11 @@ def run(opts: RunOptions) -> dict[str, Any]:
             except Exception as exc:  # already shut down by the loop, or the bus is gone
                 log.debug("shutdown: %s", exc)
         bus.shutdown()
+        if can_log is not None:
+            try:
+                can_log.close()
+            except RuntimeError as exc:  # CanLogError: the summary says the log is incomplete
+                log.error("%s", exc)
         if learner is not None:
             learner.close()
     save_weights(out / "weights_final.safetensors", model,
@@ -178,8 +216,18 @@ def run(opts: RunOptions) -> dict[str, Any]:
     summary = _summary(opts, traj, result, source)
     summary["started_at"] = started_at
     summary["length_mm"] = rig.robot.length_mm
+    summary["can_log"] = can_log.stats()
     atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def _open_can_log(out: Path, opts: RunOptions):
+    """``out/can.log`` for the drives' bus, lines named by its interface (see can_log)."""
+    from firmware_bridge.can_log import CanLog, channel_name
+    from firmware_bridge.transport import parse_bus_url
+
+    spec = parse_bus_url(opts.bus) if opts.bus else opts.rig.bus
+    return CanLog(out / "can.log", channel_name(spec.interface, spec.channel))
 
 
 def _run_loop_thread(loop, opts: RunOptions):
@@ -248,6 +296,26 @@ def _live_view(loop, thread: threading.Thread, quiet: bool) -> None:
             live.update(view())
 
 
+def _prepare_corrector(opts: RunOptions):
+    """Closed-loop mode: the feedback corrector on the forward model ``opts.fkm`` (checked
+    against the rig's geometry), else None. Refuses --closed-loop without --fkm and back."""
+    if opts.closed_loop and opts.fkm is None:
+        raise RunInputError("--closed-loop needs --fkm FILE: a forward model fitted with "
+                            "controller.models.fkm_data and saved with "
+                            "controller.models.fkm_file.save_fkm")
+    if not opts.closed_loop:
+        if opts.fkm is not None:
+            raise RunInputError("--fkm is only used with --closed-loop")
+        return None
+    from controller.feedback import FeedbackCorrector
+    from controller.models.fkm_file import load_fkm
+
+    rig = opts.rig
+    fkm = load_fkm(opts.fkm, rig.robot.length_mm, rig.robot.tendon_radius_mm)
+    log.info("closed-loop mode: forward model %s (%d hidden units)", opts.fkm, fkm.hidden)
+    return FeedbackCorrector.from_rig(rig, fkm)
+
+
 def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
     loops = [{"loop": r.index + 1, "mvdpe_mm": r.metrics.mvdpe_mm,
               "rmvdpe_pct": r.metrics.rmvdpe_pct, "max_vdpe_mm": r.metrics.max_vdpe_mm,
@@ -261,6 +329,8 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "rig": opts.rig.name, "trajectory": traj.name, "points_per_loop": traj.n_points,
         "loop_period_s": traj.loop_period_s, "model": source, "learning": opts.learning,
         "lockstep": opts.lockstep,
+        "closed_loop": opts.closed_loop, "fkm": str(opts.fkm) if opts.fkm else None,
+        "feedback": result.feedback_counts,
         "stop": {"reason": result.stop.reason.name, "action": result.stop.action.name,
                  "detail": result.stop.detail, "text": str(result.stop)},
         "loops": loops,
@@ -307,7 +377,10 @@ def _unique(path: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI of ``tdcr run``."""
-    p = argparse.ArgumentParser("tdcr run", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        "tdcr run", description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="exit status:\n" + "\n".join(f"  {k}  {v}" for k, v in EXIT_CODES.items()))
     p.add_argument("--rig", help="rig file (default: the shipped example rig)")
     p.add_argument("--bundle", type=Path, help="calibration bundle from tdcr calibrate (its "
                    "folder, or the --out folder whose 'current' bundle is used)")
@@ -319,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-period-s", type=float, help="time per loop (default 20 s)")
     p.add_argument("--weights", type=Path, help="initial weights (safetensors); default: the "
                    "paper's de novo start (one epoch on 100 CC samples)")
+    p.add_argument("--model", default="ccminn", choices=("ccminn", "fnn"),
+                   help="the de novo model when no --weights are given (fnn: the paper's "
+                        "baseline)")
     p.add_argument("--no-learning", action="store_true", help="application mode only")
     p.add_argument("--bus", help="bus URL, overriding the rig file (e.g. from tdcr sim)")
     p.add_argument("--tracker-port", help="tracker serial port, overriding the rig file")
@@ -327,9 +403,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="output folder (default runs/<time>)")
     p.add_argument("--quiet", action="store_true", help="no live view")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a rig value for this run (repeatable; saved to the run "
+                        "folder as rig_overrides.json), e.g. safety.out_of_travel=clamp")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="correct the feed-forward with tracker feedback through the forward "
+                        "model's Jacobian ([feedback] in the rig file); needs --fkm")
+    p.add_argument("--fkm", type=Path, help="forward model file (safetensors) for --closed-loop")
+    p.add_argument("--stop-after-application", type=int, default=0, metavar="N",
+                   help="end the run after N loops in application mode (the paper's open-loop "
+                        "run after learning; --loops stays the limit); default 0: all loops")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    rig = load_rig(args.rig)
+    try:
+        from controller.rig_config import overrides_from_assignments
+
+        overrides = overrides_from_assignments(args.set)
+        rig = load_rig(args.rig, overrides=overrides)
+    except RigConfigError as exc:
+        print(f"tdcr run: bad rig file: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     from controller.records import run_dir_name
 
     out = args.out or _unique(Path("runs") / run_dir_name(rig.name, args.trajectory))
@@ -339,19 +432,29 @@ def main(argv: list[str] | None = None) -> int:
                       calibrate=args.calibrate,
                       learning=not args.no_learning, bus=args.bus,
                       tracker_port=args.tracker_port, lockstep=args.lockstep,
-                      quiet=args.quiet, seed=args.seed)
+                      quiet=args.quiet, seed=args.seed,
+                      stop_after_application_loops=args.stop_after_application,
+                      model=args.model, closed_loop=args.closed_loop, fkm=args.fkm,
+                      rig_overrides=overrides)
     from calibration.bundle import BundleError
     from calibration.result import CalibrationError
+    from controller.trajectories import TrajectoryError
     from controller.weights import WeightsError
+    from firmware_bridge.transport import BadBusUrl, NonLocalRemoteRefused
 
     try:
         summary = run(opts)
-    except (BundleError, CalibrationError, WeightsError) as exc:
+    except (BundleError, CalibrationError, WeightsError, TrajectoryError, RunInputError,
+            BadBusUrl, NonLocalRemoteRefused) as exc:
         print(f"tdcr run: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     _print_summary(summary)
     print(f"run folder: {out}")
-    return 0 if StopReason[summary["stop"]["reason"]] in USER_STOPS else 1
+    if StopReason[summary["stop"]["reason"]] in USER_STOPS:
+        return EXIT_OK
+    print(f"tdcr run: safety stop: {summary['stop']['text']} (exit status {EXIT_SAFETY_STOP})",
+          file=sys.stderr)
+    return EXIT_SAFETY_STOP
 
 
 if __name__ == "__main__":

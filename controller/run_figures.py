@@ -13,10 +13,11 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["error_per_loop_png", "tip_path_png"]
+__all__ = ["error_per_loop_png", "new_figure", "png_bytes", "tip_path_png"]
 
 
-def _figure(width: float = 6.4, height: float = 5.0):
+def new_figure(width: float = 6.4, height: float = 5.0):
+    """A matplotlib Figure on the Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,7 +26,8 @@ def _figure(width: float = 6.4, height: float = 5.0):
     return Figure(figsize=(width, height), dpi=100)
 
 
-def _png(fig) -> bytes:
+def png_bytes(fig) -> bytes:
+    """The figure as PNG bytes."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
@@ -33,7 +35,7 @@ def _png(fig) -> bytes:
 
 def tip_path_png(log: dict[str, np.ndarray], summary: dict[str, Any]) -> bytes:
     """PNG of the tip path: desired, measured and filtered x-y in mm (frame B)."""
-    fig = _figure()
+    fig = new_figure()
     ax = fig.add_subplot(1, 1, 1)
     t = log["t_s"]
     period = summary.get("loop_period_s")
@@ -59,14 +61,14 @@ def tip_path_png(log: dict[str, np.ndarray], summary: dict[str, Any]) -> bytes:
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def error_per_loop_png(summary: dict[str, Any]) -> bytes:
     """PNG of MVDPE / MaxVDPE (mm) and RMVDPE (%) per loop."""
     loops = summary["loops"]
     k = np.array([r["loop"] for r in loops])
-    fig = _figure(6.4, 4.0)
+    fig = new_figure(6.4, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     ax.plot(k, [r["mvdpe_mm"] for r in loops], "o-", label="MVDPE")
     ax.plot(k, [r["max_vdpe_mm"] for r in loops], "s--", label="MaxVDPE")
@@ -80,4 +82,4 @@ def error_per_loop_png(summary: dict[str, Any]) -> bytes:
     ax.legend(lines, [ln.get_label() for ln in lines], loc="best", fontsize=8)
     ax.set_title(f"error per loop: {summary.get('trajectory', '')}")
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)

@@ -23,7 +23,11 @@ CSV columns (header row first; units in the names; NaN written as ``nan``):
                                     else the code as a number
 ``weights_version``                 version of the model weights in use
 ``lateness_us``                     tick start lateness, microseconds
+``corr_l1_mm .. corr_l4_mm``        closed-loop mode: cable-length correction added to the
+                                    model's output (NaN without it; ``controller.feedback``)
 ==================================  ==========================================================
+
+Logs written before the correction columns existed are still read (those columns are NaN).
 """
 
 from __future__ import annotations
@@ -56,11 +60,13 @@ COLUMNS: tuple[str, ...] = (
     "cmd_p1_mm", "cmd_p2_mm", "cmd_p3_mm", "cmd_p4_mm",
     "act_p1_mm", "act_p2_mm", "act_p3_mm", "act_p4_mm",
     "mode", "weights_version", "lateness_us",
+    "corr_l1_mm", "corr_l2_mm", "corr_l3_mm", "corr_l4_mm",
 )
 NCOLS = len(COLUMNS)
+_OLD_NCOLS = COLUMNS.index("corr_l1_mm")  # logs before the correction columns
 _MODE_COL = COLUMNS.index("mode")
 DEFAULT_CAPACITY = 4096  # rows: 8 s at 500 Hz, far more than one write interval
-_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"]) + "\n"
+_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"] + ["%.4f"] * 4) + "\n"
 _MODE_NAMES = {float(m.value): m.name.lower() for m in Mode}
 
 
@@ -80,6 +86,7 @@ class TickRecord:
         self.true = r[9:12]
         self.commanded = r[12:16]
         self.actual = r[16:20]
+        self.correction = r[23:27]
 
     def set_scalars(self, t_s: float, mode: int, weights_version: int,
                     lateness_us: float) -> None:
@@ -223,14 +230,21 @@ def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
     (a crash during a write) is left out."""
     text = Path(path).read_text()
     lines = text.split("\n")
-    if not lines or lines[0] != ",".join(COLUMNS):
+    if lines and lines[0] == ",".join(COLUMNS):
+        ncols = NCOLS
+    elif lines and lines[0] == ",".join(COLUMNS[:_OLD_NCOLS]):
+        ncols = _OLD_NCOLS
+    else:
         raise RunLogError(f"{path}: not a run log (header {lines[0][:60]!r})")
     rows = [ln.split(",") for ln in lines[1:-1]]  # the last piece is "" or a partial line
     for k, r in enumerate(rows):
-        if len(r) != NCOLS:
-            raise RunLogError(f"{path}: row {k + 1} has {len(r)} fields, expected {NCOLS}")
+        if len(r) != ncols:
+            raise RunLogError(f"{path}: row {k + 1} has {len(r)} fields, expected {ncols}")
     out: dict[str, np.ndarray] = {}
     for c, name in enumerate(COLUMNS):
+        if c >= ncols:
+            out[name] = np.full(len(rows), math.nan)
+            continue
         vals = [r[c] for r in rows]
         out[name] = np.array(vals, dtype=str if c == _MODE_COL else float)
     return out

@@ -9,7 +9,9 @@ at ``zero_mm``, the homing result; zero by default). Per tick, in this order:
 2. :meth:`SafetyFilter.apply` (after the model): a command that is not finite, or lies outside
    the linear modules' travel [``position_min_mm``, ``position_max_mm``] (no plausible model
    asks for that: the output is garbage), is replaced by the last safe setpoint (held, counted
-   with its reason). Otherwise it is clamped to [``tendon_min_mm``, ``tendon_max_mm``] about
+   with its reason; with ``safety.out_of_travel = "clamp"``, the paper's limit protection for
+   experiments with an unconverged model, it is clamped instead). Otherwise it is clamped to
+   [``tendon_min_mm``, ``tendon_max_mm``] about
    the zero, and the step from the last safe setpoint is limited to ``tendon_rate_mm_s`` / rate:
    the whole step vector is scaled, so antagonistic tendons stay balanced.
 3. A run of more than ``MAX_HOLD_TICKS`` consecutive held ticks asks for a stop
@@ -180,6 +182,7 @@ class SafetyFilter:
         self.lo = np.maximum(self.zero_mm + sc.tendon_min_mm, self.travel_lo)
         self.hi = np.minimum(self.zero_mm + sc.tendon_max_mm, self.travel_hi)
         self.max_step_mm = sc.tendon_rate_mm_s / rate
+        self.clamp_out_of_travel = sc.out_of_travel == "clamp"
         self.workspace_r2 = sc.workspace_radius_mm ** 2
         self.setpoint = np.empty(4)  # the last safe setpoint (read it, do not write it)
         self.counts = [0] * len(Verdict)  # ticks per Verdict
@@ -230,7 +233,8 @@ class SafetyFilter:
         if not (isf(c0) and isf(c1) and isf(c2) and isf(c3)):
             return self.hold(Verdict.HELD_NON_FINITE)
         lo, hi = self.travel_lo, self.travel_hi
-        if (min(c0, c1, c2, c3) < lo) or (max(c0, c1, c2, c3) > hi):
+        if ((min(c0, c1, c2, c3) < lo) or (max(c0, c1, c2, c3) > hi)) \
+                and not self.clamp_out_of_travel:
             return self.hold(Verdict.HELD_OUT_OF_RANGE)
         verdict = Verdict.OK
         (l0, l1, l2, l3), (h0, h1, h2, h3) = self._lo4, self._hi4

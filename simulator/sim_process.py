@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from controller.rig_config import RigConfig, load_rig
+from controller.rig_config import RigConfig, load_rig, overrides_from_assignments
 from simulator.child_process import ChildService
 from simulator.epos4_emulator import Epos4EmulatorGroup
 from simulator.ndi_emulator import NdiEmulator
@@ -194,8 +194,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="port of the served remote bus (default: any free port)")
     p.add_argument("--lockstep", action="store_true", help="advance time by one cycle per SYNC")
     p.add_argument("--pty-link", help="also make this symlink to the tracker's pty")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a rig value for this simulator only, e.g. "
+                        "plant.payload_g=50, plant.payload_mode=pulley, plant.tracker.seed=2 "
+                        "(repeatable)")
     args = p.parse_args(argv)
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, overrides=overrides_from_assignments(args.set))
     sys.setswitchinterval(0.0005)
 
     server = None

@@ -118,8 +118,12 @@ def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     assert svc["Restart"] == "on-failure" and svc["KillSignal"] == "SIGTERM"
     assert svc["KillMode"] == "mixed"  # the controller, not its learner, gets the SIGTERM
     assert float(svc["TimeoutStopSec"]) > rig.safety.stop_ramp_s + 5
-    # a safety stop / failed run (1) and bad input (2) are not restarted
-    assert {"1", "2"} <= set(svc["RestartPreventExitStatus"].split())
+    # a safety stop and bad input are not restarted, a crash (exit 1) is, like a killed process
+    from controller.run import EXIT_BAD_INPUT, EXIT_CRASH, EXIT_SAFETY_STOP
+
+    assert set(svc["RestartPreventExitStatus"].split()) == {str(EXIT_BAD_INPUT),
+                                                           str(EXIT_SAFETY_STOP)}
+    assert EXIT_CRASH == 1 and "SuccessExitStatus" not in svc  # only 0 is a success
     argv = svc["ExecStart"].split()
     assert argv[0].endswith("/.venv/bin/tdcr") and argv[1] == "run" and "--bundle" in argv
     pre = svc["ExecStartPre"].split()
@@ -223,20 +227,30 @@ RUN_HERE = [
 ]
 #: guide commands exercised elsewhere, or needing root / hardware, and what covers them
 ELSEWHERE = {
-    "./quickstart test": "CI (.ci/run runs exactly this)",
-    "source .venv/bin/activate": "test_guide_commands_run_as_written (the file exists)",
-    "udevadm info --attribute-walk --name=/dev/ttyUSB0": "needs the tracker plugged in",
-    'tdcr calibrate --rig "$RIG"': "tests/test_calibrate.py on the emulated rig",
-    'tdcr run --rig "$RIG" --bundle calibrations': "tests/test_run.py on the emulated rig",
+    "./quickstart test": "CI (.ci/run runs exactly this); tests/test_deploy_guide.py",
+    "source .venv/bin/activate": "tests/test_deploy_guide.py (the real tdcr is then on PATH)",
+    "udevadm info --attribute-walk --name=/dev/ttyUSB0":
+        "needs the tracker plugged in; tests/test_deploy_guide.py checks its options",
+    'tdcr calibrate --rig "$RIG"': "as written on the emulated rig: the sim_bundle fixture "
+                                   "(tests/conftest.py); tests/test_calibrate.py",
+    'tdcr run --rig "$RIG" --bundle calibrations':
+        "as written on the emulated rig, on sim_bundle: tests/test_run_bundle.py",
+    'RUN="runs/$(ls runs | tail -n 1)"': "tests/test_run_bundle.py (as written)",
+    'grep -c " 080# T" "$RUN/can.log"': "tests/test_run_bundle.py (as written)",
+    'python -m can.player -i socketcan -c vcan0 "$RUN/can.log"':
+        "tests/test_run_bundle.py (onto a virtual bus: no vcan here)",
     "sudo useradd --system --gid tdcr --groups dialout --home-dir /var/lib/tdcr "
-    "--create-home tdcr": "root; the unit's User=/Group= (test_unit_*)",
-    'sudo install -D -m 644 "$RIG" /etc/tdcr/rig.toml': "root; the unit's --rig path",
+    "--create-home tdcr": "root; against the unit's User/Group/WorkingDirectory: "
+                          "tests/test_deploy_guide.py",
+    'sudo install -D -m 644 "$RIG" /etc/tdcr/rig.toml':
+        "staged under a temporary root, the unit's --rig: tests/test_deploy_guide.py",
     "sudo cp -a calibrations /var/lib/tdcr/ && sudo chown -R tdcr:tdcr /var/lib/tdcr":
-        "root; the unit's --bundle path",
-    "sudo install -m 644 deploy/tdcr-run.service /etc/systemd/system/": "test_unit_*",
+        "staged (the copied bundle loads), the unit's --bundle: tests/test_deploy_guide.py",
+    "sudo install -m 644 deploy/tdcr-run.service /etc/systemd/system/":
+        "staged: tests/test_deploy_guide.py; the unit itself: test_unit_*",
     "sudo systemctl daemon-reload": "root; systemd",
-    "sudo systemctl start tdcr-run": "root; systemd",
-    "journalctl -u tdcr-run -f": "root; systemd",
+    "sudo systemctl start tdcr-run": "root; the unit name: tests/test_deploy_guide.py",
+    "journalctl -u tdcr-run -f": "root; the unit name: tests/test_deploy_guide.py",
     "tdcr sim --lockstep --pty-link /tmp/tdcr-tracker":
         "tests/test_doctor.py (the doctor against tdcr sim --pty-link)",
 }

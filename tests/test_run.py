@@ -9,12 +9,12 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _sim import rig_up, start_run
 
 from calibration.pose_sweep import register
 from calibration.result import CalibrationResult
@@ -22,9 +22,6 @@ from calibration.rig_io import RigIO
 from calibration.zeroing import zero_tendons
 from controller.rig_config import load_rig
 from controller.run_log import read_run_log
-from firmware_bridge.epos4 import Epos4Drives
-from firmware_bridge.ndi.client import connect_from_rig
-from firmware_bridge.transport import open_bus_from_url
 from simulator.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,32 +32,18 @@ LOOP_S = 4.0  # short loops: the tests are about the framework, not accuracy
 def calibration_file(tmp_path_factory) -> Path:
     rig = load_rig()
     path = tmp_path_factory.mktemp("calib") / "calibration.json"
-    with SimProcess("--lockstep") as sp:
-        bus = open_bus_from_url(sp.bus)
-        drives = Epos4Drives(bus, rig)
-        client = None
-        try:
-            drives.bring_up()
-            client, _ = connect_from_rig(rig, port=sp.pty)
-            io = RigIO(drives, client, rig, lockstep=True)
-            zero = zero_tendons(io)
-            reg = register(io, rig, zero.zero_mm)
-            CalibrationResult.of(rig, zero, reg).save(path)
-            drives.shutdown()
-        finally:
-            if client is not None:
-                client.close()
-            bus.shutdown()
+    with SimProcess("--lockstep") as sp, rig_up(sp, rig) as (drives, client):
+        io = RigIO(drives, client, rig, lockstep=True)
+        zero = zero_tendons(io)
+        reg = register(io, rig, zero.zero_mm)
+        CalibrationResult.of(rig, zero, reg).save(path)
+        drives.shutdown()
     return path
 
 
 def _start_run(sp: SimProcess, calibration: Path, out: Path, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "controller.cli", "run", "--calibration", str(calibration),
-           "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep", "--quiet",
-           "--loop-period-s", str(LOOP_S), "--out", str(out), *extra]
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return start_run(sp, out, "--calibration", str(calibration), "--loop-period-s", str(LOOP_S),
+                     *extra)
 
 
 def _wait_run_time(out: Path, proc: subprocess.Popen, t_s: float, timeout_s: float = 120.0):
@@ -147,9 +130,10 @@ def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command
         _wait_run_time(out, proc, 2.0)
         assert sp.command(command).startswith("OK")
         code, _, err = _finish(proc)
-    assert code == 1  # a fault is not a normal end
+    assert code == 3  # a safety stop: not a normal end, not a crash (the unit's restart policy)
     s = _summary(out)
     assert s["stop"]["reason"] == reason
+    assert f"tdcr run: safety stop: {s['stop']['text']}" in err
     assert text in s["stop"]["text"].lower()
     assert f"stopping: {s['stop']['text']}" in err
     data = _log_intact(out)
@@ -217,32 +201,29 @@ def test_non_finite_model_output_holds_then_stops(calibration_file, tmp_path):
     _, scripted, weights, _ = prepare_model(rig, None)
 
     class TurnsNaN:
+        """NaN from 2 s of trajectory time on (the approach to the first point holds the
+        input at that point; the count starts when the input first moves)."""
+
         def __init__(self) -> None:
-            self.calls = 0
+            self.first: torch.Tensor | None = None
+            self.moving = 0
 
         def __call__(self, tip: torch.Tensor) -> torch.Tensor:
-            self.calls += 1
+            if self.first is None:
+                self.first = tip.clone()
+            if self.moving or not torch.equal(tip, self.first):
+                self.moving += 1
             out = scripted(tip)
-            return out * float("nan") if self.calls > 2 * rig.loop.rate_hz else out
+            return out * float("nan") if self.moving > 2 * rig.loop.rate_hz else out
 
     calib = CalibrationResult.load(calibration_file, rig)
-    with SimProcess("--lockstep") as sp:
-        bus = open_bus_from_url(sp.bus)
-        client = None
-        try:
-            drives = Epos4Drives(bus, rig)
-            drives.bring_up()
-            client, _ = connect_from_rig(rig, port=sp.pty)
-            log = RunLog(tmp_path / "run_log.csv")
-            loop = ControlLoop(rig, drives, client, TurnsNaN(), weights, calib.zero_mm,
-                               Registration.from_calibration(calib.registration),
-                               make_trajectory("circle", loop_period_s=LOOP_S), 3,
-                               learning=False, lockstep=True, run_log=log)
-            result = loop.run()
-        finally:
-            if client is not None:
-                client.close()
-            bus.shutdown()
+    with SimProcess("--lockstep") as sp, rig_up(sp, rig) as (drives, client):
+        log = RunLog(tmp_path / "run_log.csv")
+        loop = ControlLoop(rig, drives, client, TurnsNaN(), weights, calib.zero_mm,
+                           Registration.from_calibration(calib.registration),
+                           make_trajectory("circle", loop_period_s=LOOP_S), 3,
+                           learning=False, lockstep=True, run_log=log)
+        result = loop.run()
     assert result.stop.reason.name == "NON_FINITE_OUTPUT"
     assert result.safety_counts["HELD_NON_FINITE"] >= 25
     data = read_run_log(tmp_path / "run_log.csv")

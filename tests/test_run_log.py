@@ -39,6 +39,7 @@ def test_rows_round_trip(tmp_path):
             np.copyto(rec.true, r[9:12])
             np.copyto(rec.commanded, r[12:16])
             np.copyto(rec.actual, r[16:20])
+            np.copyto(rec.correction, r[23:27])
             assert log.put(rec)
     assert log.dropped == 0 and log.written == 700 and log.fsyncs >= 1
     data = read_run_log(path)
@@ -60,7 +61,7 @@ def test_crash_leaves_file_readable_up_to_last_flush(tmp_path):
         sys.path.insert(0, {str(ROOT)!r})
         from controller.run_log import RunLog
         log = RunLog({str(path)!r}, write_interval_s=0.05, fsync_interval_s=0.1)
-        row = np.zeros(23)
+        row = np.zeros({len(COLUMNS)})
         for k in range(200):
             row[0] = k
             log.put(row)

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _sim import rig_up
 
 from controller.rig_config import load_rig
-from firmware_bridge.epos4 import Epos4Drives
-from firmware_bridge.ndi.client import connect_from_rig
-from firmware_bridge.transport import open_bus_from_url
 from simulator.sim_process import SimProcess
 
 
@@ -36,13 +34,8 @@ def _run(drives, client, targets, ticks, ramp_ticks=1):
 
 def test_lockstep_sim_follows_targets_and_tracks_the_tip(rig):
     with SimProcess("--lockstep") as sp:
-        bus = open_bus_from_url(sp.bus)
-        client = None
-        try:
-            drives = Epos4Drives(bus, rig)
-            drives.bring_up()
+        with rig_up(sp, rig) as (drives, client):
             assert drives.all_enabled
-            client, _ = connect_from_rig(rig, port=sp.pty)
             zero = np.zeros(4)
             f0 = _run(drives, client, zero, 60)
             assert f0 is not None and not f0.missing
@@ -57,8 +50,4 @@ def test_lockstep_sim_follows_targets_and_tracks_the_tip(rig):
             assert 25 <= f1.frame_number - f0.frame_number <= 40
             assert not drives.safe_state, drives.safe_reason
             drives.shutdown()
-        finally:
-            if client is not None:
-                client.close()
-            bus.shutdown()
     assert "STOPPED" in sp.stderr_text

@@ -17,6 +17,7 @@ validation split, as the paper does.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -76,6 +77,14 @@ class _Scaler:
     def __init__(self, data: np.ndarray) -> None:
         self.mean = data.mean(axis=0)
         self.std = np.maximum(data.std(axis=0), 1e-9)
+
+    @classmethod
+    def of(cls, mean: np.ndarray, std: np.ndarray) -> _Scaler:
+        """A scaler with given mean and spread (e.g. read from a file)."""
+        sc = cls.__new__(cls)
+        sc.mean = np.array(mean, dtype=float)
+        sc.std = np.array(std, dtype=float)
+        return sc
 
     def __call__(self, data: np.ndarray) -> np.ndarray:
         return (data - self.mean) / self.std
@@ -148,6 +157,7 @@ class MLPForward:
                                        torch.nn.Linear(h, h), torch.nn.Tanh(),
                                        torch.nn.Linear(h, 3))
         self._fitted = False
+        self._jac: _MLPJacobian | None = None
 
     def fit(self, lengths_mm: np.ndarray, tips_mm: np.ndarray) -> MLPForward:
         """Adam with a cosine-decayed learning rate over ``epochs`` epochs."""
@@ -170,6 +180,7 @@ class MLPForward:
                 opt.step()
             sched.step()
         self._fitted = True
+        self._jac = None
         return self
 
     def predict(self, lengths_mm: np.ndarray) -> np.ndarray:
@@ -180,6 +191,89 @@ class MLPForward:
         with torch.no_grad():
             out = self.net(torch.as_tensor(self.x_scale(L - self.s), dtype=torch.float32))
         return self.y_scale.inverse(out.numpy().astype(float))
+
+    def jacobian(self, lengths_mm: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """d tip / d cable length (3, 4) in mm per mm at cable lengths (4,) mm (tip in frame B).
+
+        Analytic, through both scalers, in float64 numpy. With ``out`` (3, 4) given, nothing
+        is allocated (buffers are kept per model; one caller thread). Call :meth:`refresh`
+        after changing the network's weights by hand (``fit`` and loading do it).
+        """
+        if not self._fitted:
+            raise RuntimeError("MLPForward.jacobian before fit")
+        if self._jac is None:
+            self._jac = _MLPJacobian(self)
+        return self._jac(lengths_mm, out)
+
+    def refresh(self) -> None:
+        """Forget the Jacobian's copy of the weights (after they were changed)."""
+        self._jac = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_jac"] = None  # buffers and views: rebuilt on the next jacobian()
+        return state
+
+
+class _MLPJacobian:
+    """The Jacobian of a fitted :class:`MLPForward`, with float64 copies of its weights.
+
+    tip = diag(sy) W3 tanh(W2 tanh(W1 z + b1) + b2) + b3 (+ mean), z = (l - s - mx) / sx, so
+    column c of J is diag(sy) W3 diag(1 - h2^2) W2 diag(1 - h1^2) W1[:, c] / sx[c]. Computed
+    column by column with 1-D operations into preallocated buffers: a broadcasting ufunc
+    would allocate its iterator on every call.
+    """
+
+    def __init__(self, m: MLPForward) -> None:
+        lin = [mod for mod in m.net if isinstance(mod, torch.nn.Linear)]
+        w = [x.weight.detach().double().numpy().copy() for x in lin]
+        b = [x.bias.detach().double().numpy().copy() for x in lin]
+        mx, sx = m.x_scale.mean.astype(float), m.x_scale.std.astype(float)
+        self.s = m.s
+        W1s = w[0] / sx[None, :]  # the input scaling folded in: a1 = W1s (l - s) + b1
+        self.b1 = b[0] - W1s @ mx
+        self.W1s = W1s
+        self.W1_cols = [np.ascontiguousarray(W1s[:, c]) for c in range(4)]
+        self.W2, self.b2 = w[1], b[1]
+        self.W3s = w[2] * m.y_scale.std.astype(float)[:, None]
+        h = self.W2.shape[0]
+        self.d1, self.d2, self.g, self.mid = (np.empty(h) for _ in range(4))
+        self.JT = np.empty((4, 3))  # J transposed: one contiguous row per cable
+        self.JT_rows = [self.JT[c] for c in range(4)]
+        self.JT_T = self.JT.T  # views made once: each new view is an allocation
+        self.l = np.empty(4)
+        self.s4 = np.full(4, self.s)  # arrays, not Python floats: a scalar operand of a
+        self.ones = np.ones(h)  # ufunc is converted to an array on every call
+
+    def __call__(self, lengths_mm: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+        if not isinstance(lengths_mm, np.ndarray):
+            lengths_mm = np.asarray(lengths_mm, dtype=float)
+        if lengths_mm.shape != (4,):
+            raise ValueError(f"cable lengths must have shape (4,) in mm, got {lengths_mm.shape}")
+        np.subtract(lengths_mm, self.s4, out=self.l)
+        li = self.l.item
+        if not math.isfinite(li(0) + li(1) + li(2) + li(3)):
+            raise ValueError(f"cable lengths must be finite (mm), got {lengths_mm!r}")
+        if out is None:
+            out = np.empty((3, 4))
+        d1, d2, g, mid = self.d1, self.d2, self.g, self.mid
+        np.dot(self.W1s, self.l, out=d1)  # d1 <- a1, then tanh'(a1) = 1 - tanh(a1)^2
+        np.add(d1, self.b1, out=d1)
+        np.tanh(d1, out=d1)
+        np.dot(self.W2, d1, out=d2)
+        np.add(d2, self.b2, out=d2)
+        np.tanh(d2, out=d2)
+        np.multiply(d1, d1, out=d1)
+        np.subtract(self.ones, d1, out=d1)
+        np.multiply(d2, d2, out=d2)
+        np.subtract(self.ones, d2, out=d2)
+        for c in (0, 1, 2, 3):
+            np.multiply(self.W1_cols[c], d1, out=g)
+            np.dot(self.W2, g, out=mid)
+            np.multiply(mid, d2, out=mid)
+            np.dot(self.W3s, mid, out=self.JT_rows[c])
+        np.copyto(out, self.JT_T)
+        return out
 
 
 @dataclass

@@ -1,0 +1,156 @@
+"""One experiment session: ``tdcr sim --lockstep`` and ``tdcr run`` as separate processes.
+
+A session is one run of the real stack (controller, its learner, the emulated rig) for one
+trajectory, model and condition: the simulator is started with the condition's plant settings
+(``--set plant.payload_g=50`` ...), ``tdcr run`` is started against it as a subprocess with the
+suite's calibration, and its run folder (``summary.json``, ``run_log.csv``, weights) is the
+session's result. Sessions are independent processes, so :func:`run_sessions` runs several at
+once (``jobs``); a failed session is recorded with its reason, never silently dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from simulator.sim_process import SimProcess
+
+__all__ = ["CONTROLLER_SET", "Session", "SessionResult", "run_session", "run_sessions"]
+
+ROOT = Path(__file__).resolve().parents[2]
+#: the controller's settings in every session: the paper's limit protection (a model output
+#: beyond the travel is clamped to the tendon limits, not held until the run stops), so an
+#: unconverged model (the de novo FNN) keeps running and learning, as in the paper's Fig. 6
+CONTROLLER_SET = ("safety.out_of_travel=clamp",)
+RUN_TIMEOUT_S = 1800.0  # one session's wall-clock limit (a 10-loop session takes ~1-2 min)
+
+
+@dataclass(frozen=True)
+class Session:
+    """What one session runs. ``key`` names it uniquely within the suite (its folder name).
+
+    ``weights``: initial weights (safetensors) or None for the de novo ``model``;
+    ``sim_set``: ``SECTION.KEY=VALUE`` plant overrides for the simulator only;
+    ``stop_after_application``: loops in application mode after which the run ends (the
+    paper's open-loop run after learning), 0: all ``loops``.
+    """
+
+    key: str
+    experiment: str
+    trajectory: str
+    model: str = "ccminn"
+    condition: str = "free_space"
+    repeat: int = 0
+    loops: int = 10
+    loop_period_s: float = 10.0
+    learning: bool = True
+    weights: Path | None = None
+    stop_after_application: int = 1
+    sim_set: tuple[str, ...] = ()
+    closed_loop: bool = False
+    fkm: Path | None = None
+
+    def run_args(self, calibration: Path, out: Path, bus: str, pty: str) -> list[str]:
+        """The ``tdcr run`` command line of this session."""
+        args = ["run", "--calibration", str(calibration), "--bus", bus, "--tracker-port", pty,
+                "--lockstep", "--quiet", "--out", str(out), "--trajectory", self.trajectory,
+                "--loops", str(self.loops), "--loop-period-s", f"{self.loop_period_s:g}",
+                "--seed", str(self.repeat), "--model", self.model,
+                "--stop-after-application", str(self.stop_after_application),
+                *(a for item in CONTROLLER_SET for a in ("--set", item))]
+        if self.weights is not None:
+            args += ["--weights", str(self.weights)]
+        if not self.learning:
+            args.append("--no-learning")
+        if self.closed_loop:
+            args += ["--closed-loop"] + (["--fkm", str(self.fkm)] if self.fkm else [])
+        return args
+
+
+@dataclass
+class SessionResult:
+    """A finished session: its run folder and summary, or the error that ended it."""
+
+    session: Session
+    out: Path
+    summary: dict[str, Any] | None = None
+    error: str = ""
+    wall_s: float = 0.0
+    exit_code: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.summary is not None and not self.error
+
+    @property
+    def weights_final(self) -> Path:
+        return self.out / "weights_final.safetensors"
+
+
+def run_session(session: Session, calibration: Path, out: Path,
+                rig_path: str | None = None) -> SessionResult:
+    """Run one session into ``out`` (created); never raises for a failed run (see ``error``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    sim_args = ["--lockstep", *(["--rig", rig_path] if rig_path else [])]
+    for item in session.sim_set:
+        sim_args += ["--set", item]
+    res = SessionResult(session, out)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        with SimProcess(*sim_args) as sp, open(out / "console.log", "w") as console:
+            cmd = [sys.executable, "-m", "controller.cli",
+                   *session.run_args(calibration, out, sp.bus, sp.pty)]
+            if rig_path:
+                cmd[4:4] = ["--rig", rig_path]
+            console.write(" ".join(cmd) + "\n")
+            console.flush()
+            proc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=console,
+                                  stderr=subprocess.STDOUT, timeout=RUN_TIMEOUT_S, check=False)
+            res.exit_code = proc.returncode
+    except (RuntimeError, subprocess.TimeoutExpired, OSError) as exc:
+        res.error = f"{type(exc).__name__}: {exc}"
+    res.wall_s = time.monotonic() - t0
+    summary_path = out / "summary.json"
+    if summary_path.exists():
+        res.summary = json.loads(summary_path.read_text())
+    elif not res.error:
+        tail = (out / "console.log").read_text()[-2000:] if (out / "console.log").exists() else ""
+        res.error = f"tdcr run exited with {res.exit_code} and no summary: {tail}"
+    return res
+
+
+def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, jobs: int = 1,
+                 rig_path: str | None = None,
+                 on_done: Callable[[SessionResult], None] | None = None
+                 ) -> dict[str, SessionResult]:
+    """Run ``sessions`` (``jobs`` at a time), each into ``root/<experiment>/<key>``."""
+    if jobs < 1:
+        raise ValueError(f"jobs = {jobs}: must be >= 1")
+    results: dict[str, SessionResult] = {}
+    lock = threading.Lock()
+
+    def one(s: Session) -> SessionResult:
+        return run_session(s, calibration, root / s.experiment / s.key, rig_path)
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(one, s) for s in sessions]
+        for fut in as_completed(futures):
+            r = fut.result()
+            with lock:
+                results[r.session.key] = r
+            if on_done is not None:
+                on_done(r)
+    return {s.key: results[s.key] for s in sessions}

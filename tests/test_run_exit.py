@@ -1,0 +1,43 @@
+"""``tdcr run`` exit status for bad input (2), before anything starts; the safety stop (3) is
+tested with the drive faults in tests/test_run.py, a complete run (0) throughout."""
+
+from __future__ import annotations
+
+import pytest
+
+from controller.rig_config import default_rig_path
+from controller.run import EXIT_CODES, main
+
+
+def test_exit_codes_are_documented_in_the_help(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    assert "exit status:" in text
+    for code, meaning in EXIT_CODES.items():
+        assert f"  {code}  {meaning.split()[0]}" in text
+    assert set(EXIT_CODES) == {0, 1, 2, 3}
+
+
+def test_contradicting_options_are_bad_input(tmp_path, capsys):
+    rc = main(["--quiet", "--out", str(tmp_path / "run")])
+    assert rc == 2
+    assert "give one of --bundle DIR" in capsys.readouterr().err
+    rc = main(["--quiet", "--calibrate", "--calibration", "c.json", "--out", str(tmp_path / "r2")])
+    assert rc == 2
+    assert "--calibration and --calibrate" in capsys.readouterr().err
+
+
+def test_a_bad_rig_file_trajectory_or_bus_is_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(default_rig_path().read_text().replace("rate_hz = 250.0", "rate_hz = -1.0"))
+    assert main(["--rig", str(bad), "--calibrate", "--out", str(tmp_path / "a")]) == 2
+    assert "bad rig file" in capsys.readouterr().err
+    assert main(["--calibrate", "--trajectory", "spiral", "--out", str(tmp_path / "b")]) == 2
+    assert "spiral" in capsys.readouterr().err
+    assert main(["--bundle", str(tmp_path / "nothing"), "--out", str(tmp_path / "c")]) == 2
+    assert "nothing" in capsys.readouterr().err
+    assert main(["--calibrate", "--no-learning", "--bus", "can0", "--out", str(tmp_path / "d")]) \
+        == 2
+    assert "has no scheme" in capsys.readouterr().err
