@@ -2,9 +2,11 @@
 
     python -m benchmarks.learner [--json PATH] [--updates 15] [--reads 20000]
 
-* ``learner_update_ms_median`` (``_p90``): one FTRL update of a 100-pair pool as the learner runs
-  it (epochs_per_update x pool / batch_size steps of MAPE + backward + FTRL, then validation),
-  torch with one thread, in this process. Goal (issue 5): under 200 ms.
+* ``learner_update_ms_median`` (``_p90``, ``_cpu_ms_median``): one FTRL update of a 100-pair pool
+  as the learner runs it (epochs_per_update x pool / batch_size steps of MAPE + backward + FTRL,
+  then validation), torch with one thread, in this process; wall and CPU time. Goal (issue 5):
+  under 200 ms. ``proposed_*``: the same with ``benchmarks.online_replica.PROPOSED_LEARNING``
+  (full-batch updates of 500 steps in ``controller.ccminn_fit``'s compiled loop).
 * ``submit_us_median``: ``LearnerHandle.submit`` of a 100-pair pool (copy into the staging
   array, crc32, seqlocked copy into the inbox), the loop's cost of feeding the learner.
 * ``swap_us_median`` (``_p99``): ``LearnerHandle.poll_new_weights`` when a new version is there
@@ -29,7 +31,7 @@ import numpy as np
 
 from benchmarks.report import atomic_write_json, machine_info, parser, print_rows
 
-GOALS = {"learner_update_ms_median": 200.0}
+GOALS = {"learner_update_ms_median": 200.0, "proposed_learner_update_ms_median": 200.0}
 #: FTRL alpha used here and in the tests. With MAPE in percent as the loss, the rig's 0.05
 #: stalls near 0.5 % pool MAPE on the synthetic plant; 3e-3 learns fastest over ten pools, 1e-3
 #: more slowly but accepts every update (what the tests rely on)
@@ -88,22 +90,28 @@ def learner_update_ms(n_pairs: int = 100, updates: int = 15, rig: Any = None,
     try:
         trainer = Trainer(spec, pretrained_weights(rig))
         times = []
+        cpu = []
         accepted = 0
         first = last = None
         for k in range(updates + 1):
             tips, lengths = distorted_cc_pool(n_pairs, s_mm=spec.s_mm, D_mm=spec.D_mm,
                                               phase=0.01 * k)
+            c0 = time.process_time()
             res = trainer.update(tips, lengths)
+            c1 = time.process_time()
             accepted += res.accepted
             if k == 0:
                 first = res.loss_before
                 continue  # the first call pays for lazy initialisation
             times.append(res.elapsed_ms)
+            cpu.append((c1 - c0) * 1e3)
             last = res.loss_after
     finally:
         torch.set_num_threads(threads)
     return {"learner_update_ms_median": float(np.median(times)),
             "learner_update_ms_p90": float(np.percentile(times, 90)),
+            # CPU time of this process: what the update costs when other work shares the cores
+            "learner_update_cpu_ms_median": float(np.median(cpu)),
             "pool_mape_initial_pct": float(first), "pool_mape_final_pct": float(last),
             "accepted_share": accepted / (updates + 1), "ftrl_alpha": alpha,
             "n_pairs": float(n_pairs), "steps_per_update": float(res.steps)}
@@ -225,6 +233,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--updates must be >= 3 and --reads >= 100")
     out: dict[str, Any] = {"machine": machine_info()}
     out.update(learner_update_ms(updates=args.updates))
+    # the learning settings of benchmarks.online_replica.PROPOSED_LEARNING (full-batch compiled
+    # update, 500 steps), until they are the rig file's defaults
+    from benchmarks.online_replica import proposed_rig
+    from controller.rig_config import load_rig
+
+    prop = learner_update_ms(updates=args.updates, rig=proposed_rig(load_rig()))
+    out.update({f"proposed_{k}": v for k, v in prop.items()})
     out.update(swap_cost_us(args.reads))
     out.update(adoption_cost_us(reads=args.reads, contended=True))
     out["goals"] = GOALS

@@ -11,7 +11,14 @@ There is no Kalman filter, drive dynamics or clock: it measures the learning dyn
 RMVDPE of a loop: mean x-y distance between the desired points and the measured tip at each
 point, in percent of the robot length, for the weights the loop ran with (before its update).
 
-    python -m benchmarks.online_replica --json PATH [--loops 15] [--quick]
+With ``freeze_below_pct`` (the command line's default, the monitor's threshold - band = 0.9 %)
+the run follows the paper's protocol (sec. 3.1.1): learning until a loop's RMVDPE is below it
+(that loop's pool still trains, as in the loop), then the model is frozen and the remaining
+loops are the open-loop application run. ``--learning proposed`` runs the learning settings
+measured in docs/controller.md (:data:`PROPOSED_LEARNING`) instead of the rig file's.
+
+    python -m benchmarks.online_replica --json PATH [--loops 8] [--seeds 3] [--quick]
+        [--learning rig|proposed|both]
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +35,13 @@ import torch
 
 from calibration.train import TrainConfig, pretrain_cc
 from controller.models import make_inverse_model
-from controller.online_training import RELEASED_TARGETS, Trainer, TrainerSpec
+from controller.online_training import Trainer, TrainerSpec
 from controller.rig_config import RigConfig, load_rig
 from controller.trajectories import make_trajectory
 from simulator.plant import Plant
 
-__all__ = ["PAPER_TABLE2", "ReplicaResult", "loops_to", "main", "run_replica"]
+__all__ = ["BEFORE_SPEC", "PAPER_TABLE2", "PAYLOADS", "PROPOSED_LEARNING", "ReplicaResult",
+           "loops_to", "main", "proposed_rig", "run_replica"]
 
 #: Duan et al. 2025, Table 2 (CCMINN, free space): first and last loop RMVDPE (%)
 PAPER_TABLE2 = {
@@ -41,6 +49,17 @@ PAPER_TABLE2 = {
     "rectangle": {"FRMVDPE": 11.40, "LRMVDPE": 0.94},
     "triangle": {"FRMVDPE": 9.47, "LRMVDPE": 0.69},
 }
+#: learning settings (rig ``[learning]`` values) measured here to reach < 0.5 % RMVDPE after the
+#: switch: full-batch updates of 500 FTRL steps, alpha 1e-3, beta 0 and a fresh accumulator of
+#: 1e-8 per update (TrainerSpec.fresh_accumulator), momentum 0.9, iterates of the last half
+#: averaged (TrainerSpec.average_share); see docs/controller.md
+PROPOSED_LEARNING = {"ftrl_alpha": 1e-3, "ftrl_beta": 0.0, "ftrl_initial_accum": 1e-8,
+                     "epochs_per_update": 500, "batch_size": 100}
+#: TrainerSpec fields that restore the update as it was before PROPOSED_LEARNING was measured
+#: (last FTRL iterate, raw minibatch gradients, one accumulator over the whole run)
+BEFORE_SPEC = {"average_share": 0.0, "momentum": 0.0, "fresh_accumulator": False}
+#: payload cases: (grams, mode); mode as rig.plant.payload_mode
+PAYLOADS = ((0.0, "hanging"), (50.0, "hanging"), (50.0, "pulley"))
 #: per-axis tracker noise of the replica's measured tip (mm): half the simulated tracker's
 #: 0.25 mm, standing in for the Kalman filter's smoothing
 NOISE_MM = 0.125
@@ -55,16 +74,34 @@ class ReplicaResult:
     released_target: str
     seed: int
     rmvdpe_pct: list[float]
-    accepted: list[bool]
+    accepted: list[bool]  # one per update (learning loops only)
+    payload_mode: str = "hanging"
+    switch_loop: int | None = None  # 1-based loop after which the model was frozen
+    update_ms: list[float] = field(default_factory=list)
+
+    @property
+    def application_pct(self) -> float | None:
+        """Mean RMVDPE of the loops run with the frozen model (None: it never froze)."""
+        if self.switch_loop is None or self.switch_loop >= len(self.rmvdpe_pct):
+            return None
+        return float(np.mean(self.rmvdpe_pct[self.switch_loop:]))
+
+
+def proposed_rig(rig: RigConfig) -> RigConfig:
+    """``rig`` with the learning settings of :data:`PROPOSED_LEARNING`."""
+    return rig.replace(learning=replace(rig.learning, **PROPOSED_LEARNING))
 
 
 def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, seed: int = 0,
-                released_target: str | None = None, noise_mm: float = NOISE_MM
+                released_target: str | None = None, noise_mm: float = NOISE_MM,
+                freeze_below_pct: float | None = None, **spec_overrides: object
                 ) -> ReplicaResult:
     """Learn online for ``loops`` loops of ``trajectory`` on a fresh plant of ``rig``.
 
     ``released_target`` overrides ``rig.learning.released_target``; everything else (FTRL,
-    epochs, batch, limits) is the rig's. Lengths mm, tips in frame B (the plant's).
+    epochs, batch, limits) is the rig's, then ``spec_overrides`` (TrainerSpec fields).
+    ``freeze_below_pct``: stop learning after the first loop below it (RMVDPE %). Lengths mm,
+    tips in frame B (the plant's).
     """
     if loops < 1:
         raise ValueError(f"loops = {loops} must be >= 1")
@@ -72,7 +109,9 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
     torch.manual_seed(seed)
     model = make_inverse_model("ccminn", s, rig.robot.tendon_radius_mm, seed=seed)
     pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
-    over = {} if released_target is None else {"released_target": released_target}
+    over = dict(spec_overrides)
+    if released_target is not None:
+        over["released_target"] = released_target
     spec = TrainerSpec.from_rig(rig, seed=seed, **over)
     trainer = Trainer(spec, model.get_flat().astype(np.float32))
     plant = Plant(rig)
@@ -85,7 +124,9 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
     lengths = np.empty((n, 4))
     errs: list[float] = []
     accepted: list[bool] = []
-    for _ in range(loops):
+    update_ms: list[float] = []
+    switch: int | None = None
+    for j in range(loops):
         with torch.no_grad():
             cmd = trainer.model(pts).numpy().astype(np.float64)
         q = plant.zero_mm + np.clip(s - cmd, lo, hi)  # p = s - l, + = pulled in
@@ -94,9 +135,15 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
             tips[k] = st.tip_mm + rng.normal(0.0, noise_mm, 3)
             lengths[k] = s - (plant.module_mm - plant.zero_mm)
         errs.append(float(np.linalg.norm(tips[:, :2] - traj.points, axis=1).mean() / s * 100))
-        accepted.append(trainer.update(tips[:, :2], lengths).accepted)
+        if switch is not None:
+            continue
+        res = trainer.update(tips[:, :2], lengths)
+        accepted.append(res.accepted)
+        update_ms.append(res.elapsed_ms)
+        if freeze_below_pct is not None and errs[-1] < freeze_below_pct:
+            switch = j + 1
     return ReplicaResult(trajectory, float(rig.plant.payload_g), spec.released_target, seed,
-                         errs, accepted)
+                         errs, accepted, str(rig.plant.payload_mode), switch, update_ms)
 
 
 def loops_to(rmvdpe_pct: Sequence[float], threshold_pct: float = 1.0) -> int | None:
@@ -107,48 +154,103 @@ def loops_to(rmvdpe_pct: Sequence[float], threshold_pct: float = 1.0) -> int | N
     return None
 
 
+def _fmt(v: float | None, scale: float = 1.0) -> str:
+    return "-" if v is None else f"{v * scale:.2f}"
+
+
+def _case_row(r: ReplicaResult, learning: str, s_mm: float) -> str:
+    ref = PAPER_TABLE2[r.trajectory]
+    at = r.rmvdpe_pct[r.switch_loop - 1] if r.switch_loop else None
+    app = r.application_pct
+    return (f"{r.trajectory:10} {r.payload_g:4.0f}g {r.payload_mode:>7} {learning:>8} {r.seed:4d} "
+            f"{r.rmvdpe_pct[0]:6.2f} {r.switch_loop or '-':>6} "
+            f"{_fmt(at):>6} {_fmt(app):>6} {_fmt(app, s_mm / 100.0):>6} "
+            f"{np.median(r.update_ms):6.0f}  {ref['FRMVDPE']:5.2f}/{ref['LRMVDPE']:4.2f}  "
+            + " ".join(f"{v:.2f}" for v in r.rmvdpe_pct))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the cases, print a table beside the paper's Table 2, write JSON."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks.online_replica", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, required=True, help="results file to write")
-    ap.add_argument("--loops", type=int, default=15)
+    ap.add_argument("--loops", type=int, default=8)
     ap.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 per case")
     ap.add_argument("--quick", action="store_true", help="circle only, no payload")
+    ap.add_argument("--learning", choices=("before", "rig", "proposed", "both"), default="both",
+                    help="before: the rig file's learning values with BEFORE_SPEC; rig: the rig "
+                         "file's values with TrainerSpec's defaults; proposed: "
+                         "PROPOSED_LEARNING; both: before and proposed")
+    ap.add_argument("--freeze-below", type=float, default=None,
+                    help="freeze after the first loop below this RMVDPE %% (default: the "
+                         "monitor's threshold - band)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     base = load_rig()
+    freeze = args.freeze_below if args.freeze_below is not None else \
+        base.learning.threshold_pct - base.learning.band_pct
     trajs = ("circle",) if args.quick else ("circle", "rectangle", "triangle")
-    payloads = (0.0,) if args.quick else (0.0, 50.0)
-    results: list[ReplicaResult] = []
-    print(f"{'trajectory':10} {'payload':>7} {'released':>10} {'seed':>4} {'first':>6} "
-          f"{'<1% at':>6} {'last5':>6} {'paper F/L':>12}  per loop (%)")
+    payloads = PAYLOADS[:1] if args.quick else PAYLOADS
+    settings = ("before", "proposed") if args.learning == "both" else (args.learning,)
+    results: list[tuple[str, ReplicaResult]] = []
+    print(f"RMVDPE %; model frozen after the first loop below {freeze:g} % (the switch); "
+          "app = mean of the frozen loops; app mm = MVDPE")
+    print(f"{'trajectory':10} {'load':>5} {'mode':>7} {'learning':>8} {'seed':>4} {'first':>6} "
+          f"{'switch':>6} {'at sw':>6} {'app':>6} {'app mm':>6} {'upd ms':>6}  paper F/L  "
+          "per loop")
     for traj in trajs:
-        for pay in payloads:
-            rig = base.replace(plant=replace(base.plant, payload_g=pay))
-            for target in RELEASED_TARGETS:
+        for pay, mode in payloads:
+            rig0 = base.replace(plant=replace(base.plant, payload_g=pay, payload_mode=mode))
+            for name in settings:
+                rig = proposed_rig(rig0) if name == "proposed" else rig0
                 for seed in range(args.seeds):
-                    r = run_replica(rig, traj, args.loops, seed=seed, released_target=target)
-                    results.append(r)
-                    ref = PAPER_TABLE2[traj]
-                    at = loops_to(r.rmvdpe_pct)
-                    print(f"{traj:10} {pay:6.0f}g {target:>10} {seed:4d} {r.rmvdpe_pct[0]:6.2f} "
-                          f"{at if at else '-':>6} {np.mean(r.rmvdpe_pct[-5:]):6.2f} "
-                          f"{ref['FRMVDPE']:5.2f}/{ref['LRMVDPE']:4.2f}  "
-                          + " ".join(f"{v:.2f}" for v in r.rmvdpe_pct), flush=True)
+                    over = BEFORE_SPEC if name == "before" else {}
+                    r = run_replica(rig, traj, args.loops, seed=seed, freeze_below_pct=freeze,
+                                    **over)
+                    results.append((name, r))
+                    print(_case_row(r, name, base.robot.length_mm), flush=True)
+    summary: dict[str, dict[str, float | None]] = {}
+    for name in settings:
+        for pay, mode in payloads:
+            rs = [r for n, r in results if n == name and r.payload_g == pay
+                  and r.payload_mode == mode]
+            apps = [r.application_pct for r in rs]
+            key = f"{name}/{pay:g}g/{mode}"
+            summary[key] = {
+                "runs": float(len(rs)),
+                "switched": float(sum(a is not None for a in apps)),
+                "mean_application_pct": (float(np.mean([a for a in apps if a is not None]))
+                                         if any(a is not None for a in apps) else None),
+                "worst_switch_loop": (float(max(r.switch_loop for r in rs if r.switch_loop))
+                                      if any(r.switch_loop for r in rs) else None),
+            }
+            sm = summary[key]
+            app = sm["mean_application_pct"]
+            print(f"{key:28} switched {sm['switched']:.0f}/{sm['runs']:.0f}, latest switch loop "
+                  f"{sm['worst_switch_loop']}, mean application RMVDPE {_fmt(app)} % = "
+                  f"{_fmt(app, base.robot.length_mm / 100.0)} mm (goal <= 0.5 % = 1.0 mm, "
+                  "switch <= 5)")
     out = {
         "benchmark": "online_replica",
         "loops": args.loops,
         "noise_mm": NOISE_MM,
+        "freeze_below_pct": freeze,
         "learning": {k: getattr(base.learning, k) for k in
                      ("ftrl_alpha", "ftrl_beta", "ftrl_initial_accum", "ftrl_max_accum",
                       "epochs_per_update", "batch_size", "released_target")},
+        "proposed_learning": PROPOSED_LEARNING,
+        "before_spec": BEFORE_SPEC,
         "paper_table2": PAPER_TABLE2,
-        "cases": [{"trajectory": r.trajectory, "payload_g": r.payload_g,
-                   "released_target": r.released_target, "seed": r.seed,
-                   "rmvdpe_pct": r.rmvdpe_pct, "accepted": r.accepted,
-                   "loops_to_1pct": loops_to(r.rmvdpe_pct),
-                   "last5_mean_pct": float(np.mean(r.rmvdpe_pct[-5:]))} for r in results],
+        "summary": summary,
+        "cases": [{"learning": name, "trajectory": r.trajectory, "payload_g": r.payload_g,
+                   "payload_mode": r.payload_mode, "released_target": r.released_target,
+                   "seed": r.seed, "rmvdpe_pct": r.rmvdpe_pct, "accepted": r.accepted,
+                   "switch_loop": r.switch_loop,
+                   "rmvdpe_at_switch_pct": (r.rmvdpe_pct[r.switch_loop - 1]
+                                            if r.switch_loop else None),
+                   "application_pct": r.application_pct,
+                   "update_ms_median": float(np.median(r.update_ms)),
+                   "loops_to_1pct": loops_to(r.rmvdpe_pct)} for name, r in results],
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=1))

@@ -35,6 +35,7 @@ class CCMINNGrad:
             raise TypeError(f"CCMINNGrad needs a CCMINN, got {type(model).__name__}")
         self.s = float(model.s_mm)
         self.D = float(model.D_mm)
+        self.hidden = int(model.hidden)
         layout = ccminn_layout(model.hidden)
         self.p: dict[str, np.ndarray] = {}
         self.slices: dict[str, slice] = {}

@@ -9,7 +9,8 @@
     tdcr experiment NAME|all [--repeats 3] [--out DIR]         the paper's experiments on the sim
     tdcr check-rig PATH                                        validate a rig file
 
-Exit codes: 0 success, 2 bad input (rig file, arguments), 1 a run that failed.
+Exit codes: 0 success, 1 a crash, 2 bad input (rig file, arguments), 3 a safety stop
+(`tdcr run`; its reason is printed); `tdcr experiment`: 1 when a session did not complete.
 """
 
 from __future__ import annotations

@@ -170,6 +170,12 @@ class FtrlProximal:
         self.accum[:] = self.params.initial_accumulator_value
         self.warm_start(w)
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The live float64 (weights, accumulator, linear) arrays, for a compiled loop that
+        applies :meth:`step` itself (``controller.ccminn_fit``); it must add its steps to
+        ``steps``."""
+        return self._w, self.accum, self.linear
+
     def saturated_fraction(self) -> float:
         """Share of coordinates whose accumulator sits at ``max_accum``."""
         return float(np.mean(self.accum >= self.params.max_accum))

@@ -4,12 +4,16 @@ The learner process (``controller.learner``) runs a :class:`Trainer`; it is sepa
 update and its validation can be tested and measured without processes.
 
 An update: the released tendon's cable length of each antagonistic pair is replaced by its
-partner's mirror (:func:`antagonist_targets`, ``released_target = "antagonist"``), then shuffle
-the pool, ``epochs_per_update`` passes in minibatches of ``batch_size``, MAPE loss (eq. 10),
-FTRL-Proximal steps (``controller.ftrl``) on the model's flat weight vector. The candidate is then
-validated (:func:`validate_candidate`); a refused candidate is rolled back and
-FTRL is warm-started again from the kept weights (the accumulator keeps what it learned, so the
-next attempt takes smaller steps).
+partner's mirror (:func:`antagonist_targets`, ``released_target = "antagonist"``), then
+``epochs_per_update`` shuffled passes over the pool in minibatches of ``batch_size``, MAPE loss
+(eq. 10), FTRL-Proximal steps (``controller.ftrl``) on the model's flat weight vector. How the
+steps are taken (docs/controller.md, "Precision at the switch"): with ``fresh_accumulator`` FTRL's
+accumulator restarts at every update, so its AdaGrad decay is a step-size schedule within the
+update; FTRL is fed the gradients smoothed with ``momentum``; the candidate is the mean of the
+iterates of the last ``average_share`` of the steps (online-to-batch conversion). A full-batch
+update of a CCMINN runs compiled (``controller.ccminn_fit``). The candidate is then validated
+(:func:`validate_candidate`); a refused candidate is rolled back and FTRL is warm-started again
+from the kept weights.
 """
 
 from __future__ import annotations
@@ -21,12 +25,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from controller.ccminn_fit import fit_full_batch, warm_up
 from controller.ccminn_grad import CCMINNGrad
 from controller.ftrl import FtrlParams, FtrlProximal
 from controller.models import CCMINN, make_inverse_model
 
 __all__ = [
+    "DEFAULT_AVERAGE_SHARE",
+    "DEFAULT_FRESH_ACCUMULATOR",
     "DEFAULT_LIMIT_MARGIN_MM",
+    "DEFAULT_MOMENTUM",
     "RELEASED_TARGETS",
     "Trainer",
     "TrainerSpec",
@@ -43,6 +51,19 @@ FAST_PATH_TOLERANCE_MM = 1e-3
 #: slack on the tendon limits when checking a candidate's outputs on the pool (mm); rig field
 #: wanted: learning.limit_margin_mm
 DEFAULT_LIMIT_MARGIN_MM = 0.5
+
+
+#: share of an update's FTRL steps, counted from its end, whose iterates are averaged into the
+#: candidate (online-to-batch conversion; 0: the last iterate). Rig field wanted:
+#: learning.average_share. Measured with benchmarks.online_replica: see docs/controller.md
+DEFAULT_AVERAGE_SHARE = 0.5
+#: smoothing of the gradients fed to FTRL, g~ = mu g~ + (1 - mu) g (heavy-ball momentum; 0: raw
+#: gradients). Rig field wanted: learning.momentum
+DEFAULT_MOMENTUM = 0.9
+#: every update restarts FTRL's accumulator at initial_accumulator_value (steps then shrink
+#: within an update, like a step-size schedule, rather than over the run). Rig field wanted:
+#: learning.fresh_accumulator
+DEFAULT_FRESH_ACCUMULATOR = True
 
 
 #: what a released tendon's cable length in the pool is trained towards: "antagonist" (the
@@ -102,6 +123,9 @@ class TrainerSpec:
     batch_size: int = 10
     limit_margin_mm: float = DEFAULT_LIMIT_MARGIN_MM
     released_target: str = "antagonist"
+    average_share: float = DEFAULT_AVERAGE_SHARE
+    momentum: float = DEFAULT_MOMENTUM
+    fresh_accumulator: bool = DEFAULT_FRESH_ACCUMULATOR
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -114,6 +138,11 @@ class TrainerSpec:
                              "must satisfy min < max")
         if not (self.limit_margin_mm >= 0 and math.isfinite(self.limit_margin_mm)):
             raise ValueError(f"limit_margin_mm = {self.limit_margin_mm} must be >= 0")
+        if not 0.0 <= self.average_share <= 1.0:
+            raise ValueError(f"average_share = {self.average_share!r} must be in [0, 1] "
+                             "(share of an update's steps whose iterates are averaged)")
+        if not 0.0 <= self.momentum < 1.0:
+            raise ValueError(f"momentum = {self.momentum!r} must be in [0, 1)")
         if self.released_target not in RELEASED_TARGETS:
             raise ValueError(f"released_target = {self.released_target!r} must be one of "
                              f"{', '.join(RELEASED_TARGETS)}")
@@ -138,6 +167,9 @@ class TrainerSpec:
             "batch_size": int(lc.batch_size),
             "limit_margin_mm": float(lc.limit_margin_mm),
             "released_target": str(lc.released_target),
+            "average_share": float(lc.average_share),
+            "momentum": float(lc.momentum),
+            "fresh_accumulator": bool(lc.fresh_accumulator),
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -194,6 +226,10 @@ class Trainer:
         self._fast = CCMINNGrad(self.model, self._flat) if isinstance(self.model, CCMINN) \
             else None
         self.fast_path_failures = 0
+        self._avg = np.zeros(self._flat.shape[0], dtype=np.float64)  # iterate mean of an update
+        self._mom = np.zeros(self._flat.shape[0], dtype=np.float64)  # smoothed gradient
+        if self._fast is not None:
+            warm_up()  # compile (or load) the update kernel now, not in the first update
 
     @property
     def weights(self) -> np.ndarray:
@@ -210,16 +246,43 @@ class Trainer:
         """Restart FTRL's accumulator (bigger steps again, e.g. after the plant changed)."""
         self.ftrl.reset(self._flat)
 
+    def _compiled_ok(self, n: int) -> bool:
+        """True when the update can run in ``controller.ccminn_fit``'s compiled loop."""
+        return (self._fast is not None and self.spec.batch_size >= n
+                and self.spec.ftrl.lr_power == -0.5)
+
     def _train(self, x: torch.Tensor, y: torch.Tensor, X: np.ndarray | None,
                k: np.ndarray | None) -> int:
-        """The epochs of one update; returns the number of FTRL steps."""
+        """The steps of one update; returns their number. Leaves the candidate in the flat
+        buffer: the mean of the last ``average_share`` of the FTRL iterates, or the last one
+        when that share holds no step. Minibatch gradients are smoothed with ``momentum``."""
+        spec = self.spec
         n = x.shape[0]
-        bs = self.spec.batch_size
+        bs = spec.batch_size
+        total = spec.epochs_per_update * -(-n // bs)
+        first_avg = total - round(spec.average_share * total)  # 0-based step index
+        mu = spec.momentum
+        avg = self._avg
+        if spec.fresh_accumulator:
+            self.ftrl.reset(self._flat)
+        if self._compiled_ok(n):
+            w, accum, linear = self.ftrl.arrays()
+            prm = self.ftrl.params
+            yn = y.numpy().astype(np.float64)
+            count = fit_full_batch(w, accum, linear, self._fast.hidden, X, k, yn,  # type: ignore
+                                   spec.s_mm, total, mu, first_avg, prm.alpha, prm.l1,
+                                   prm.l2_eff, prm.max_accum, avg)
+            self.ftrl.steps += total
+            self._flat[:] = avg if count else w
+            return total
         model = self.model
         fast = self._fast
         yn = y.numpy().astype(np.float64)
+        avg[:] = 0.0
+        m = self._mom
+        m[:] = 0.0
         steps = 0
-        for _ in range(self.spec.epochs_per_update):
+        for _ in range(spec.epochs_per_update):
             perm = self._rng.permutation(n)
             for i in range(0, n, bs):
                 idx = perm[i:i + bs]
@@ -231,8 +294,16 @@ class Trainer:
                     ti = torch.from_numpy(idx)
                     mape(model(x[ti]), y[ti]).backward()
                     grad = model.grad_vector()
+                if mu > 0:
+                    m *= mu
+                    m += (1.0 - mu) * grad
+                    grad = m
                 self._flat[:] = self.ftrl.step(grad)
+                if steps >= first_avg:
+                    avg += self._flat
                 steps += 1
+        if steps > first_avg:
+            self._flat[:] = avg / (steps - first_avg)
         return steps
 
     def targets(self, lengths_mm: np.ndarray) -> np.ndarray:
@@ -267,6 +338,10 @@ class Trainer:
         cand = self._flat.copy()
         loss1, pred = self.loss(x, y)
         reason = validate_candidate(cand, pred, loss0, loss1, self.spec)
+        if not reason and self.spec.average_share > 0:
+            # FTRL's own iterate is the last one: z is re-derived so that it returns the
+            # candidate, and the next update starts there
+            self.ftrl.warm_start(cand)
         if reason:
             self._flat[:] = kept
             if np.all(np.isfinite(self.ftrl.accum)):

@@ -165,18 +165,24 @@ class LearningConfig:
     pool_capacity: int = _f(100, 10, 100_000, "data cache pool size (points per loop)")
     threshold_pct: float = _f(1.0, 0.01, 50.0, "RMVDPE threshold, percent of the length")
     band_pct: float = _f(0.1, 0.0, 10.0, "hysteresis band around the threshold")
-    ftrl_alpha: float = _f(3e-3, 1e-6, 10.0, "FTRL learning rate alpha")
-    ftrl_beta: float = _f(1.0, 0.0, 100.0, "FTRL beta")
+    ftrl_alpha: float = _f(1e-3, 1e-6, 10.0, "FTRL learning rate alpha")
+    ftrl_beta: float = _f(0.0, 0.0, 100.0, "FTRL beta")
     ftrl_l1: float = _f(0.0, 0.0, 100.0, "FTRL L1 strength")
     ftrl_l2: float = _f(0.0, 0.0, 100.0, "FTRL L2 strength")
-    ftrl_initial_accum: float = _f(0.1, 0.0, 100.0, "FTRL initial accumulator value "
+    ftrl_initial_accum: float = _f(1e-8, 0.0, 100.0, "FTRL initial accumulator value "
                                    "(TensorFlow's initial_accumulator_value)")
     ftrl_max_accum: float = _f(1e6, 1.0, 1e15, "FTRL per-coordinate accumulator cap, so steps "
                                "do not vanish on a drifting plant")
     limit_margin_mm: float = _f(0.5, 0.0, 10.0, "slack on the tendon limits when validating a "
                                 "candidate's outputs on the pool")
-    epochs_per_update: int = _f(50, 1, 10_000, "passes over the pool per update")
-    batch_size: int = _f(10, 1, 100_000, "minibatch size")
+    epochs_per_update: int = _f(500, 1, 10_000, "passes over the pool per update")
+    batch_size: int = _f(100, 1, 100_000, "minibatch size (the pool's size: full batch)")
+    average_share: float = _f(0.5, 0.0, 1.0, "share of an update's last steps whose iterates "
+                              "are averaged into the candidate (0: the last iterate)")
+    momentum: float = _f(0.9, 0.0, 0.999, "smoothing of the gradients fed to FTRL (the L1-type "
+                         "MAPE loss keeps raw gradients large near the optimum)")
+    fresh_accumulator: bool = _f(True, doc="each update restarts the FTRL accumulator at "
+                                 "ftrl_initial_accum (a step-size schedule within the update)")
     released_target: str = _f("antagonist", doc="what a released (slack) tendon's cable length "
                               "is trained towards: antagonist (2 s - its pulled partner's "
                               "length) | encoder (as measured)",

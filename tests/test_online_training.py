@@ -88,7 +88,9 @@ def test_nan_candidate_is_refused_and_weights_kept(spec: TrainerSpec, pretrained
 
 
 def test_worse_candidate_is_rolled_back(rig, pretrained) -> None:
-    hot = TrainerSpec.from_rig(rig, ftrl=FtrlParams(alpha=1.0))  # far too large: loss explodes
+    # far too large a step, and the last iterate as the candidate: the loss explodes
+    hot = TrainerSpec.from_rig(rig, ftrl=FtrlParams(alpha=1.0), average_share=0.0, momentum=0.0,
+                               batch_size=10, epochs_per_update=50)
     tr = Trainer(hot, pretrained)
     res = tr.update(*distorted_cc_pool(100))
     assert not res.accepted

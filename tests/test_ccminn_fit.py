@@ -1,0 +1,152 @@
+"""The compiled full-batch update (controller.ccminn_fit) against the numpy gradient and
+FtrlProximal, and what the update's momentum, averaging and fresh accumulator do in Trainer."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from benchmarks.learner import distorted_cc_pool, pretrained_weights
+from controller.ccminn_fit import ccminn_mape_grad, fit_full_batch
+from controller.ccminn_grad import CCMINNGrad
+from controller.ftrl import FtrlParams, FtrlProximal
+from controller.models import make_inverse_model
+from controller.online_training import Trainer, TrainerSpec
+
+
+@pytest.fixture(scope="module")
+def pretrained(rig) -> np.ndarray:
+    return pretrained_weights(rig)
+
+
+@pytest.fixture(scope="module")
+def pool(rig):
+    """A CCMINN, its numpy gradient on float64 weights, and prepared inputs of a 60-pair pool."""
+    m = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm, seed=3)
+    w = m.get_flat().astype(np.float64)
+    tips, lengths = distorted_cc_pool(60, diameter_mm=140.0)
+    ref = CCMINNGrad(m, w)
+    X, k = ref.inputs(tips)
+    return m, w, X, k, lengths.astype(np.float64)
+
+
+def _reference(m, w0, X, k, y, params: FtrlParams, steps: int, mu: float, avg_start: int):
+    """The same update written with CCMINNGrad and FtrlProximal.step (numpy, float64)."""
+    opt = FtrlProximal(w0, params)
+    w_live = opt.arrays()[0]  # CCMINNGrad reads the optimiser's weights by reference
+    grad = CCMINNGrad(m, w_live)
+    mom = np.zeros_like(w0)
+    total = np.zeros_like(w0)
+    count = 0
+    for t in range(steps):
+        grad.loss_and_grad(X, k, y)
+        mom = mu * mom + (1.0 - mu) * grad.grad
+        opt.step(mom)
+        if t >= avg_start:
+            total += w_live
+            count += 1
+    return opt, (total / count if count else None)
+
+
+def test_gradient_matches_the_numpy_gradient(pool) -> None:
+    m, w, X, k, y = pool
+    ref = CCMINNGrad(m, w.copy())
+    loss_ref = ref.loss_and_grad(X, k, y)
+    g = np.empty_like(w)
+    loss = ccminn_mape_grad(w, m.hidden, X, k, y, float(m.s_mm), g)
+    assert loss == pytest.approx(loss_ref, rel=1e-12)
+    np.testing.assert_allclose(g, ref.grad, rtol=1e-9, atol=1e-12 * np.abs(ref.grad).max())
+
+
+@pytest.mark.parametrize("params", [
+    FtrlParams(alpha=1e-3, beta=1.0, initial_accumulator_value=0.1),
+    FtrlParams(alpha=2e-3, beta=0.0, l1=1e-4, l2=1e-3, initial_accumulator_value=1e-8,
+               max_accum=5.0),  # L1, L2 and a cap that binds
+])
+def test_steps_are_ftrl_proximal_steps(pool, params) -> None:
+    m, w, X, k, y = pool
+    steps = 25
+    ref, _ = _reference(m, w, X, k, y, params, steps, mu=0.0, avg_start=steps)
+    opt = FtrlProximal(w, params)
+    wk, acc, lin = (a.copy() for a in opt.arrays())
+    avg = np.empty_like(w)
+    count = fit_full_batch(wk, acc, lin, m.hidden, X, k, y, float(m.s_mm), steps, 0.0, steps,
+                           params.alpha, params.l1, params.l2_eff, params.max_accum, avg)
+    assert count == 0
+    rw, racc, rlin = ref.arrays()
+    np.testing.assert_allclose(acc, racc, rtol=1e-9)
+    np.testing.assert_allclose(lin, rlin, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(wk, rw, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(wk, w)  # it did move
+
+
+def test_momentum_and_the_iterate_average(pool) -> None:
+    m, w, X, k, y = pool
+    params = FtrlParams(alpha=1e-3, beta=0.0, initial_accumulator_value=1e-8)
+    steps, start = 30, 18
+    ref, ref_avg = _reference(m, w, X, k, y, params, steps, mu=0.9, avg_start=start)
+    opt = FtrlProximal(w, params)
+    wk, acc, lin = (a.copy() for a in opt.arrays())
+    avg = np.empty_like(w)
+    count = fit_full_batch(wk, acc, lin, m.hidden, X, k, y, float(m.s_mm), steps, 0.9, start,
+                           params.alpha, params.l1, params.l2_eff, params.max_accum, avg)
+    assert count == steps - start
+    np.testing.assert_allclose(wk, ref.arrays()[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(avg, ref_avg, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(avg, wk)  # the average is not the last iterate
+
+
+def _full_batch_spec(rig, **kw) -> TrainerSpec:
+    ftrl = FtrlParams(alpha=1e-3, beta=0.0, initial_accumulator_value=1e-8)
+    return TrainerSpec.from_rig(rig, ftrl=ftrl, epochs_per_update=40, batch_size=100, **kw)
+
+
+def test_compiled_and_numpy_updates_agree(rig, pretrained, monkeypatch) -> None:
+    spec = _full_batch_spec(rig)
+    tips, lengths = distorted_cc_pool(100)
+    fast = Trainer(spec, pretrained)
+    slow = Trainer(spec, pretrained)
+    monkeypatch.setattr(slow, "_compiled_ok", lambda n: False)
+    a, b = fast.update(tips, lengths), slow.update(tips, lengths)
+    assert a.accepted and b.accepted and a.steps == b.steps == 40
+    assert a.loss_after < 0.8 * a.loss_before
+    # the numpy loop evaluates its gradients at float32 weights, the kernel at float64 ones
+    assert a.loss_after == pytest.approx(b.loss_after, rel=2e-2)
+    np.testing.assert_allclose(fast.weights, slow.weights, atol=5e-4)
+
+
+def test_fresh_accumulator_keeps_learning_after_a_saturated_run(rig, pretrained) -> None:
+    """A huge accumulator stands for a long run: FTRL's steps have shrunk to nothing. A fresh
+    accumulator per update learns the next pool anyway; a kept one does not move."""
+    tips, lengths = distorted_cc_pool(100)
+    moved = {}
+    for fresh in (True, False):
+        tr = Trainer(_full_batch_spec(rig, fresh_accumulator=fresh), pretrained)
+        tr.ftrl.accum[:] = 1e12
+        tr.ftrl.warm_start(tr.ftrl.arrays()[0].copy())
+        res = tr.update(tips, lengths)
+        moved[fresh] = (res.loss_before - res.loss_after) / res.loss_before
+    assert moved[True] > 0.2
+    assert moved[False] < 0.05 * moved[True]  # only the accumulator cap lets it move at all
+
+
+def test_averaged_candidate_is_the_mean_of_the_last_iterates(rig, pretrained) -> None:
+    spec = _full_batch_spec(rig, momentum=0.0)
+    tips, lengths = distorted_cc_pool(100)
+    last = Trainer(replace(spec, average_share=0.0), pretrained)
+    half = Trainer(replace(spec, average_share=0.5), pretrained)
+    last.update(tips, lengths)
+    half.update(tips, lengths)
+    assert last.ftrl.steps == half.ftrl.steps == 40
+    assert not np.allclose(last.weights, half.weights)
+    # both start from the same iterates; the average has z re-derived so FTRL returns it
+    np.testing.assert_allclose(half.ftrl.weights, half.weights, atol=1e-6)
+
+
+def test_bad_update_settings_are_named(rig) -> None:
+    with pytest.raises(ValueError, match="momentum"):
+        TrainerSpec.from_rig(rig, momentum=1.0)
+    with pytest.raises(ValueError, match="average_share"):
+        TrainerSpec.from_rig(rig, average_share=1.5)
