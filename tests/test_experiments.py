@@ -160,3 +160,18 @@ def test_session_result_names_a_failed_start(tmp_path):
     s = Session("bad", "free-space", "circle", sim_set=("plant.payload_mode=sideways",))
     r = run_session(s, tmp_path / "none.json", tmp_path / "bad")
     assert not r.ok and "did not start" in r.error
+
+
+def test_sessions_of_two_experiments_with_one_key_stay_apart(tmp_path, monkeypatch):
+    """constant-load and variable-load both have ``circle-ccminn-r0``: each keeps its own."""
+    from simulator.experiments import sessions as mod
+
+    monkeypatch.setattr(mod, "run_session", lambda s, c, out, rig_path=None: SessionResult(
+        s, out, summary={"condition": s.condition}))
+    a = Session("circle-ccminn-r0", "constant-load", "circle", condition="constant_load")
+    b = Session("circle-ccminn-r0", "variable-load", "circle", condition="variable_load")
+    res = mod.run_sessions([a, b], tmp_path / "c.json", tmp_path, jobs=2)
+    assert res["constant-load/circle-ccminn-r0"].summary["condition"] == "constant_load"
+    assert res["variable-load/circle-ccminn-r0"].out == tmp_path / "variable-load" / b.key
+    with pytest.raises(ValueError, match="share an experiment and key"):
+        mod.run_sessions([a, a], tmp_path / "c.json", tmp_path)

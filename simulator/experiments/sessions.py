@@ -136,9 +136,14 @@ def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, job
                  rig_path: str | None = None,
                  on_done: Callable[[SessionResult], None] | None = None
                  ) -> dict[str, SessionResult]:
-    """Run ``sessions`` (``jobs`` at a time), each into ``root/<experiment>/<key>``."""
+    """Run ``sessions`` (``jobs`` at a time), each into ``root/<experiment>/<key>``; the
+    results keyed ``"<experiment>/<key>"``, in the order given."""
     if jobs < 1:
         raise ValueError(f"jobs = {jobs}: must be >= 1")
+    names = [f"{s.experiment}/{s.key}" for s in sessions]
+    if len(set(names)) != len(names):
+        raise ValueError("two sessions share an experiment and key: "
+                         f"{sorted(n for n in names if names.count(n) > 1)}")
     results: dict[str, SessionResult] = {}
     lock = threading.Lock()
 
@@ -150,7 +155,7 @@ def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, job
         for fut in as_completed(futures):
             r = fut.result()
             with lock:
-                results[r.session.key] = r
+                results[f"{r.session.experiment}/{r.session.key}"] = r
             if on_done is not None:
                 on_done(r)
-    return {s.key: results[s.key] for s in sessions}
+    return {n: results[n] for n in names}

@@ -200,7 +200,7 @@ def run_suite(names: list[str], out: Path, o: SuiteOptions | None = None,
         res = run_sessions(flat, calibration, sroot, o.jobs, rig_path,
                            on_done=lambda r: say("", r))
         for name, group in sessions.items():
-            done[name] = {s.key: res[s.key] for s in group}
+            done[name] = {s.key: res[f"{s.experiment}/{s.key}"] for s in group}
         walls[" + ".join(sessions)] = time.monotonic() - ts
 
     if "free-space" in todo:
