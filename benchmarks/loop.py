@@ -1,7 +1,8 @@
 """Loop timing at 250 and 500 Hz: this project's CyclicTimer with a tick workload vs a C loop.
 
-    python -m benchmarks.loop [--json PATH] [--seconds 20] [--chunk 2.5] [--workload ccminn|mlp]
-                              [--cpu N] [--priority 50] [--no-rt] [--spin-us 150]
+    python -m benchmarks.loop [--json PATH] [--seconds 20] [--chunk 2.5]
+                              [--workload loop|ccminn|mlp] [--parts] [--cpu N] [--priority 50]
+                              [--no-rt] [--spin-us 150]
 
 For each rate, the project's loop (a thread running :class:`controller.loop_timing.CyclicTimer`
 on the real clock, after ``realtime_setup`` and inside ``GcPause``, calling the tick workload)
@@ -11,14 +12,31 @@ compiled here with the system compiler into a temporary directory) run in altern
 ``lateness_us_p50``, ``lateness_us_p99``, ``lateness_us_max`` (wake-up after the deadline, us)
 and ``overruns`` (ticks ending after the next deadline; missed ticks are skipped). Both loops
 bin lateness the same way (``LatencyHistogram``). ``tick_compute_us_median`` / ``_p99``: work
-inside one project tick, after the sleep (``tick_back_to_back_us_*``: the same tick called in a
-row, for context: a tick after a sleep mostly finds its caches cold). The VM stalls
-vCPUs now and then, and other load shows in every figure (``load_avg_*`` is recorded): compare
-the two loops of one run.
+inside one project tick, after the sleep: the wall time from the timer's wake-up to the end of
+the tick (``CyclicTimer.compute``), the figure of the goal. Beside it, per tick, measured around
+the workload in the loop thread: ``tick_cpu_us_median`` / ``_p99``, the thread's CPU time
+(``time.thread_time_ns``: time the thread was preempted is not in it),
+``tick_switched_ticks``, ticks during which the thread was switched out (``getrusage``
+``RUSAGE_THREAD`` context switches), and ``tick_compute_us_p99_unswitched``, the wall p99 of the
+others. The wall figure stays the headline: what a tick costs the cycle is its wall time. What
+these tell on this VM: a tick after a few ms of other activity costs 3-4x the same tick called
+back to back (``tick_back_to_back_us_*``), in CPU time too, with or without the sleep (spinning
+the whole period does not help): its code and data have been evicted (the other vCPU and other
+processes share the caches), so the cost of a tick grows with the number of distinct operations
+it runs more than with their size. The VM stalls vCPUs now and then, and other load shows in
+every figure (``load_avg_*`` is recorded): compare the two loops of one run.
+
+The loop thread runs with autograd off (``torch.set_grad_enabled(False)`` in that thread, as
+``ControlLoop.run`` holds ``torch.no_grad()``), so the model takes its inference path.
 
 The tick workload is pluggable: ``main(tick_factory=...)`` takes a callable returning
-``tick(index, deadline_s)``; the built-in ones are a scripted ~1k-parameter MLP forward plus a
-few numpy ops of filter and safety size (``mlp``), or the project's scripted CCMINN (``ccminn``).
+``tick(index, deadline_s)`` (with an optional ``close()``); the built-in ones are a scripted
+~1k-parameter MLP forward plus a few numpy ops of filter and safety size (``mlp``), the project's
+scripted CCMINN and the same numpy ops (``ccminn``), or, the default, the control loop's own
+in-process tick work without the bus and serial I/O (``loop``: :mod:`benchmarks.loop_workload`;
+``--parts`` adds the median and p99 of each of its steps as ``tick_parts_us``). The drives'
+``tick()`` + ``poll()`` (python-can, five sends and about nine receives per cycle) are not in
+it: ``benchmarks.bridge`` measures them (``tick_poll_us_*``).
 ``swap_overruns`` (overruns while a weight swap runs every second) and
 ``learner_update_ms_median`` (one FTRL update of a 100-pair pool) need the learner:
 ``main(swap=..., learner_update=...)`` takes them as callables; without them they are null.
@@ -30,6 +48,7 @@ import json
 import logging
 import math
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -137,7 +156,14 @@ def ccminn_tick() -> Tick:
     return _model_tick(scripted)
 
 
-WORKLOADS: dict[str, TickFactory] = {"mlp": mlp_tick, "ccminn": ccminn_tick}
+def loop_tick(time_parts: bool = False) -> Tick:
+    """The control loop's in-process tick work (:class:`benchmarks.loop_workload.LoopWorkload`)."""
+    from benchmarks.loop_workload import LoopWorkload
+
+    return LoopWorkload(time_parts=time_parts)
+
+
+WORKLOADS: dict[str, TickFactory] = {"mlp": mlp_tick, "ccminn": ccminn_tick, "loop": loop_tick}
 
 
 # --- the project's loop -----------------------------------------------------------------------
@@ -165,6 +191,55 @@ class LoopTally:
         return {"ticks": self.ticks, "skipped": self.skipped, "lateness": self.lateness.summary()}
 
 
+@dataclass
+class TickMeter:
+    """Per-tick CPU time (us), context switches and the wall time of unswitched ticks (us)."""
+
+    cpu: LatencyHistogram = field(default_factory=LatencyHistogram)
+    wall_unswitched: LatencyHistogram = field(default_factory=LatencyHistogram)
+    switched: int = 0
+    ticks: int = 0
+
+    def wrap(self, tick: Tick) -> Tick:
+        """``tick`` measured: thread CPU time, and whether the thread was switched out."""
+        tc = time.thread_time_ns
+        tw = time.perf_counter_ns
+        usage = resource.getrusage
+        who = resource.RUSAGE_THREAD
+
+        def metered(k: int, t: float) -> None:
+            r0 = usage(who)
+            c0 = tc()
+            w0 = tw()
+            tick(k, t)
+            w1 = tw()
+            c1 = tc()
+            r1 = usage(who)
+            self.ticks += 1
+            self.cpu.record_us((c1 - c0) * 1e-3)
+            if r1.ru_nivcsw != r0.ru_nivcsw or r1.ru_nvcsw != r0.ru_nvcsw:
+                self.switched += 1
+            else:
+                self.wall_unswitched.record_us((w1 - w0) * 1e-3)
+
+        return metered
+
+    def figures(self) -> dict[str, Any]:
+        """The JSON keys (None when nothing was measured)."""
+        cpu, un = self.cpu, self.wall_unswitched
+        return {"tick_cpu_us_median": cpu.percentile(50) if cpu.count else None,
+                "tick_cpu_us_p99": cpu.percentile(99) if cpu.count else None,
+                "tick_switched_ticks": self.switched, "tick_metered_ticks": self.ticks,
+                "tick_compute_us_p99_unswitched": un.percentile(99) if un.count else None}
+
+
+def _autograd_off() -> None:
+    """In the calling thread (grad mode is per thread), as ``ControlLoop.run`` does."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_grad_enabled(False)
+
+
 @dataclass(frozen=True)
 class RtOptions:
     """Real-time measures both loops ask for (priority 0: none)."""
@@ -184,18 +259,21 @@ def _prefixed(between: Callable[[int], object], tick: Tick) -> Tick:
 def run_project_chunk(tick: Tick, rate_hz: float, seconds: float, tally: LoopTally,
                       rt: RtOptions, spin_s: float, warn: bool = True,
                       between: Callable[[int], object] | None = None,
-                      warmup: int = WARMUP_TICKS) -> RealtimeReport | None:
+                      warmup: int = WARMUP_TICKS,
+                      meter: TickMeter | None = None) -> RealtimeReport | None:
     """Run the timer with ``tick`` for ``seconds`` in a fresh loop thread; add to ``tally``.
 
     The thread first calls ``tick`` ``warmup`` times untimed (caches and scripted graphs warm).
     ``between(k)``, when given, runs at the start of tick k inside the measured work (the place
-    where the loop adopts a new weights version). Returns the thread's real-time report.
+    where the loop adopts a new weights version). ``meter``, when given, measures each tick's
+    CPU time and context switches. Returns the thread's real-time report.
     """
     result: dict[str, Any] = {}
 
     def body() -> None:
         try:
             report = None
+            _autograd_off()
             if rt.priority > 0 or rt.cpu is not None:
                 report = realtime_setup(cpu=rt.cpu, priority=max(rt.priority, 1),
                                         sched_fifo=rt.priority > 0, lock_memory=rt.priority > 0,
@@ -205,7 +283,8 @@ def run_project_chunk(tick: Tick, rate_hz: float, seconds: float, tally: LoopTal
             timer = CyclicTimer(rate_hz, RealClock(spin_s), spin_s=spin_s,
                                 lateness=tally.lateness, compute=tally.compute)
             n = max(1, round(seconds * rate_hz))
-            work = tick if between is None else _prefixed(between, tick)
+            measured = tick if meter is None else meter.wrap(tick)
+            work = measured if between is None else _prefixed(between, measured)
             with GcPause() as gcp:
                 timer.run(work, n_ticks=n, gap=gcp.gap)
             tally.ticks += timer.ticks
@@ -227,10 +306,17 @@ def back_to_back_us(tick: Tick, calls: int = 2000) -> np.ndarray:
     """Wall time in us of ``calls`` calls of ``tick`` in a row (caches warm), this thread."""
     out = np.empty(calls)
     clock = time.perf_counter
-    for k in range(calls):
-        t0 = clock()
-        tick(k, 0.0)
-        out[k] = clock() - t0
+    torch = sys.modules.get("torch")
+    was = torch.is_grad_enabled() if torch is not None else False
+    _autograd_off()
+    try:
+        for k in range(calls):
+            t0 = clock()
+            tick(k, 0.0)
+            out[k] = clock() - t0
+    finally:
+        if torch is not None:
+            torch.set_grad_enabled(was)
     return out * 1e6
 
 
@@ -325,6 +411,7 @@ def measure_rates(tick: Tick, seconds: float, chunk_s: float, rt: RtOptions, spi
     rt_project: RealtimeReport | None = None
     rt_c: dict[str, Any] | None = None
     compute = LatencyHistogram()
+    meter = TickMeter()
     first = True
     for rate in RATES_HZ:
         proj, ref = LoopTally(compute=compute), LoopTally()
@@ -333,13 +420,14 @@ def measure_rates(tick: Tick, seconds: float, chunk_s: float, rt: RtOptions, spi
             order = ("p", "c") if r % 2 == 0 else ("c", "p")
             for which in order:
                 if which == "p":
-                    rep = run_project_chunk(tick, rate, chunk, proj, rt, spin_s, warn=first)
+                    rep = run_project_chunk(tick, rate, chunk, proj, rt, spin_s, warn=first,
+                                            meter=meter)
                     first = False
                     rt_project = rt_project or rep
                 elif exe is not None:
                     rt_c = run_reference_chunk(exe, rate, chunk, ref, rt)
-    return {"tallies": tallies, "compute": compute, "rounds": rounds, "chunk_s": chunk,
-            "rt_project": rt_project, "rt_c": rt_c}
+    return {"tallies": tallies, "compute": compute, "meter": meter, "rounds": rounds,
+            "chunk_s": chunk, "rt_project": rt_project, "rt_c": rt_c}
 
 
 def _fmt(v: float | None, digits: int = 1) -> str:
@@ -356,7 +444,10 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
                    help="run time of each loop at each rate, s (default 20)")
     p.add_argument("--chunk", type=float, default=2.5,
                    help="length of one alternation chunk, s (default 2.5)")
-    p.add_argument("--workload", choices=sorted(WORKLOADS), default="ccminn")
+    p.add_argument("--workload", choices=sorted(WORKLOADS), default="loop",
+                   help="tick content (default loop: the control loop's in-process work)")
+    p.add_argument("--parts", action="store_true",
+                   help="time each step of the loop workload (tick_parts_us)")
     p.add_argument("--cpu", type=int, default=None, help="pin both loops to this CPU")
     p.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority (1..99)")
     p.add_argument("--no-rt", action="store_true", help="ask for no real-time measures")
@@ -376,10 +467,31 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
     rt = RtOptions(priority=0 if args.no_rt else args.priority, cpu=args.cpu)
     spin_s = args.spin_us * 1e-6
 
-    factory = tick_factory or WORKLOADS[args.workload]
-    tick = factory()
+    if args.parts and (tick_factory is not None or args.workload != "loop"):
+        p.error("--parts needs --workload loop")
+    if tick_factory is not None:
+        tick = tick_factory()
+    elif args.workload == "loop":
+        tick = loop_tick(time_parts=args.parts)
+    else:
+        tick = WORKLOADS[args.workload]()
+    try:
+        return _run(args, tick, tick_factory, swap, learner_update, rt, spin_s)
+    finally:
+        close = getattr(tick, "close", None)
+        if close is not None:
+            close()
+
+
+def _run(args: Any, tick: Tick, tick_factory: TickFactory | None,
+         swap: Callable[[], object] | None, learner_update: Callable[[], object] | None,
+         rt: RtOptions, spin_s: float) -> int:
     load_before = os.getloadavg()
     hot = back_to_back_us(tick)
+    parts_of = getattr(tick, "parts", None)
+    if parts_of is not None:  # the parts of the paced ticks only
+        for h in parts_of.values():
+            h.reset()
     notes: dict[str, str] = {}
     compiler = find_compiler()
     with tempfile.TemporaryDirectory(prefix="tdcr-loop-bench-") as tmp:
@@ -400,6 +512,7 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
                   for r, loops in m["tallies"].items()},
         "tick_compute_us_median": compute.percentile(50),
         "tick_compute_us_p99": compute.percentile(99),
+        **m["meter"].figures(),
         # context: the same tick called back to back (warm caches), and the machine's load
         "tick_back_to_back_us_median": float(np.median(hot)),
         "tick_back_to_back_us_p99": float(np.percentile(hot, 99)),
@@ -426,6 +539,9 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
     out["details"] = {r: {k: t.details() for k, t in loops.items()}
                       for r, loops in m["tallies"].items()}
     out["tick_compute"] = compute.summary()
+    summary = getattr(tick, "parts_summary", None)
+    if summary is not None and summary() is not None:
+        out["tick_parts_us"] = summary()
     out["goals"] = {"lateness_p99_ratio_max": GOAL_P99_RATIO,
                     "tick_compute_us_p99_max": GOAL_TICK_P99_US, "swap_overruns": 0,
                     "learner_update_ms_median_max": GOAL_LEARNER_MS}
@@ -449,11 +565,20 @@ def _rows(out: dict[str, Any]) -> list[tuple[str, str, str, str]]:
             rows.append((f"{rate} Hz {key}", _fmt(proj[key], digits),
                          f"C {_fmt(ref[key], digits)}"
                          + (f" (goal <= {GOAL_P99_RATIO:g}x)" if ok else ""), ok))
-    for key in ("tick_compute_us_median", "tick_compute_us_p99", "tick_back_to_back_us_median",
-                "tick_back_to_back_us_p99"):
+    for key in ("tick_compute_us_median", "tick_compute_us_p99", "tick_cpu_us_median",
+                "tick_cpu_us_p99", "tick_compute_us_p99_unswitched",
+                "tick_back_to_back_us_median", "tick_back_to_back_us_p99"):
         goal = key == "tick_compute_us_p99"
         ok = ("yes" if out[key] < GOAL_TICK_P99_US else "NO") if goal else ""
         rows.append((key, _fmt(out[key]), f"< {GOAL_TICK_P99_US:g}" if goal else "", ok))
+    rows.append(("tick_switched_ticks (thread switched out)",
+                 f"{out['tick_switched_ticks']} of {out['tick_metered_ticks']}", "", ""))
+    for name, fig in (out.get("tick_parts_us") or {}).items():
+        rows.append((f"  part {name} median / p99", f"{fig['us_median']:.1f} / "
+                     f"{fig['us_p99']:.1f}", "", ""))
+    la, lb = out["load_avg_before"][0], out["load_avg_after"][0]
+    rows.append(("load average (1 min) before / after", f"{la:.2f} / {lb:.2f}",
+                 "> 2 on 2 vCPUs: other load in every figure", ""))
     sw = out["swap_overruns"]
     rows.append(("swap_overruns", "n/a" if sw is None else str(sw), "0",
                  "" if sw is None else ("yes" if sw == 0 else "NO")))

@@ -21,12 +21,17 @@ import logging
 import math
 import os
 import resource
+import sys
 import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from typing import Any
 
-__all__ = ["MCL_CURRENT", "MCL_FUTURE", "GcPause", "RealtimeReport", "realtime_setup"]
+__all__ = ["GIL_SWITCH_INTERVAL_S", "MCL_CURRENT", "MCL_FUTURE", "GcPause", "RealtimeReport",
+           "realtime_setup"]
+
+#: GIL switch interval of a process that runs a control loop (s); CPython's default is 5 ms
+GIL_SWITCH_INTERVAL_S = 1e-4
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +146,13 @@ def _set_affinity(cpus: frozenset[int]) -> tuple[str | None, tuple[int, ...] | N
 
 def realtime_setup(cpu: int | Iterable[int] | None = None, priority: int = 50, *,
                    sched_fifo: bool = True, lock_memory: bool = True,
-                   warn: bool = True) -> RealtimeReport:
+                   warn: bool = True,
+                   switch_interval_s: float | None = GIL_SWITCH_INTERVAL_S) -> RealtimeReport:
     """Apply SCHED_FIFO at ``priority``, mlockall and (when ``cpu`` is given) CPU affinity.
+
+    ``switch_interval_s`` sets the interpreter's GIL switch interval for the process (None:
+    leave it): a loop thread that wakes while another thread (the run-log writer, the live
+    view) holds the GIL waits up to this long for it, 5 ms by default in CPython.
 
     Never raises for a refused permission: each refusal becomes a warning (when ``warn``) and a
     line in the report's ``problems``. Raises ValueError for a priority outside the SCHED_FIFO
@@ -150,6 +160,8 @@ def realtime_setup(cpu: int | Iterable[int] | None = None, priority: int = 50, *
     """
     prio = _check_priority(priority)
     cpus = _check_cpus(cpu)
+    if switch_interval_s is not None:
+        sys.setswitchinterval(switch_interval_s)
     problems: list[str] = []
     fifo_ok = False
     if sched_fifo:

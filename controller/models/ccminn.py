@@ -110,6 +110,8 @@ class CCMINN(FlatModule):
     """CCMINN for a robot of backbone length ``s_mm`` and tendon radius ``D_mm``."""
 
     architecture = ARCHITECTURE
+    # geometry is fixed per model: constants fold into the scripted graph (the scalar cubic)
+    __constants__ = ["s_mm", "D_mm"]  # noqa: RUF012 - torch reads this name
 
     def __init__(self, s_mm: float, D_mm: float, hidden: int = HIDDEN, seed: int = 0) -> None:
         if not (s_mm > 0 and D_mm > 0 and D_mm < s_mm):
@@ -121,6 +123,10 @@ class CCMINN(FlatModule):
         self.D_mm = float(D_mm)
         self.hidden = int(hidden)
         self.register_buffer("x_map", x_map(self.s_mm), persistent=False)
+        # the batch-1 inference path: (out, in) views of the weights for addmv, and constants
+        for name in ("fe1_w", "fe2_w", "nlip_w", "lip_w", "out1_w", "out2_w"):
+            self.register_transposed_view(name)
+        self.register_buffer("ones_out", torch.ones(OUT), persistent=False)
         self.reset_parameters(seed)
 
     def reset_parameters(self, seed: int) -> None:
@@ -133,8 +139,12 @@ class CCMINN(FlatModule):
     def forward(self, tip: torch.Tensor) -> torch.Tensor:
         """Cable lengths (B, 4) in mm for desired tips (B, 2) x, y in mm."""
         if tip.size(0) == 1:  # the loop's case: scalar cubic, see cc_factor_scalar
-            xy: list[float] = tip[0].tolist()
-            kv = cc_factor_scalar(xy[0], xy[1], self.s_mm, self.D_mm)
+            xy: list[list[float]] = tip.tolist()
+            x = xy[0][0]
+            y = xy[0][1]
+            kv = cc_factor_scalar(x, y, self.s_mm, self.D_mm)
+            if not torch.is_grad_enabled():
+                return self._infer_one(x, y, kv)
             k = torch.full((1, 1), kv, dtype=tip.dtype)
         else:
             k = cc_factor_t(tip[:, 0], tip[:, 1], self.s_mm, self.D_mm).unsqueeze(1)
@@ -145,6 +155,30 @@ class CCMINN(FlatModule):
         o = torch.addmm(self.out1_b, g, self.out1_w)
         # s * (o W + b) in one op
         return torch.addmm(self.out2_b, o, self.out2_w, beta=self.s_mm, alpha=self.s_mm)
+
+    def _infer_one(self, x: float, y: float, k: float) -> torch.Tensor:
+        """The batch-1 forward without autograd, (1, 4) mm: the same maths as ``forward``.
+
+        On tensors this small every dispatched op costs about a microsecond whatever its size,
+        so this path has as few as it can: 1-D vectors and ``addmv`` on transposed views of
+        the weights (bias and product in one op, no broadcast copy), k as addmv's ``alpha``
+        (a Python scalar in a tensor op would cost a wrapped-number tensor), in-place
+        activations and sums (no autograd here), the ``+ 1`` as a tensor: 16 dispatched ops
+        (``tolist`` included) where the general batch-1 path has 18, and 21 once the profiling
+        executor has split three of its ``addmm`` into ``mm`` + ``add``.
+        """
+        xs = x / self.s_mm
+        ys = y / self.s_mm
+        X = torch.tensor([-xs, -ys, xs, ys], dtype=torch.float32)
+        h = torch.addmv(self.fe1_b, self.fe1_w_t, X).tanh_()
+        J = torch.addmv(self.fe2_b, self.fe2_w_t, h).tanh_()
+        # eq. (8) in units of s: tanh(k W1 J) + tanh(W2 J) - W2 J + 1 (beta=0: no bias term)
+        a = torch.addmv(self.ones_out, self.nlip_w_t, J, beta=0.0, alpha=k).tanh_()
+        b = torch.mv(self.lip_w_t, J)
+        g = torch.tanh(b).sub_(b).add_(a).add_(self.ones_out)
+        o = torch.addmv(self.out1_b, self.out1_w_t, g)
+        return torch.addmv(self.out2_b, self.out2_w_t, o, beta=self.s_mm,
+                           alpha=self.s_mm).unsqueeze(0)
 
 
 def set_cc_identity(model: CCMINN, alpha: float = 0.1) -> None:

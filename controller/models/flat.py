@@ -45,7 +45,7 @@ class FlatModule(nn.Module):
     """
 
     architecture = "flat"
-    __jit_ignored_attributes__ = ["layout"]  # noqa: RUF012 - torch reads this name
+    __jit_ignored_attributes__ = ["layout", "_views"]  # noqa: RUF012 - torch reads this name
 
     def __init__(self, layout: Layout) -> None:
         super().__init__()
@@ -56,6 +56,7 @@ class FlatModule(nn.Module):
             (str(n), tuple(int(d) for d in shape)) for n, shape in layout]
         flat = torch.zeros(layout_size(self.layout), dtype=torch.float32)
         self.register_buffer("flat", flat)
+        self._views: list[tuple[str, str]] = []  # (view buffer, parameter) pairs
         offset = 0
         for name, shape in self.layout:
             k = math.prod(shape)
@@ -88,8 +89,23 @@ class FlatModule(nn.Module):
             offset += k
         return out
 
+    def register_transposed_view(self, name: str) -> str:
+        """Register ``name + "_t"``, the (out, in) transposed view of parameter ``name``.
+
+        A non-persistent buffer sharing ``flat``'s memory (no copy, not saved), so a copy into
+        the flat buffer reaches it too; used by inference paths that call ``addmv``. Returns
+        the buffer's name.
+        """
+        p = getattr(self, name)
+        if p.ndim != 2:
+            raise ValueError(f"parameter {name!r} has shape {tuple(p.shape)}; needs 2-D")
+        view_name = f"{name}_t"
+        self.register_buffer(view_name, p.detach().t(), persistent=False)
+        self._views.append((view_name, name))
+        return view_name
+
     def check_aliasing(self) -> None:
-        """Raise RuntimeError unless every parameter still lives inside ``flat``.
+        """Raise RuntimeError unless every parameter (and view) still lives inside ``flat``.
 
         ``.to()``, ``.double()`` or ``load_state_dict(assign=True)`` would silently break it.
         """
@@ -100,6 +116,10 @@ class FlatModule(nn.Module):
             if p.data_ptr() != base + 4 * offset or p.dtype != torch.float32:
                 raise RuntimeError(f"parameter {name!r} no longer aliases the flat buffer")
             offset += math.prod(shape)
+        for view_name, name in self._views:
+            v = getattr(self, view_name)
+            if v.data_ptr() != getattr(self, name).data_ptr() or v.dtype != torch.float32:
+                raise RuntimeError(f"view {view_name!r} no longer aliases the flat buffer")
 
 
 def _as_vector(module: nn.Module, vec: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -155,6 +175,13 @@ def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
     objects) with ``module``, whose parameters are set to ``requires_grad=False``: export a
     module that is not being trained (the learner trains its own copy). Returns the scripted
     module in eval mode; raises RuntimeError if aliasing was lost.
+
+    The warm-up runs under ``torch.no_grad()``, so it compiles the path the loop takes (CCMINN's
+    batch-1 inference path). Executor: TorchScript's default (profiling executor, optimisation
+    on), deliberately: the legacy executor (``torch._C._jit_set_profiling_executor(False)``,
+    process-wide) and no optimisation (``torch.jit.optimized_execution(False)``) measured no
+    better within this VM's noise, and the optimisation switch is per thread, so setting it here
+    would not reach the loop thread anyway.
     """
     module.eval()
     for p in module.parameters():
@@ -166,6 +193,10 @@ def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
         scripted = torch.jit.script(module)
     if scripted.flat.data_ptr() != module.flat.data_ptr():  # pragma: no cover - torch guarantee
         raise RuntimeError("scripting copied the flat buffer; hot swap would not reach it")
+    for view_name, _ in getattr(module, "_views", ()):
+        if getattr(scripted, view_name).data_ptr() != getattr(module, view_name).data_ptr():
+            raise RuntimeError(f"scripting copied the view {view_name!r}; hot swap would not "
+                               "reach it")  # pragma: no cover - torch guarantee
     with torch.no_grad():
         for _ in range(max(int(warmup), 2)):
             scripted(example)
