@@ -165,6 +165,9 @@ class ControlLoop:
         self._tip_in_np = self._tip_in.numpy()
         self._cmd = np.empty(4)
         self._zero_plus_s = self.zero_mm + self.s
+        self._zs = tuple(float(v) for v in self._zero_plus_s)
+        # a scripted module's forward skips nn.Module.__call__ (measured 175 against 196 us)
+        self._forward = getattr(model, "forward", model)
         self._lengths_now = np.empty(4)
         self._p_B = np.empty(3)
         self._rec = TickRecord()
@@ -357,10 +360,14 @@ class ControlLoop:
             return
         self._tip_in_np[0, 0] = x
         self._tip_in_np[0, 1] = y
-        lengths = self.model(self._tip_in)
-        out = lengths.numpy()[0]
-        # module position p = zero - (l - s): + pulls the tendon in
-        np.subtract(self._zero_plus_s, out, out=self._cmd)
+        l0, l1, l2, l3 = self._forward(self._tip_in).tolist()[0]
+        # module position p = zero - (l - s): + pulls the tendon in; four Python floats cost
+        # less than a numpy view and a ufunc call (measured 20 against 52 us, cold)
+        zs, cmd = self._zs, self._cmd
+        cmd[0] = zs[0] - l0
+        cmd[1] = zs[1] - l1
+        cmd[2] = zs[2] - l2
+        cmd[3] = zs[3] - l3
         if self.corrector is None:
             self.safety.apply(self._cmd)
             return
