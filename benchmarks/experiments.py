@@ -31,12 +31,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="folder for the sessions, report and figures")
     p.add_argument("--repeats", type=int, default=SuiteOptions.repeats)
     p.add_argument("--jobs", type=int, default=SuiteOptions.jobs)
+    p.add_argument("--closed-loop-repeats", type=int, default=SuiteOptions.closed_loop_repeats)
     p.add_argument("--loop-period-s", type=float, default=SuiteOptions.loop_period_s)
     p.add_argument("--trajectories", default=",".join(TRAJECTORIES))
     args = p.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="tdcr-experiments-"))
     opts = SuiteOptions(repeats=args.repeats, jobs=args.jobs, loop_period_s=args.loop_period_s,
-                        closed_loop_repeats=args.repeats,
+                        closed_loop_repeats=args.closed_loop_repeats,
                         trajectories=tuple(args.trajectories.split(",")))
     results = run_and_report(["all"], out, opts)
     checked = goals(results)

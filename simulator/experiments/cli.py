@@ -53,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"sessions run at once (default {d.jobs})")
     p.add_argument("--loop-period-s", type=float, default=d.loop_period_s,
                    help=f"time per trajectory loop (default {d.loop_period_s:g} s)")
+    p.add_argument("--closed-loop-repeats", type=int, default=d.closed_loop_repeats,
+                   help="repeats of the closed-loop sessions (default "
+                        f"{d.closed_loop_repeats}; at most --repeats)")
     p.add_argument("--max-loops", type=int, default=d.max_loops,
                    help=f"learning loops at most (default {d.max_loops})")
     p.add_argument("--trajectories", default=",".join(d.trajectories),
@@ -64,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         names = resolve_names(args.names)
         opts = SuiteOptions(repeats=args.repeats, jobs=args.jobs,
                             loop_period_s=args.loop_period_s, max_loops=args.max_loops,
-                            closed_loop_repeats=args.repeats,
+                            closed_loop_repeats=args.closed_loop_repeats,
                             trajectories=tuple(t.strip() for t in args.trajectories.split(",")))
     except ValueError as exc:
         print(f"tdcr experiment: {exc}", file=sys.stderr)

@@ -66,7 +66,7 @@ class SuiteOptions:
     fnn_loops: int = 3  # the paper's FNN learning loops (its Table 2: first and third)
     loop_period_s: float = 10.0
     closed_loop_loops: int = 2  # the first lets the correction settle; the last is reported
-    closed_loop_repeats: int = 3
+    closed_loop_repeats: int = 1  # beyond the paper: one run per trajectory and condition
     trajectories: tuple[str, ...] = TRAJECTORIES
     jobs: int = 2
 
