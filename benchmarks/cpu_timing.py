@@ -30,13 +30,14 @@ class no_gc:
             gc.enable()
 
 
-def per_call_wall_cpu_us(fn: Callable[[], object], calls: int) -> tuple[np.ndarray, np.ndarray]:
-    """Wall and thread-CPU time of each of ``calls`` back-to-back calls, in us."""
+def _timed(fn: Callable[[], object], calls: int, gap_s: float) -> tuple[np.ndarray, np.ndarray]:
     wall = np.empty(calls)
     cpu = np.empty(calls)
     tw = time.perf_counter_ns
     tc = time.thread_time_ns
     for i in range(calls):
+        if gap_s:
+            time.sleep(gap_s)
         c0 = tc()
         w0 = tw()
         fn()
@@ -45,6 +46,11 @@ def per_call_wall_cpu_us(fn: Callable[[], object], calls: int) -> tuple[np.ndarr
         wall[i] = w1 - w0
         cpu[i] = c1 - c0
     return wall * 1e-3, cpu * 1e-3
+
+
+def per_call_wall_cpu_us(fn: Callable[[], object], calls: int) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and thread-CPU time of each of ``calls`` back-to-back calls, in us."""
+    return _timed(fn, calls, 0.0)
 
 
 def after_gap_us(fn: Callable[[], object], calls: int, gap_s: float = 0.004
@@ -52,17 +58,4 @@ def after_gap_us(fn: Callable[[], object], calls: int, gap_s: float = 0.004
     """Wall and thread-CPU time (us) of ``calls`` calls, each after sleeping ``gap_s`` (s)."""
     if not gap_s > 0.0:
         raise ValueError(f"gap_s must be > 0 s, got {gap_s!r}")
-    wall = np.empty(calls)
-    cpu = np.empty(calls)
-    tw = time.perf_counter_ns
-    tc = time.thread_time_ns
-    for i in range(calls):
-        time.sleep(gap_s)
-        c0 = tc()
-        w0 = tw()
-        fn()
-        w1 = tw()
-        c1 = tc()
-        wall[i] = w1 - w0
-        cpu[i] = c1 - c0
-    return wall * 1e-3, cpu * 1e-3
+    return _timed(fn, calls, gap_s)

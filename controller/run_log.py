@@ -34,12 +34,11 @@ from __future__ import annotations
 
 import math
 import os
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
+from controller.file_writer import BackgroundFileWriter
 from controller.modes import Mode
 
 __all__ = [
@@ -98,45 +97,28 @@ class TickRecord:
         r[22] = lateness_us
 
 
-class RunLog:
+class RunLog(BackgroundFileWriter):
     """CSV run log fed through a lock-free ring by the loop thread, written by its own thread.
 
     The file must not exist (one file per run). ``capacity`` is the ring size in rows. One
     thread (the loop's) may call :meth:`put`; the ring is single-producer, single-consumer.
     """
 
+    what = "run log"
+    error_type = RunLogError
+
     def __init__(self, path: str | Path, capacity: int = DEFAULT_CAPACITY, *,
                  write_interval_s: float = 0.25, fsync_interval_s: float = 0.5) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-            raise RunLogError(f"capacity = {capacity!r}: expected a whole number >= 1")
-        if not (0 < write_interval_s <= fsync_interval_s <= 1.0):
-            raise RunLogError(f"need 0 < write_interval_s ({write_interval_s}) <= "
-                              f"fsync_interval_s ({fsync_interval_s}) <= 1 s")
-        self.path = Path(path)
-        try:
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            raise RunLogError(f"run log {self.path} already exists") from None
-        except OSError as exc:
-            raise RunLogError(f"cannot create run log {self.path}: {exc}") from None
-        self.capacity = capacity
-        self.write_interval_s = float(write_interval_s)
-        self.fsync_interval_s = float(fsync_interval_s)
+        self._open(path, capacity, write_interval_s, fsync_interval_s)
         self._ring = np.full((capacity, NCOLS), math.nan)
         self._slots = [self._ring[i] for i in range(capacity)]  # row views, made once
         self._head = 0  # rows put (written by the loop thread only)
         self._tail = 0  # rows drained (written by the writer thread only)
         self.dropped = 0  # rows refused because the ring was full
         self.written = 0  # rows in the file (os.write done)
-        self.fsyncs = 0
-        self.error: BaseException | None = None  # the writer's failure, if any
-        self._closed = False
-        self._stop = threading.Event()
-        self._wake = threading.Event()
         self._write_all((",".join(COLUMNS) + "\n").encode())
         os.fsync(self._fd)
-        self._thread = threading.Thread(target=self._run, name="run-log-writer", daemon=True)
-        self._thread.start()
+        self._start("run-log-writer")
 
     # ------------------------------------------------------------------ loop thread side
 
@@ -161,13 +143,7 @@ class RunLog:
 
     # ---------------------------------------------------------------- writer thread side
 
-    def _write_all(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-
-    def _drain(self) -> None:
+    def _drain(self, final: bool = False) -> None:
         head = self._head
         tail = self._tail
         if head == tail:
@@ -186,43 +162,6 @@ class RunLog:
             lines.append(_ROW_FMT % tuple(vals))
         self._write_all("".join(lines).encode())
         self.written += len(lines)
-
-    def _run(self) -> None:
-        last_sync = time.monotonic()
-        try:
-            while not self._stop.is_set():
-                self._wake.wait(self.write_interval_s)
-                self._wake.clear()
-                self._drain()
-                now = time.monotonic()
-                if now - last_sync >= self.fsync_interval_s - 1e-3:
-                    os.fsync(self._fd)
-                    self.fsyncs += 1
-                    last_sync = now
-            self._drain()
-            os.fsync(self._fd)
-            self.fsyncs += 1
-        except BaseException as exc:  # disk full, closed fd...: keep the loop running
-            self.error = exc
-
-    def close(self) -> None:
-        """Drain every row, fsync and close the file; raises RunLogError if writing failed."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        self._wake.set()
-        self._thread.join()
-        os.close(self._fd)
-        if self.error is not None:
-            raise RunLogError(f"run log {self.path}: writing failed: {self.error}") \
-                from self.error
-
-    def __enter__(self) -> RunLog:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def read_run_log(path: str | Path) -> dict[str, np.ndarray]:

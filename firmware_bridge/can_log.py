@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import bisect
 import io
-import os
 import struct
 import threading
 import time
@@ -39,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import can
+
+from controller.file_writer import BackgroundFileWriter
 
 __all__ = [
     "CHUNK",
@@ -78,33 +79,22 @@ def channel_name(interface: str, channel: str) -> str:
     return interface
 
 
-class CanLog:
+class CanLog(BackgroundFileWriter):
     """``can.log`` fed through a preallocated ring, written by its own thread.
 
     The file must not exist (one file per run). ``capacity`` is the ring size in frames;
     ``channel`` the name written on each line (:func:`channel_name`).
     """
 
+    what = "CAN log"
+    error_type = CanLogError
+
     def __init__(self, path: str | Path, channel: str = "can0", capacity: int = DEFAULT_CAPACITY,
                  *, write_interval_s: float = 0.25, fsync_interval_s: float = 0.5) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-            raise CanLogError(f"capacity = {capacity!r}: expected a whole number >= 1")
-        if not (0 < write_interval_s <= fsync_interval_s <= 1.0):
-            raise CanLogError(f"need 0 < write_interval_s ({write_interval_s}) <= "
-                              f"fsync_interval_s ({fsync_interval_s}) <= 1 s")
         if not channel or any(c.isspace() for c in channel):
             raise CanLogError(f"channel name {channel!r}: needs one word (e.g. can0)")
-        self.path = Path(path)
-        try:
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            raise CanLogError(f"CAN log {self.path} already exists") from None
-        except OSError as exc:
-            raise CanLogError(f"cannot create CAN log {self.path}: {exc}") from None
+        self._open(path, capacity, write_interval_s, fsync_interval_s)
         self.channel = channel
-        self.capacity = capacity
-        self.write_interval_s = float(write_interval_s)
-        self.fsync_interval_s = float(fsync_interval_s)
         self._buf = bytearray(capacity * _REC.size)
         self._lock = threading.Lock()
         self._head = 0  # frames put (under the lock)
@@ -113,16 +103,10 @@ class CanLog:
         self.written = 0  # frames in the file
         self.written_tx = 0
         self.written_rx = 0
-        self.fsyncs = 0
-        self.error: BaseException | None = None  # the writer's failure, if any
         self._held: list[tuple] = []  # drained, not yet written (newest HOLD_S), time order
         self._text = io.StringIO()
         self._writer = can.CanutilsLogWriter(self._text, channel=channel)
-        self._closed = False
-        self._stop = threading.Event()
-        self._wake = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="can-log-writer", daemon=True)
-        self._thread.start()
+        self._start("can-log-writer")
 
     # ------------------------------------------------------------------- producer side
 
@@ -175,12 +159,6 @@ class CanLog:
 
     # ------------------------------------------------------------------- writer side
 
-    def _write_all(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-
     def _drain(self, final: bool = False) -> None:
         """Move the ring into the held list, write what is older than HOLD_S (all: final)."""
         head, tail, cap, size = self._head, self._tail, self.capacity, _REC.size
@@ -216,43 +194,6 @@ class CanLog:
             self._write_all(text.encode())
             self.written = self.written_tx + self.written_rx
             time.sleep(0)  # let the loop thread have the GIL between chunks
-
-    def _run(self) -> None:
-        last_sync = time.monotonic()
-        try:
-            while not self._stop.is_set():
-                self._wake.wait(self.write_interval_s)
-                self._wake.clear()
-                self._drain()
-                now = time.monotonic()
-                if now - last_sync >= self.fsync_interval_s - 1e-3:
-                    os.fsync(self._fd)
-                    self.fsyncs += 1
-                    last_sync = now
-            self._drain(final=True)
-            os.fsync(self._fd)
-            self.fsyncs += 1
-        except BaseException as exc:  # disk full, closed fd...: keep the loop running
-            self.error = exc
-
-    def close(self) -> None:
-        """Drain every frame, fsync and close the file; raises CanLogError if writing failed."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        self._wake.set()
-        self._thread.join()
-        os.close(self._fd)
-        if self.error is not None:
-            raise CanLogError(f"CAN log {self.path}: writing failed: {self.error}") \
-                from self.error
-
-    def __enter__(self) -> CanLog:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class LoggedBus:
