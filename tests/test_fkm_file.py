@@ -7,21 +7,19 @@ import pickle
 import numpy as np
 import pytest
 
-from controller.kinematics import cable_lengths_from_angles, forward_tip
+from controller.kinematics import cable_lengths_from_angles
 from controller.models import make_inverse_model
 from controller.models.fkm import MLPForward
 from controller.models.fkm_file import FKM_ARCHITECTURE, FkmFileError, load_fkm, save_fkm
 from controller.weights import WeightsError, model_from_file, read_weights, save_weights
+from tests._fkm import cc_fitted_mlp
 
 S, D = 200.0, 8.0
 
 
 @pytest.fixture(scope="module")
 def fkm() -> MLPForward:
-    rng = np.random.default_rng(5)
-    theta, phi = rng.uniform(0.0, 1.0, 200), rng.uniform(-np.pi, np.pi, 200)
-    return MLPForward(S, hidden=10, epochs=5, seed=2).fit(
-        cable_lengths_from_angles(theta, phi, S, D), forward_tip(theta, phi, S))
+    return cc_fitted_mlp(200, hidden=10, epochs=5, seed=2, data_seed=5)
 
 
 def _probe() -> np.ndarray:

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from controller.kinematics import cable_lengths_from_angles, forward_tip
+from controller.kinematics import cable_lengths_from_angles
 from controller.models.fkm import MLPForward
+from tests._fkm import cc_fitted_mlp
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 
 S, D = 200.0, 8.0
@@ -17,10 +18,7 @@ S, D = 200.0, 8.0
 
 @pytest.fixture(scope="module")
 def fkm() -> MLPForward:
-    rng = np.random.default_rng(3)
-    theta, phi = rng.uniform(0.0, 1.0, 300), rng.uniform(-np.pi, np.pi, 300)
-    return MLPForward(S, hidden=12, epochs=15, seed=1).fit(
-        cable_lengths_from_angles(theta, phi, S, D), forward_tip(theta, phi, S))
+    return cc_fitted_mlp(300, hidden=12, epochs=15, seed=1, data_seed=3)
 
 
 def _predict64(m: MLPForward, lengths: np.ndarray) -> np.ndarray:
