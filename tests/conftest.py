@@ -37,4 +37,3 @@ def sim_bundle(tmp_path_factory) -> dict:
     proc = calibrate_on_sim(cwd, rig_path, "--skip-collection", "--train", "pretrain")
     assert proc.returncode == 0, proc.stderr[-3000:]
     return {"cwd": cwd, "rig_path": rig_path, "root": cwd / "calibrations"}
-
