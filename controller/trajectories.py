@@ -57,6 +57,8 @@ class Trajectory:
     points: np.ndarray
     loop_period_s: float = DEFAULT_LOOP_PERIOD_S
     _closed: np.ndarray = field(init=False, repr=False)
+    _xs: tuple[float, ...] = field(init=False, repr=False)  # the closed path as Python floats:
+    _ys: tuple[float, ...] = field(init=False, repr=False)  # per tick, cheaper than numpy rows
 
     def __post_init__(self) -> None:
         pts = np.array(self.points, dtype=float)  # own copy, never a view of the caller's array
@@ -72,6 +74,8 @@ class Trajectory:
         object.__setattr__(self, "points", pts)
         object.__setattr__(self, "loop_period_s", float(self.loop_period_s))
         object.__setattr__(self, "_closed", closed)
+        object.__setattr__(self, "_xs", tuple(float(v) for v in closed[:, 0]))
+        object.__setattr__(self, "_ys", tuple(float(v) for v in closed[:, 1]))
 
     @property
     def n_points(self) -> int:
@@ -117,10 +121,10 @@ class Trajectory:
         f = u - k
         if out is None:
             out = np.empty(2)
-        a = self._closed[k]
-        b = self._closed[k + 1]
-        out[0] = a[0] + f * (b[0] - a[0])
-        out[1] = a[1] + f * (b[1] - a[1])
+        xs, ys = self._xs, self._ys
+        x0, y0 = xs[k], ys[k]
+        out[0] = x0 + f * (xs[k + 1] - x0)
+        out[1] = y0 + f * (ys[k + 1] - y0)
         return out
 
     def max_radius_mm(self) -> float:
