@@ -51,32 +51,19 @@ def run_on_sim(rig_path: str | Path, lockstep: bool = True) -> dict[str, Any]:
     from calibration.rig_io import RigIO
     from calibration.zeroing import zero_tendons
     from controller.rig_config import load_rig
-    from firmware_bridge.epos4 import Epos4Drives
-    from firmware_bridge.ndi.client import connect_from_rig
-    from firmware_bridge.transport import open_bus_from_url
-    from simulator.sim_process import SimProcess
+    from simulator.sim_process import SimProcess, rig_on_sim
 
     rig = load_rig(rig_path)
-    with SimProcess(*(["--lockstep"] if lockstep else []), "--rig", str(rig_path)) as sp:
-        bus = open_bus_from_url(sp.bus)
-        client = None
-        drives = Epos4Drives(bus, rig)
-        try:
-            drives.bring_up()
-            client, handle = connect_from_rig(rig, port=sp.pty)
-            io = RigIO(drives, client, rig, lockstep=lockstep, handle=handle)
-            wall0 = time.monotonic()
-            pre = run_preflight(io)
-            pre.raise_if_failed()
-            t_pre = io.robot_time_s
-            zero = zero_tendons(io)
-            reg = register(io, rig, zero.zero_mm)
-            wall = time.monotonic() - wall0
-        finally:
-            drives.shutdown()
-            if client is not None:
-                client.close()
-            bus.shutdown()
+    with SimProcess(*(["--lockstep"] if lockstep else []), "--rig", str(rig_path)) as sp, \
+            rig_on_sim(sp, rig, shutdown=True) as (drives, client, handle):
+        io = RigIO(drives, client, rig, lockstep=lockstep, handle=handle)
+        wall0 = time.monotonic()
+        pre = run_preflight(io)
+        pre.raise_if_failed()
+        t_pre = io.robot_time_s
+        zero = zero_tendons(io)
+        reg = register(io, rig, zero.zero_mm)
+        wall = time.monotonic() - wall0
     out: dict[str, Any] = truth_errors(rig, zero, reg)
     out.update({"preflight_s": t_pre, "zeroing_s": zero.duration_s,
                 "registration_s": reg.duration_s, "duration_s": io.robot_time_s,

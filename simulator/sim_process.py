@@ -28,6 +28,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -38,7 +39,7 @@ from simulator.ndi_emulator import NdiEmulator
 from simulator.rig_sim import SimulatedRig
 from simulator.tracker_model import TrackerFrame
 
-__all__ = ["FaultInjector", "SimBridge", "SimProcess", "main"]
+__all__ = ["FaultInjector", "SimBridge", "SimProcess", "main", "rig_on_sim"]
 
 
 class _LockedFrames:
@@ -271,6 +272,32 @@ class SimProcess(ChildService):
     def command(self, line: str, timeout_s: float = 10.0) -> str:
         """Send a fault-injection command (see ``FaultInjector``); returns its answer line."""
         return self.request(line, timeout_s)
+
+
+@contextlib.contextmanager
+def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Iterator[tuple]:
+    """(drives, tracker client, tool handle) on the running simulator ``sp``, the client side
+    over the real transports: the drives brought up and enabled, the tracker connected. On exit
+    the tracker is closed and the bus shut down; ``shutdown``: the drives are quick-stopped and
+    disabled first (otherwise the caller does it when it wants a clean stop)."""
+    from firmware_bridge.epos4 import Epos4Drives
+    from firmware_bridge.ndi.client import connect_from_rig
+    from firmware_bridge.transport import open_bus_from_url
+
+    bus = open_bus_from_url(sp.bus, rig.bus.bitrate)
+    client = None
+    drives = None
+    try:
+        drives = Epos4Drives(bus, rig)
+        drives.bring_up()
+        client, handle = connect_from_rig(rig, port=sp.pty)
+        yield drives, client, handle
+    finally:
+        if shutdown and drives is not None:
+            drives.shutdown()
+        if client is not None:
+            client.close()
+        bus.shutdown()
 
 
 if __name__ == "__main__":

@@ -17,11 +17,8 @@ from calibration.rig_io import RigIO
 from calibration.sim_check import truth_errors
 from calibration.zeroing import DEFAULT_PRETENSION_MM, zero_tendons
 from controller.rig_config import default_rig_path, load_rig
-from firmware_bridge.epos4 import Epos4Drives
-from firmware_bridge.ndi.client import connect_from_rig
-from firmware_bridge.transport import open_bus_from_url
 from simulator.plant import Plant
-from simulator.sim_process import SimProcess
+from simulator.sim_process import SimProcess, rig_on_sim
 
 HIDDEN = {
     "tendon_slack_mm = [0.0, 0.0, 0.0, 0.0]": "tendon_slack_mm = [0.8, -0.3, 0.5, 1.2]",
@@ -46,21 +43,9 @@ def _rig_file(tmp: Path, extra: dict[str, str] | None = None) -> Path:
 @contextlib.contextmanager
 def _rig_io(path: Path):
     rig = load_rig(path)
-    with SimProcess("--lockstep", "--rig", str(path)) as sp:
-        bus = open_bus_from_url(sp.bus)
-        client = None
-        drives = None
-        try:
-            drives = Epos4Drives(bus, rig)
-            drives.bring_up()
-            client, handle = connect_from_rig(rig, port=sp.pty)
-            yield rig, RigIO(drives, client, rig, lockstep=True, handle=handle)
-        finally:
-            if drives is not None:
-                drives.shutdown()
-            if client is not None:
-                client.close()
-            bus.shutdown()
+    with SimProcess("--lockstep", "--rig", str(path)) as sp, \
+            rig_on_sim(sp, rig, shutdown=True) as (drives, client, handle):
+        yield rig, RigIO(drives, client, rig, lockstep=True, handle=handle)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _sim import rig_up, start_run
+from _sim import start_run
 
 from calibration.pose_sweep import register
 from calibration.result import CalibrationResult
@@ -22,7 +22,7 @@ from calibration.rig_io import RigIO
 from calibration.zeroing import zero_tendons
 from controller.rig_config import load_rig
 from controller.run_log import read_run_log
-from simulator.sim_process import SimProcess
+from simulator.sim_process import SimProcess, rig_on_sim
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOP_S = 4.0  # short loops: the tests are about the framework, not accuracy
@@ -32,7 +32,7 @@ LOOP_S = 4.0  # short loops: the tests are about the framework, not accuracy
 def calibration_file(tmp_path_factory) -> Path:
     rig = load_rig()
     path = tmp_path_factory.mktemp("calib") / "calibration.json"
-    with SimProcess("--lockstep") as sp, rig_up(sp, rig) as (drives, client):
+    with SimProcess("--lockstep") as sp, rig_on_sim(sp, rig) as (drives, client, _):
         io = RigIO(drives, client, rig, lockstep=True)
         zero = zero_tendons(io)
         reg = register(io, rig, zero.zero_mm)
@@ -217,7 +217,7 @@ def test_non_finite_model_output_holds_then_stops(calibration_file, tmp_path):
             return out * float("nan") if self.moving > 2 * rig.loop.rate_hz else out
 
     calib = CalibrationResult.load(calibration_file, rig)
-    with SimProcess("--lockstep") as sp, rig_up(sp, rig) as (drives, client):
+    with SimProcess("--lockstep") as sp, rig_on_sim(sp, rig) as (drives, client, _):
         log = RunLog(tmp_path / "run_log.csv")
         loop = ControlLoop(rig, drives, client, TurnsNaN(), weights, calib.zero_mm,
                            Registration.from_calibration(calib.registration),

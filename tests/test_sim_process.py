@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _sim import rig_up
 
 from controller.rig_config import load_rig
-from simulator.sim_process import SimProcess
+from simulator.sim_process import SimProcess, rig_on_sim
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +33,7 @@ def _run(drives, client, targets, ticks, ramp_ticks=1):
 
 def test_lockstep_sim_follows_targets_and_tracks_the_tip(rig):
     with SimProcess("--lockstep") as sp:
-        with rig_up(sp, rig) as (drives, client):
+        with rig_on_sim(sp, rig) as (drives, client, _):
             assert drives.all_enabled
             zero = np.zeros(4)
             f0 = _run(drives, client, zero, 60)

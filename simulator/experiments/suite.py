@@ -59,26 +59,14 @@ def calibrate_once(rig: RigConfig, path: Path, rig_path: str | None = None) -> P
     from calibration.calibrate import zero_and_register
     from calibration.result import CalibrationResult
     from calibration.rig_io import RigIO
-    from firmware_bridge.epos4 import Epos4Drives
-    from firmware_bridge.ndi.client import connect_from_rig
-    from firmware_bridge.transport import open_bus_from_url
-    from simulator.sim_process import SimProcess
+    from simulator.sim_process import SimProcess, rig_on_sim
 
     args = ("--lockstep",) + (("--rig", rig_path) if rig_path else ())
-    with SimProcess(*args) as sp:
-        bus = open_bus_from_url(sp.bus, rig.bus.bitrate)
-        client = None
-        try:
-            drives = Epos4Drives(bus, rig)
-            drives.bring_up()
-            client, _ = connect_from_rig(rig, port=sp.pty)
-            zero, reg = zero_and_register(RigIO(drives, client, rig, lockstep=True), rig)
-            CalibrationResult.of(rig, zero, reg).save(path)
-            drives.shutdown()
-        finally:
-            if client is not None:
-                client.close()
-            bus.shutdown()
+    with SimProcess(*args) as sp, rig_on_sim(sp, rig) as (drives, client, handle):
+        io = RigIO(drives, client, rig, lockstep=True, handle=handle)
+        zero, reg = zero_and_register(io, rig)
+        CalibrationResult.of(rig, zero, reg).save(path)
+        drives.shutdown()
     return path
 
 
