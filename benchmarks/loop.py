@@ -26,8 +26,12 @@ processes share the caches), so the cost of a tick grows with the number of dist
 it runs more than with their size. The VM stalls vCPUs now and then, and other load shows in
 every figure (``load_avg_*`` is recorded): compare the two loops of one run.
 
-The loop thread runs with autograd off (``torch.set_grad_enabled(False)`` in that thread, as
-``ControlLoop.run`` holds ``torch.no_grad()``), so the model takes its inference path.
+The loop thread runs under ``torch.inference_mode()``, as ``ControlLoop.run`` does, so the model
+takes its inference path. Pre-warm, as the loop does it (``--prewarm-us``, default the rig's
+``loop.prewarm_us``; 0: off): the timer wakes that long before each deadline, calls the
+workload's ``prewarm()`` (the model once on the last input) and spins to the deadline, so the
+tick's model call finds its code in the caches; ``prewarm_us`` is in the JSON. The pre-warm is
+before the deadline, so it is not in ``tick_compute``; one that runs late shows in the lateness.
 
 The tick workload is pluggable: ``main(tick_factory=...)`` takes a callable returning
 ``tick(index, deadline_s)`` (with an optional ``close()``); the built-in ones are a scripted
@@ -44,6 +48,7 @@ it: ``benchmarks.bridge`` measures them (``tick_poll_us_*``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -121,6 +126,7 @@ def _model_tick(model: Any) -> Tick:
         out = model(inp)
         post(out.numpy()[0].astype(np.float64))
 
+    tick.prewarm = lambda: model(inp)  # type: ignore[attr-defined]  # see --prewarm-us
     return tick
 
 
@@ -234,10 +240,16 @@ class TickMeter:
 
 
 def _autograd_off() -> None:
-    """In the calling thread (grad mode is per thread), as ``ControlLoop.run`` does."""
+    """In the calling thread (grad mode is per thread)."""
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_grad_enabled(False)
+
+
+def _inference_mode() -> contextlib.AbstractContextManager:
+    """``torch.inference_mode()`` as ``ControlLoop.run`` holds it (a no-op without torch)."""
+    torch = sys.modules.get("torch")
+    return torch.inference_mode() if torch is not None else contextlib.nullcontext()
 
 
 @dataclass(frozen=True)
@@ -260,13 +272,16 @@ def run_project_chunk(tick: Tick, rate_hz: float, seconds: float, tally: LoopTal
                       rt: RtOptions, spin_s: float, warn: bool = True,
                       between: Callable[[int], object] | None = None,
                       warmup: int = WARMUP_TICKS,
-                      meter: TickMeter | None = None) -> RealtimeReport | None:
+                      meter: TickMeter | None = None,
+                      prewarm_s: float = 0.0) -> RealtimeReport | None:
     """Run the timer with ``tick`` for ``seconds`` in a fresh loop thread; add to ``tally``.
 
     The thread first calls ``tick`` ``warmup`` times untimed (caches and scripted graphs warm).
     ``between(k)``, when given, runs at the start of tick k inside the measured work (the place
     where the loop adopts a new weights version). ``meter``, when given, measures each tick's
-    CPU time and context switches. Returns the thread's real-time report.
+    CPU time and context switches. ``prewarm_s`` > 0: the timer wakes that long before each
+    deadline and calls ``tick.prewarm()`` (when the tick has one), as ``ControlLoop`` does with
+    ``loop.prewarm_us``. Returns the thread's real-time report.
     """
     result: dict[str, Any] = {}
 
@@ -278,15 +293,17 @@ def run_project_chunk(tick: Tick, rate_hz: float, seconds: float, tally: LoopTal
                 report = realtime_setup(cpu=rt.cpu, priority=max(rt.priority, 1),
                                         sched_fifo=rt.priority > 0, lock_memory=rt.priority > 0,
                                         warn=warn)
-            for k in range(warmup):
-                tick(k, 0.0)
-            timer = CyclicTimer(rate_hz, RealClock(spin_s), spin_s=spin_s,
-                                lateness=tally.lateness, compute=tally.compute)
-            n = max(1, round(seconds * rate_hz))
-            measured = tick if meter is None else meter.wrap(tick)
-            work = measured if between is None else _prefixed(between, measured)
-            with GcPause() as gcp:
-                timer.run(work, n_ticks=n, gap=gcp.gap)
+            with _inference_mode():
+                for k in range(warmup):
+                    tick(k, 0.0)
+                timer = CyclicTimer(rate_hz, RealClock(spin_s), spin_s=spin_s,
+                                    lateness=tally.lateness, compute=tally.compute,
+                                    prewarm=getattr(tick, "prewarm", None), prewarm_s=prewarm_s)
+                n = max(1, round(seconds * rate_hz))
+                measured = tick if meter is None else meter.wrap(tick)
+                work = measured if between is None else _prefixed(between, measured)
+                with GcPause() as gcp:
+                    timer.run(work, n_ticks=n, gap=gcp.gap)
             tally.ticks += timer.ticks
             tally.overruns += timer.overruns
             tally.skipped += timer.skipped
@@ -306,17 +323,11 @@ def back_to_back_us(tick: Tick, calls: int = 2000) -> np.ndarray:
     """Wall time in us of ``calls`` calls of ``tick`` in a row (caches warm), this thread."""
     out = np.empty(calls)
     clock = time.perf_counter
-    torch = sys.modules.get("torch")
-    was = torch.is_grad_enabled() if torch is not None else False
-    _autograd_off()
-    try:
+    with _inference_mode():
         for k in range(calls):
             t0 = clock()
             tick(k, 0.0)
             out[k] = clock() - t0
-    finally:
-        if torch is not None:
-            torch.set_grad_enabled(was)
     return out * 1e6
 
 
@@ -370,7 +381,7 @@ SWAP_TICK_OVERRUNS: list[int] = []  # overruns of the ticks right after a swap, 
 
 def measure_swap_overruns(tick: Tick, swap: Callable[[], object], rate_hz: float,
                           seconds: float, rt: RtOptions, spin_s: float,
-                          every_s: float = 1.0) -> int:
+                          every_s: float = 1.0, prewarm_s: float = 0.0) -> int:
     """Overruns of the project loop while ``swap()`` runs at the start of a tick every_s s."""
     every = max(1, round(every_s * rate_hz))
     tally = LoopTally()
@@ -384,7 +395,8 @@ def measure_swap_overruns(tick: Tick, swap: Callable[[], object], rate_hz: float
             attributed["before"] = tally.overruns
             swap()
 
-    run_project_chunk(tick, rate_hz, seconds, tally, rt, spin_s, warn=False, between=between)
+    run_project_chunk(tick, rate_hz, seconds, tally, rt, spin_s, warn=False, between=between,
+                      prewarm_s=prewarm_s)
     SWAP_TICK_OVERRUNS.append(attributed["n"])
     return tally.overruns
 
@@ -403,7 +415,7 @@ def measure_learner_update_ms(update: Callable[[], object], repeats: int = 10) -
 # --- the run ----------------------------------------------------------------------------------
 
 def measure_rates(tick: Tick, seconds: float, chunk_s: float, rt: RtOptions, spin_s: float,
-                  exe: Path | None) -> dict[str, Any]:
+                  exe: Path | None, prewarm_s: float = 0.0) -> dict[str, Any]:
     """Alternate project and C chunks per rate; returns tallies and real-time reports."""
     rounds = max(1, math.ceil(seconds / chunk_s - 1e-9))
     chunk = seconds / rounds
@@ -421,7 +433,7 @@ def measure_rates(tick: Tick, seconds: float, chunk_s: float, rt: RtOptions, spi
             for which in order:
                 if which == "p":
                     rep = run_project_chunk(tick, rate, chunk, proj, rt, spin_s, warn=first,
-                                            meter=meter)
+                                            meter=meter, prewarm_s=prewarm_s)
                     first = False
                     rt_project = rt_project or rep
                 elif exe is not None:
@@ -453,6 +465,9 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
     p.add_argument("--no-rt", action="store_true", help="ask for no real-time measures")
     p.add_argument("--spin-us", type=float, default=150.0,
                    help="the project loop spins this long before a deadline, us")
+    p.add_argument("--prewarm-us", type=float, default=None,
+                   help="wake this long before a deadline and call the model once, us "
+                        "(default: the rig's loop.prewarm_us; 0: off)")
     p.add_argument("--swap-seconds", type=float, default=10.0,
                    help="run time of the weight-swap run, s (when a swap hook is given)")
     args = p.parse_args(argv)
@@ -466,6 +481,12 @@ def main(argv: list[str] | None = None, *, tick_factory: TickFactory | None = No
         p.error("--spin-us must be in [0, 2000)")
     rt = RtOptions(priority=0 if args.no_rt else args.priority, cpu=args.cpu)
     spin_s = args.spin_us * 1e-6
+    if args.prewarm_us is None:
+        from controller.rig_config import load_rig
+
+        args.prewarm_us = load_rig().loop.prewarm_us
+    if not 0 <= args.prewarm_us < 2000:
+        p.error("--prewarm-us must be in [0, 2000)")
 
     if args.parts and (tick_factory is not None or args.workload != "loop"):
         p.error("--parts needs --workload loop")
@@ -500,14 +521,15 @@ def _run(args: Any, tick: Tick, tick_factory: TickFactory | None,
             notes["c_reference"] = "no C compiler (cc, gcc or $CC) found: C figures are null"
         else:
             exe = compile_reference(Path(tmp), compiler)
-        m = measure_rates(tick, args.seconds, args.chunk, rt, spin_s, exe)
+        m = measure_rates(tick, args.seconds, args.chunk, rt, spin_s, exe,
+                          prewarm_s=args.prewarm_us * 1e-6)
     compute: LatencyHistogram = m["compute"]
     out: dict[str, Any] = {
         "machine": machine_info(), "seconds_per_loop": args.seconds, "chunk_s": m["chunk_s"],
         "rounds": m["rounds"],
         "workload": args.workload if tick_factory is None else getattr(
             tick_factory, "__name__", "custom"),
-        "spin_us": args.spin_us, "compiler": compiler,
+        "spin_us": args.spin_us, "prewarm_us": args.prewarm_us, "compiler": compiler,
         "rates": {r: {k: t.figures() for k, t in loops.items()}
                   for r, loops in m["tallies"].items()},
         "tick_compute_us_median": compute.percentile(50),
@@ -520,7 +542,8 @@ def _run(args: Any, tick: Tick, tick_factory: TickFactory | None,
     }
     if swap is not None:
         out["swap_overruns"] = measure_swap_overruns(tick, swap, RATES_HZ[0], args.swap_seconds,
-                                                     rt, spin_s)
+                                                     rt, spin_s,
+                                                     prewarm_s=args.prewarm_us * 1e-6)
         out["swap_tick_overruns"] = SWAP_TICK_OVERRUNS[-1]
         notes["swap_overruns"] = ("all overruns of the run; swap_tick_overruns: those of the ticks "
                                   "right after a swap (a VM stall elsewhere is not the swap's)")

@@ -55,6 +55,7 @@ class LoopWorkload:
         self.s = s
         model = make_inverse_model("ccminn", s, D, seed=0)
         self.model = script_and_warm(model, torch.tensor([[42.0, -17.0]]), warmup=30)
+        self._forward = self.model.forward  # as ControlLoop calls it
         self.zero = np.full(4, 5.0)
         self.filter = TipFilter.from_rig(rig)
         self.registration = Registration.identity((0.0, 0.0, 0.0))
@@ -72,6 +73,7 @@ class LoopWorkload:
         self._tip_in_np = self._tip_in.numpy()
         self._cmd = np.empty(4)
         self._zero_plus_s = self.zero + s
+        self._zs = tuple(float(v) for v in self._zero_plus_s)
         self._p_B = np.empty(3)
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
         self._p_T = np.empty(3)
@@ -83,6 +85,10 @@ class LoopWorkload:
         self._rng = np.random.default_rng(0)
         self._noise = self._rng.normal(0.0, 0.25, (4096, 3))
         self.parts = {p: LatencyHistogram() for p in PARTS} if time_parts else None
+
+    def prewarm(self) -> None:
+        """The model once on the last input, result unused (``ControlLoop._prewarm``)."""
+        self._forward(self._tip_in)
 
     def close(self) -> None:
         """Stop the run log's writer and remove its folder."""
@@ -117,9 +123,13 @@ class LoopWorkload:
         if self.safety.check_desired(x, y):
             self._tip_in_np[0, 0] = x
             self._tip_in_np[0, 1] = y
-            lengths = self.model(self._tip_in)  # autograd is off in the loop thread
-            out = lengths.numpy()[0]
-            np.subtract(self._zero_plus_s, out, out=self._cmd)
+            # inference mode in the loop thread; four Python floats, as ControlLoop._command
+            l0, l1, l2, l3 = self._forward(self._tip_in).tolist()[0]
+            zs, cmd = self._zs, self._cmd
+            cmd[0] = zs[0] - l0
+            cmd[1] = zs[1] - l1
+            cmd[2] = zs[2] - l2
+            cmd[3] = zs[3] - l3
             t4 = clock()
             self.safety.apply(self._cmd)
         else:  # pragma: no cover - the circle lies inside the workspace

@@ -143,8 +143,15 @@ class ControlLoop:
         self.rate_hz = rig.loop.rate_hz
         self.cycle_s = 1.0 / self.rate_hz
         self.clock = LockstepClock() if lockstep else RealClock(spin_s=rig.loop.spin_us * 1e-6)
+        # preallocated tick buffers
+        self._xy = np.empty(2)
+        self._tip_in = torch.zeros((1, 2), dtype=torch.float32)
+        self._tip_in_np = self._tip_in.numpy()
+        # a scripted module's forward skips nn.Module.__call__ (measured 175 against 196 us)
+        self._forward = getattr(model, "forward", model)
         self.timer = CyclicTimer(self.rate_hz, self.clock, spin_s=rig.loop.spin_us * 1e-6,
-                                 skip_policy=rig.loop.skip_policy)
+                                 skip_policy=rig.loop.skip_policy, prewarm=self._prewarm,
+                                 prewarm_s=rig.loop.prewarm_us * 1e-6)
         self.filter = TipFilter.from_rig(rig)
         self.safety = SafetyFilter(rig, zero_mm=self.zero_mm,
                                    initial_mm=np.asarray(drives.position_mm, dtype=float))
@@ -159,15 +166,9 @@ class ControlLoop:
         self.result: RunResult | None = None
         self._stop: Stop | None = None
         self._stop_lock = threading.Lock()
-        # preallocated tick buffers
-        self._xy = np.empty(2)
-        self._tip_in = torch.zeros((1, 2), dtype=torch.float32)
-        self._tip_in_np = self._tip_in.numpy()
         self._cmd = np.empty(4)
         self._zero_plus_s = self.zero_mm + self.s
         self._zs = tuple(float(v) for v in self._zero_plus_s)
-        # a scripted module's forward skips nn.Module.__call__ (measured 175 against 196 us)
-        self._forward = getattr(model, "forward", model)
         self._lengths_now = np.empty(4)
         self._p_B = np.empty(3)
         self._rec = TickRecord()
@@ -188,7 +189,9 @@ class ControlLoop:
 
     def run(self) -> RunResult:
         """Run the trajectory for the configured loops, then ramp to straight and stop."""
-        with torch.no_grad():  # the loop never needs autograd; the caller's mode is restored
+        # the loop never needs autograd; inference mode also skips the version counters and
+        # view tracking (measured 182 against 203 us per model call after a sleep)
+        with torch.inference_mode():
             return self._run()
 
     def _run(self) -> RunResult:
@@ -299,6 +302,11 @@ class ControlLoop:
         return stop
 
     # ------------------------------------------------------------------ the tick's parts
+
+    def _prewarm(self) -> None:
+        """Before the deadline (real time): the model once on the last input, result unused,
+        so that the tick's call finds its code in the caches (``loop.prewarm_us``)."""
+        self._forward(self._tip_in)
 
     def _wait(self, k: int) -> float:
         """Wait for tick k; returns its lateness (us)."""

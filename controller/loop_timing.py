@@ -9,8 +9,18 @@ ends after the next tick's deadline. Then ``skip_policy``:
 * ``"catch_up"``: run the missed ticks back to back until the loop is on time again.
 
 Per tick the timer does float arithmetic and two histogram stores; it allocates nothing that
-outlives the tick. The loop's tick content is a callable given to :meth:`CyclicTimer.run` (or
-the caller brackets its own work with :meth:`CyclicTimer.wait` and :meth:`CyclicTimer.done`).
+outlives the tick.
+
+Pre-warm (``prewarm`` with ``prewarm_s``): on a real clock the wait wakes ``prewarm_s`` before
+the deadline instead of ``spin_s``, calls ``prewarm()`` and spins the rest. The loop passes its
+model's forward on the last input: on this kind of VM a tick's code is evicted from the caches
+while the thread sleeps, and the first call of the scripted model after a sleep costs five times
+a call made right after another (measured ~200 against ~37 us), so the call inside the tick is
+a warm one. The pre-warm's time is not in the tick's ``compute`` (it is before the deadline); a
+pre-warm that runs past the deadline shows as lateness. Lockstep clocks never pre-warm.
+
+The loop's tick content is a callable given to :meth:`CyclicTimer.run` (or the caller brackets
+its own work with :meth:`CyclicTimer.wait` and :meth:`CyclicTimer.done`).
 
 Re-exports :func:`realtime_setup`, :class:`RealtimeReport`, :class:`GcPause` and
 :class:`LatencyHistogram`, the other parts of the loop's timing.
@@ -54,7 +64,8 @@ class CyclicTimer:
 
     def __init__(self, rate_hz: float, clock: Clock, spin_s: float = DEFAULT_SPIN_S,
                  skip_policy: str = "skip", lateness: LatencyHistogram | None = None,
-                 compute: LatencyHistogram | None = None) -> None:
+                 compute: LatencyHistogram | None = None,
+                 prewarm: Callable[[], object] | None = None, prewarm_s: float = 0.0) -> None:
         rate = float(rate_hz)
         if not math.isfinite(rate) or rate <= 0.0:
             raise ValueError(f"rate_hz must be a finite positive rate in Hz, got {rate_hz!r}")
@@ -66,6 +77,15 @@ class CyclicTimer:
             raise ValueError(f"skip_policy must be one of {SKIP_POLICIES}, got {skip_policy!r}")
         if not isinstance(clock, Clock):
             raise TypeError(f"clock needs now_s() and wait_until(); got {type(clock).__name__}")
+        pre = float(prewarm_s)
+        if not math.isfinite(pre) or not 0.0 <= pre < self.period_s:
+            raise ValueError(f"prewarm_s must be in [0, period={self.period_s:g} s), "
+                             f"got {prewarm_s!r}")
+        if prewarm is not None and not callable(prewarm):
+            raise TypeError(f"prewarm must be callable, got {type(prewarm).__name__}")
+        # pre-warming only where waiting is real (a lockstep wait returns at once)
+        self._prewarm = prewarm if pre > 0.0 and not isinstance(clock, LockstepClock) else None
+        self.prewarm_s = pre
         self.rate_hz = rate
         self.clock = clock
         self.spin_s = spin
@@ -115,7 +135,13 @@ class CyclicTimer:
         if self._in_tick:
             raise RuntimeError("wait() called twice without done(): end the tick first")
         deadline = self._deadline
-        now = self.clock.wait_until(deadline, self.spin_s)
+        if self._prewarm is not None:
+            # sleep to prewarm_s before the deadline, warm the caches, spin the rest
+            self.clock.wait_until(deadline - self.prewarm_s, 0.0)
+            self._prewarm()
+            now = self.clock.wait_until(deadline, self.prewarm_s)
+        else:
+            now = self.clock.wait_until(deadline, self.spin_s)
         self.lateness.record_us((now - deadline) * 1e6)
         self._woke = now
         self._in_tick = True

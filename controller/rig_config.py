@@ -135,6 +135,9 @@ class LoopConfig:
     process_accel_mm_s2: float = _f(500.0, 0.1, 1e6, "white-acceleration spectral level")
     gate_sigma: float = _f(5.0, 1.0, 100.0, "Mahalanobis gate for tracker outliers")
     spin_us: float = _f(150.0, 0.0, 2000.0, "spin this long before each deadline")
+    prewarm_us: float = _f(400.0, 0.0, 5000.0, "wake this long before each deadline, call "
+                           "the model once on the last input (its code back in the caches), "
+                           "spin the rest; 0: off (sleep to spin_us)")
     skip_policy: str = _f("skip", doc="ticks missed after an overrun: skip | catch_up",
                           choices=("skip", "catch_up"))
     rt_priority: int = _f(50, 1, 99, "SCHED_FIFO priority of the loop thread (when permitted)")
@@ -443,6 +446,12 @@ def _check_cross(rig: RigConfig) -> RigConfig:
         raise RigConfigError(
             f"calibration.move_speed_mm_s = {rig.calibration.move_speed_mm_s:g} is out of "
             f"range: must not exceed drives.max_velocity_mm_s = {rig.drives.max_velocity_mm_s:g}")
+    lp = rig.loop
+    for name in ("spin_us", "prewarm_us"):
+        if getattr(lp, name) * 1e-6 >= 1.0 / lp.rate_hz:
+            raise RigConfigError(
+                f"loop.{name} = {getattr(lp, name):g} is out of range: must be below the "
+                f"period of loop.rate_hz = {lp.rate_hz:g} Hz ({1e6 / lp.rate_hz:g} us)")
     if rig.learning.band_pct >= rig.learning.threshold_pct:
         raise RigConfigError(
             f"learning.band_pct = {rig.learning.band_pct:g} is out of range: must be below "

@@ -154,6 +154,28 @@ def test_real_clock_timer_runs_and_counts():
     assert timer.deadline_s == pytest.approx(first + timer.index / 2000.0, abs=1e-9)
 
 
+def test_prewarm_runs_once_before_each_tick_on_a_real_clock():
+    events: list[tuple[str, int]] = []
+    timer = CyclicTimer(1000.0, RealClock(), prewarm=lambda: events.append(("warm", -1)),
+                        prewarm_s=300e-6)
+    timer.run(lambda k, t: events.append(("tick", k)), n_ticks=20)
+    kinds = [e[0] for e in events]
+    assert kinds == ["warm", "tick"] * 20  # one pre-warm, then its tick, every cycle
+    assert timer.lateness.count == 20 and timer.lateness.min_us >= 0.0
+
+
+def test_prewarm_is_never_called_on_a_lockstep_clock_and_is_checked():
+    calls = []
+    clock = LockstepClock()
+    timer = CyclicTimer(250.0, clock, prewarm=lambda: calls.append(1), prewarm_s=400e-6)
+    timer.run(lambda k, t: clock.advance(PERIOD), n_ticks=5)
+    assert calls == [] and timer.ticks == 5
+    with pytest.raises(ValueError, match="prewarm_s"):
+        CyclicTimer(250.0, clock, prewarm=lambda: None, prewarm_s=PERIOD)
+    with pytest.raises(TypeError, match="prewarm"):
+        CyclicTimer(250.0, clock, prewarm=42, prewarm_s=1e-4)  # type: ignore[arg-type]
+
+
 def _traced_growth(run_ticks, warm: int, n: int) -> tuple[int, int]:
     files = {str(ROOT / "controller" / f) for f in
              ("loop_timing.py", "clock.py", "latency_histogram.py", "realtime.py")}

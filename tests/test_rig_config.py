@@ -35,6 +35,7 @@ def _write(tmp_path, text):
     ("[safety]\ntendon_max_mm = 30.0\n", "safety.tendon_min_mm/tendon_max_mm"),
     ("[robot]\ndisk_count = 12\n", "robot.disk_count"),
     ("[learning]\nband_pct = 2.0\n", "learning.band_pct"),
+    ("[loop]\nrate_hz = 500.0\nprewarm_us = 2500.0\n", "loop.prewarm_us"),
     ("[drives]\nnode_ids = [1, 1, 2, 3]\n", "drives.node_ids"),
 ])
 def test_bad_values_are_refused_naming_the_key(tmp_path, text, key):

@@ -176,11 +176,12 @@ def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
     module that is not being trained (the learner trains its own copy). Returns the scripted
     module in eval mode; raises RuntimeError if aliasing was lost.
 
-    The warm-up runs under ``torch.no_grad()``, so it compiles the path the loop takes (CCMINN's
-    batch-1 inference path). Executor: TorchScript's default (profiling executor, optimisation
-    on), deliberately: the legacy executor (``torch._C._jit_set_profiling_executor(False)``,
-    process-wide) and no optimisation (``torch.jit.optimized_execution(False)``) measured no
-    better within this VM's noise, and the optimisation switch is per thread, so setting it here
+    The warm-up runs under ``torch.no_grad()`` and ``torch.inference_mode()`` (the loop's mode),
+    so it compiles the path the loop takes (CCMINN's batch-1 inference path). Executor:
+    TorchScript's default (profiling executor, optimisation on), deliberately: the legacy
+    executor (``torch._C._jit_set_profiling_executor(False)``, process-wide) and no
+    optimisation (``torch.jit.optimized_execution(False)``) measured no better within this VM's
+    noise, and the optimisation switch is per thread, so setting it here
     would not reach the loop thread anyway.
     """
     module.eval()
@@ -197,7 +198,8 @@ def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
         if getattr(scripted, view_name).data_ptr() != getattr(module, view_name).data_ptr():
             raise RuntimeError(f"scripting copied the view {view_name!r}; hot swap would not "
                                "reach it")  # pragma: no cover - torch guarantee
-    with torch.no_grad():
-        for _ in range(max(int(warmup), 2)):
-            scripted(example)
+    for mode in (torch.no_grad, torch.inference_mode):  # the loop runs in inference mode
+        with mode():
+            for _ in range(max(int(warmup), 2)):
+                scripted(example)
     return scripted
