@@ -5,13 +5,14 @@
 
 Per call, in one measuring thread run as the loop thread runs (SCHED_FIFO at ``--priority``
 when permitted, ``realtime`` in the JSON says what was granted; ``--no-rt``: none), single
-torch thread, under ``torch.no_grad()`` and with automatic garbage collection off (the loop
-keeps it out of its ticks, ``GcPause``): the exported TorchScript CCMINN
-(``torchscript_us_median``, ``torchscript_us_p99``, wall time), the eager module
-(``eager_us_median``), the same network in plain numpy (``numpy_us_median``), and
+torch thread, with automatic garbage collection off (the loop keeps it out of its ticks,
+``GcPause``): the exported TorchScript CCMINN as ``ControlLoop`` calls it, ``infer_one(x, y)``
+(two floats in, four cable lengths out) under ``torch.inference_mode()``
+(``torchscript_us_median``, ``torchscript_us_p99``, wall time); its tensor ``forward`` (1, 2) ->
+(1, 4) under ``torch.no_grad()`` (``torchscript_forward_us_median`` / ``_p99``); the eager
+module (``eager_us_median``), the same network in plain numpy (``numpy_us_median``), and
 ``hotswap_us_median`` (``_p99``): adopting a new weight vector with ``FlatSwapper.adopt`` (one
-copy into the live buffer). Also the FNN baseline's figures under ``fnn``, and
-``torchscript_inference_mode_us_median`` (the same call under ``torch.inference_mode()``).
+copy into the live buffer). Also the FNN baseline's figures under ``fnn``.
 
 Work against waiting: ``torchscript_cpu_us_median`` / ``_p99`` are the same calls' thread CPU
 time (time the thread was preempted is not in them). ``torchscript_cold_us_median`` / ``_p99``
@@ -69,13 +70,15 @@ def measure(name: str, calls: int, weights: str | None, cold_calls: int = 0) -> 
         k[0] ^= 1
         swapper.adopt(new[k[0]])
 
+    infer = scripted.infer_one
+    x, y = float(tip[0, 0]), float(tip[0, 1])
     with no_gc():
+        with torch.inference_mode():  # as ControlLoop.run calls it
+            ts, ts_cpu = per_call_wall_cpu_us(lambda: infer(x, y), calls)
+            cold = after_gap_us(lambda: infer(x, y), cold_calls) if cold_calls else None
         with torch.no_grad():
-            ts, ts_cpu = per_call_wall_cpu_us(lambda: scripted(tip), calls)
+            fwd = per_call_us(lambda: scripted(tip), calls)
             ea = per_call_us(lambda: eager(tip), calls // 4)
-            cold = after_gap_us(lambda: scripted(tip), cold_calls) if cold_calls else None
-        with torch.inference_mode():
-            tsi = per_call_us(lambda: scripted(tip), calls)
         nump = per_call_us(lambda: twin(tip_np), calls)
         hs = per_call_us(swap, calls)
     out: dict[str, Any] = {}
@@ -90,7 +93,8 @@ def measure(name: str, calls: int, weights: str | None, cold_calls: int = 0) -> 
         "torchscript_cpu_us_median": float(np.median(ts_cpu)),
         "torchscript_cpu_us_p99": float(np.percentile(ts_cpu, 99)),
         **out,
-        "torchscript_inference_mode_us_median": float(np.median(tsi)),
+        "torchscript_forward_us_median": float(np.median(fwd)),
+        "torchscript_forward_us_p99": float(np.percentile(fwd, 99)),
         "eager_us_median": float(np.median(ea)),
         "numpy_us_median": float(np.median(nump)),
         "hotswap_us_median": float(np.median(hs)),
@@ -172,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             "torchscript_cpu_us_p99"]
     if args.cold_calls:
         keys += ["torchscript_cold_us_median", "torchscript_cold_us_p99"]
-    for key in (*keys, "torchscript_inference_mode_us_median", "eager_us_median",
+    for key in (*keys, "torchscript_forward_us_median", "eager_us_median",
                 "numpy_us_median", "hotswap_us_median", "hotswap_us_p99",
                 "script_and_warmup_ms"):
         goal = GOALS_US.get(key)

@@ -55,7 +55,7 @@ class LoopWorkload:
         self.s = s
         model = make_inverse_model("ccminn", s, D, seed=0)
         self.model = script_and_warm(model, torch.tensor([[42.0, -17.0]]), warmup=30)
-        self._forward = self.model.forward  # as ControlLoop calls it
+        self._infer = self.model.infer_one  # as ControlLoop calls it
         self.zero = np.full(4, 5.0)
         self.filter = TipFilter.from_rig(rig)
         self.registration = Registration.identity((0.0, 0.0, 0.0))
@@ -69,8 +69,7 @@ class LoopWorkload:
         self.mode_value = int(Mode.LEARNING.value)
         # preallocated, as in ControlLoop
         self._xy = np.empty(2)
-        self._tip_in = torch.zeros((1, 2), dtype=torch.float32)
-        self._tip_in_np = self._tip_in.numpy()
+        self._last_x = self._last_y = 0.0
         self._cmd = np.empty(4)
         self._zero_plus_s = self.zero + s
         self._zs = tuple(float(v) for v in self._zero_plus_s)
@@ -88,7 +87,7 @@ class LoopWorkload:
 
     def prewarm(self) -> None:
         """The model once on the last input, result unused (``ControlLoop._prewarm``)."""
-        self._forward(self._tip_in)
+        self._infer(self._last_x, self._last_y)
 
     def close(self) -> None:
         """Stop the run log's writer and remove its folder."""
@@ -121,10 +120,10 @@ class LoopWorkload:
         t3 = clock()
         x, y = float(self._xy[0]), float(self._xy[1])
         if self.safety.check_desired(x, y):
-            self._tip_in_np[0, 0] = x
-            self._tip_in_np[0, 1] = y
+            self._last_x = x
+            self._last_y = y
             # inference mode in the loop thread; four Python floats, as ControlLoop._command
-            l0, l1, l2, l3 = self._forward(self._tip_in).tolist()[0]
+            l0, l1, l2, l3 = self._infer(x, y)
             zs, cmd = self._zs, self._cmd
             cmd[0] = zs[0] - l0
             cmd[1] = zs[1] - l1

@@ -51,6 +51,8 @@ from controller.tip_filter import Registration, TipFilter
 from controller.trajectories import Trajectory
 
 if TYPE_CHECKING:  # the corrector pulls in the forward models; the loop only calls it
+    from collections.abc import Callable
+
     from controller.feedback import FeedbackCorrector
 
 __all__ = ["ControlLoop", "LoopStatus", "RunResult"]
@@ -145,10 +147,8 @@ class ControlLoop:
         self.clock = LockstepClock() if lockstep else RealClock(spin_s=rig.loop.spin_us * 1e-6)
         # preallocated tick buffers
         self._xy = np.empty(2)
-        self._tip_in = torch.zeros((1, 2), dtype=torch.float32)
-        self._tip_in_np = self._tip_in.numpy()
-        # a scripted module's forward skips nn.Module.__call__ (measured 175 against 196 us)
-        self._forward = getattr(model, "forward", model)
+        self._infer = _one_tip_call(model)
+        self._last_x = self._last_y = 0.0  # the model's last input (mm), for the pre-warm
         self.timer = CyclicTimer(self.rate_hz, self.clock, spin_s=rig.loop.spin_us * 1e-6,
                                  skip_policy=rig.loop.skip_policy, prewarm=self._prewarm,
                                  prewarm_s=rig.loop.prewarm_us * 1e-6)
@@ -306,7 +306,7 @@ class ControlLoop:
     def _prewarm(self) -> None:
         """Before the deadline (real time): the model once on the last input, result unused,
         so that the tick's call finds its code in the caches (``loop.prewarm_us``)."""
-        self._forward(self._tip_in)
+        self._infer(self._last_x, self._last_y)
 
     def _wait(self, k: int) -> float:
         """Wait for tick k; returns its lateness (us)."""
@@ -366,9 +366,9 @@ class ControlLoop:
         if not self.safety.check_desired(x, y):
             self.safety.hold(Verdict.HELD_DESIRED_OUTSIDE)
             return
-        self._tip_in_np[0, 0] = x
-        self._tip_in_np[0, 1] = y
-        l0, l1, l2, l3 = self._forward(self._tip_in).tolist()[0]
+        self._last_x = x
+        self._last_y = y
+        l0, l1, l2, l3 = self._infer(x, y)
         # module position p = zero - (l - s): + pulls the tendon in; four Python floats cost
         # less than a numpy view and a ufunc call (measured 20 against 52 us, cold)
         zs, cmd = self._zs, self._cmd
@@ -517,6 +517,26 @@ class ControlLoop:
             self.drives.tick(out)
             self._done()
             k += 1
+
+
+def _one_tip_call(model) -> Callable[[float, float], list[float]]:
+    """The model's batch-1 call, x, y (mm) -> four cable lengths (mm).
+
+    A scripted inverse model's ``infer_one`` (floats in and out: no input tensor, no
+    ``nn.Module.__call__``); any other callable, tip (1, 2) -> lengths (1, 4), through a tensor.
+    """
+    infer = getattr(model, "infer_one", None)
+    if infer is not None:
+        return infer
+    tip = torch.zeros((1, 2), dtype=torch.float32)
+    tip_np = tip.numpy()
+
+    def call(x: float, y: float) -> list[float]:
+        tip_np[0, 0] = x
+        tip_np[0, 1] = y
+        return model(tip).tolist()[0]
+
+    return call
 
 
 def _desired_z(traj: Trajectory, s: float) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""CCMINN's batch-1 inference path (``_infer_one``): same numbers as the general path, fewer ops,
-hot swap reaching it, autograd untouched."""
+"""CCMINN's batch-1 inference path (``infer_one`` and ``forward`` at batch 1 without autograd):
+same numbers as the general path, fewer ops, hot swap reaching it, autograd untouched."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from controller.models import CCMINN, FlatSwapper, script_and_warm
+from controller.models import CCMINN, FNN, FlatSwapper, script_and_warm
 
 S, D = 200.0, 8.0
 REL = 1e-5  # the brief: outputs within 1e-5 relative (mm) of the general path
@@ -78,6 +78,9 @@ def test_scripted_fast_path_follows_a_hot_swap():
             assert _rel_err(after, _general_one(other, tips[i:i + 1])) <= REL
             assert not torch.allclose(after, before[i])
             assert after.data_ptr() != before[i].data_ptr()  # fresh output, not a reused buffer
+            x, y = (float(v) for v in tips[i])
+            one = torch.tensor([scripted.infer_one(x, y)])  # the loop's call follows it too
+            assert _rel_err(one, _general_one(other, tips[i:i + 1])) <= REL
 
 
 def test_fast_path_has_fewer_tensor_ops_than_the_general_path():
@@ -93,8 +96,24 @@ def test_fast_path_has_fewer_tensor_ops_than_the_general_path():
                 n += tensor_ops(block)  # type: ignore[arg-type]
         return n
 
-    fast = tensor_ops(scripted._infer_one.graph)
-    assert fast <= 15
+    fast = tensor_ops(scripted.infer_one.graph)
+    assert fast <= 14
+    assert fast < tensor_ops(scripted.forward.graph) - 4  # the general path's ops are more
+
+
+@pytest.mark.parametrize("make", [lambda: CCMINN(S, D, seed=10), lambda: FNN(S, D, seed=11)],
+                         ids=["ccminn", "fnn"])
+def test_infer_one_gives_floats_equal_to_forward(make):
+    m = make()
+    scripted = script_and_warm(m, torch.zeros(1, 2), warmup=2)
+    tips = _tips(50, 12)
+    with torch.inference_mode():
+        for i in range(tips.shape[0]):
+            x, y = (float(v) for v in tips[i])
+            one = scripted.infer_one(x, y)
+            assert isinstance(one, list) and len(one) == 4
+            assert all(isinstance(v, float) for v in one)
+            assert _rel_err(torch.tensor([one]), _general_one(m, tips[i:i + 1])) <= REL
 
 
 def test_autograd_still_takes_the_general_path():

@@ -144,7 +144,7 @@ class CCMINN(FlatModule):
             y = xy[0][1]
             kv = cc_factor_scalar(x, y, self.s_mm, self.D_mm)
             if not torch.is_grad_enabled():
-                return self._infer_one(x, y, kv)
+                return self._lengths_one(x, y, kv).unsqueeze(0)
             k = torch.full((1, 1), kv, dtype=tip.dtype)
         else:
             k = cc_factor_t(tip[:, 0], tip[:, 1], self.s_mm, self.D_mm).unsqueeze(1)
@@ -156,16 +156,25 @@ class CCMINN(FlatModule):
         # s * (o W + b) in one op
         return torch.addmm(self.out2_b, o, self.out2_w, beta=self.s_mm, alpha=self.s_mm)
 
-    def _infer_one(self, x: float, y: float, k: float) -> torch.Tensor:
-        """The batch-1 forward without autograd, (1, 4) mm: the same maths as ``forward``.
+    @torch.jit.export
+    def infer_one(self, x: float, y: float) -> list[float]:
+        """The loop's call: the four cable lengths (mm) for one desired tip x, y (mm), frame B.
+
+        The batch-1 path of ``forward`` without its tensor input and output: Python floats in
+        and out, no autograd (call it under ``torch.inference_mode()`` or ``no_grad``).
+        """
+        return self._lengths_one(x, y, cc_factor_scalar(x, y, self.s_mm, self.D_mm)).tolist()
+
+    def _lengths_one(self, x: float, y: float, k: float) -> torch.Tensor:
+        """The batch-1 forward without autograd, (4,) mm: the same maths as ``forward``.
 
         On tensors this small every dispatched op costs about a microsecond whatever its size,
         so this path has as few as it can: 1-D vectors and ``addmv`` on transposed views of
         the weights (bias and product in one op, no broadcast copy), k as addmv's ``alpha``
         (a Python scalar in a tensor op would cost a wrapped-number tensor), in-place
-        activations and sums (no autograd here), the ``+ 1`` as a tensor: 16 dispatched ops
-        (``tolist`` included) where the general batch-1 path has 18, and 21 once the profiling
-        executor has split three of its ``addmm`` into ``mm`` + ``add``.
+        activations and sums (no autograd here), the ``+ 1`` as a tensor: 14 dispatched ops
+        (``infer_one``'s ``tolist`` included) where the general batch-1 path has 18, and 21 once
+        the profiling executor has split three of its ``addmm`` into ``mm`` + ``add``.
         """
         xs = x / self.s_mm
         ys = y / self.s_mm
@@ -177,8 +186,7 @@ class CCMINN(FlatModule):
         b = torch.mv(self.lip_w_t, J)
         g = torch.tanh(b).sub_(b).add_(a).add_(self.ones_out)
         o = torch.addmv(self.out1_b, self.out1_w_t, g)
-        return torch.addmv(self.out2_b, self.out2_w_t, o, beta=self.s_mm,
-                           alpha=self.s_mm).unsqueeze(0)
+        return torch.addmv(self.out2_b, self.out2_w_t, o, beta=self.s_mm, alpha=self.s_mm)
 
 
 def set_cc_identity(model: CCMINN, alpha: float = 0.1) -> None:

@@ -177,7 +177,8 @@ def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
     module in eval mode; raises RuntimeError if aliasing was lost.
 
     The warm-up runs under ``torch.no_grad()`` and ``torch.inference_mode()`` (the loop's mode),
-    so it compiles the path the loop takes (CCMINN's batch-1 inference path). Executor:
+    so it compiles the path the loop takes (CCMINN's batch-1 inference path, and the module's
+    ``infer_one`` when it has one: the loop's call). Executor:
     TorchScript's default (profiling executor, optimisation on), deliberately: the legacy
     executor (``torch._C._jit_set_profiling_executor(False)``, process-wide) and no
     optimisation (``torch.jit.optimized_execution(False)``) measured no better within this VM's
@@ -198,8 +199,12 @@ def script_and_warm(module: nn.Module, example: torch.Tensor, warmup: int = 30
         if getattr(scripted, view_name).data_ptr() != getattr(module, view_name).data_ptr():
             raise RuntimeError(f"scripting copied the view {view_name!r}; hot swap would not "
                                "reach it")  # pragma: no cover - torch guarantee
+    infer = getattr(scripted, "infer_one", None)  # the loop's call, compiled on its own
+    x, y = float(example[0, 0]), float(example[0, 1])
     for mode in (torch.no_grad, torch.inference_mode):  # the loop runs in inference mode
         with mode():
             for _ in range(max(int(warmup), 2)):
                 scripted(example)
+                if infer is not None:
+                    infer(x, y)
     return scripted

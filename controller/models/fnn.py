@@ -60,6 +60,11 @@ class FNN(FlatModule):
         h = torch.tanh(torch.addmm(self.fc3_b, h, self.fc3_w))
         return torch.addmm(self.fc4_b, h, self.fc4_w, beta=self.s_mm, alpha=self.s_mm)
 
+    @torch.jit.export
+    def infer_one(self, x: float, y: float) -> list[float]:
+        """The loop's call: the four cable lengths (mm) for one desired tip x, y (mm), frame B."""
+        return self.forward(torch.tensor([[x, y]], dtype=torch.float32))[0].tolist()
+
 
 class FNNNumpy:
     """The FNN in plain numpy over a flat float32 vector (held by reference)."""
