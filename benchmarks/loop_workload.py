@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from controller.latency_histogram import LatencyHistogram
+from controller.loop import positions_from_lengths
 
 __all__ = ["PARTS", "LoopWorkload"]
 
@@ -122,13 +123,8 @@ class LoopWorkload:
         if self.safety.check_desired(x, y):
             self._last_x = x
             self._last_y = y
-            # inference mode in the loop thread; four Python floats, as ControlLoop._command
-            l0, l1, l2, l3 = self._infer(x, y)
-            zs, cmd = self._zs, self._cmd
-            cmd[0] = zs[0] - l0
-            cmd[1] = zs[1] - l1
-            cmd[2] = zs[2] - l2
-            cmd[3] = zs[3] - l3
+            # inference mode in the loop thread, as ControlLoop._command
+            positions_from_lengths(self._zs, self._infer(x, y), self._cmd)
             t4 = clock()
             self.safety.apply(self._cmd)
         else:  # pragma: no cover - the circle lies inside the workspace

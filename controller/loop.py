@@ -55,7 +55,7 @@ if TYPE_CHECKING:  # the corrector pulls in the forward models; the loop only ca
 
     from controller.feedback import FeedbackCorrector
 
-__all__ = ["ControlLoop", "LoopStatus", "RunResult"]
+__all__ = ["ControlLoop", "LoopStatus", "RunResult", "positions_from_lengths"]
 
 log = logging.getLogger(__name__)
 
@@ -368,14 +368,7 @@ class ControlLoop:
             return
         self._last_x = x
         self._last_y = y
-        l0, l1, l2, l3 = self._infer(x, y)
-        # module position p = zero - (l - s): + pulls the tendon in; four Python floats cost
-        # less than a numpy view and a ufunc call (measured 20 against 52 us, cold)
-        zs, cmd = self._zs, self._cmd
-        cmd[0] = zs[0] - l0
-        cmd[1] = zs[1] - l1
-        cmd[2] = zs[2] - l2
-        cmd[3] = zs[3] - l3
+        positions_from_lengths(self._zs, self._infer(x, y), self._cmd)
         if self.corrector is None:
             self.safety.apply(self._cmd)
             return
@@ -517,6 +510,19 @@ class ControlLoop:
             self.drives.tick(out)
             self._done()
             k += 1
+
+
+def positions_from_lengths(zero_plus_s: tuple[float, ...], lengths: list[float],
+                           out: np.ndarray) -> None:
+    """Module positions p = zero + s - l (mm, + pulls the tendon in) into ``out`` (4,).
+
+    ``zero_plus_s`` and ``lengths`` are four Python floats each: item stores cost less than a
+    numpy view and a ufunc call (measured 20 against 52 us, cold).
+    """
+    out[0] = zero_plus_s[0] - lengths[0]
+    out[1] = zero_plus_s[1] - lengths[1]
+    out[2] = zero_plus_s[2] - lengths[2]
+    out[3] = zero_plus_s[3] - lengths[3]
 
 
 def _one_tip_call(model) -> Callable[[float, float], list[float]]:
