@@ -134,6 +134,13 @@ class LoopConfig:
     measurement_noise_mm: float = _f(0.25, 0.001, 10.0, "tracker noise, 1 sigma per axis")
     process_accel_mm_s2: float = _f(500.0, 0.1, 1e6, "white-acceleration spectral level")
     gate_sigma: float = _f(5.0, 1.0, 100.0, "Mahalanobis gate for tracker outliers")
+    manoeuvre_sigma: float = _f(3.5, 1.0, 100.0, "normalised innovation above which a frame's "
+                                "step gets more process noise (a turn of the tip)")
+    manoeuvre_accel_mm_s2: float = _f(5e4, 0.0, 1e7, "white-acceleration level of the sharpest "
+                                      "turn; widens the gate (0: the gate as set)")
+    max_tip_speed_mm_s: float = _f(200.0, 0.0, 5000.0, "fastest plausible tip: two gated frames "
+                                   "closer than this x dt plus noise are a jump, and the filter "
+                                   "restarts with their velocity (0: never)")
     spin_us: float = _f(150.0, 0.0, 2000.0, "spin this long before each deadline")
     prewarm_us: float = _f(400.0, 0.0, 5000.0, "wake this long before each deadline, call "
                            "the model once on the last input (its code back in the caches), "

@@ -20,14 +20,33 @@ posterior at the time of the last fused frame and predicts from there to "now" o
 (:meth:`TipFilter.predict`), so the estimate the loop reads refers to the current tick, not to
 when the frame was sampled or arrived.
 
+Manoeuvres (the corners of the rectangle and the triangle, where the tip turns within a frame
+or two and a constant-velocity prediction runs on along the old side):
+
+* a frame whose normalised innovation d is above ``manoeuvre_sigma`` is fused with more
+  white acceleration over its step, Q' = q' [[dt^3/3, dt^2/2], [dt^2/2, dt]]
+  with q' > q chosen so that d' = ``manoeuvre_sigma`` exactly (counted in ``manoeuvres``): the
+  gains rise for that update, the velocity's most, and are back to normal at the next frame;
+* the gate is taken against the innovation covariance of the sharpest turn, S + q_m dt^3/3
+  with q_m = ``manoeuvre_accel_mm_s2`` (0: S alone): a turn a little past the plain gate is
+  fused as above, an outlier beyond what the tip can do is not;
+* a frame outside the gate is held as pending; if the next frame is outside the gate too and
+  within ``max_tip_speed_mm_s`` * dt + gate * sqrt(2) * sigma of the pending one, the two are a
+  jump of the tip, not outliers: the filter restarts at the newer frame with their velocity
+  (their difference / dt, not zero) and the covariance of a two-point difference (counted in
+  ``jumps`` and ``reinitialised``; the pending frame is then no longer counted as gated). A
+  single outlier stays rejected: the frame after it is near the prediction again.
+
 Rules: a frame whose number is not newer than the last one seen is ignored (counted as
 duplicate when equal, stale when older); a frame with the tool missing or a non-finite position
 only counts as missing (prediction goes on); a frame whose Mahalanobis distance
-d = sqrt(nu^T S^-1 nu) exceeds ``gate_sigma`` is rejected and counted as gated; after
-``REINIT_AFTER_REJECTS`` consecutive gated frames, or when the filter is lost, the next frame
-re-initialises the filter at the measurement (counted), so it cannot lock itself out. ``lost``
-is true when no frame has been accepted for more than ``tracker_lost_s`` of frame time before
-"now" (and before the first frame).
+d = sqrt(nu^T S^-1 nu) exceeds ``gate_sigma`` (against the widened S above) is rejected and
+counted as gated, unless the next frame confirms it; after ``REINIT_AFTER_REJECTS``
+consecutive gated frames, or when the filter is lost, the next frame re-initialises the filter
+at the measurement with zero velocity (counted), so it cannot lock itself out. ``lost`` is true
+when no frame has been accepted for more than ``tracker_lost_s`` of frame time before "now"
+(and before the first frame). With ``manoeuvre_sigma = inf``, ``manoeuvre_accel_mm_s2 = 0`` and
+``max_tip_speed_mm_s = 0`` the filter is the plain constant-velocity one (the filterpy test's).
 """
 
 from __future__ import annotations
@@ -66,7 +85,7 @@ class FuseResult(IntEnum):
     """What :meth:`TipFilter.fuse` did with a frame."""
 
     ACCEPTED = 0
-    INITIALISED = 1  # first frame, or a restart after a loss or a run of gated frames
+    INITIALISED = 1  # first frame, or a restart: after a loss, a run of gated frames, a jump
     GATED = 2  # outlier: Mahalanobis distance above the gate
     STALE = 3  # older than the last frame seen
     DUPLICATE = 4  # the same frame number again (the loop polls faster than the tracker)
@@ -185,12 +204,46 @@ class TipFilter:
     "now", or :attr:`fused_position` at :attr:`fused_time_s` (the posterior at the last fused
     frame, the value to pair with encoder positions sampled at that time). Times are host
     monotonic seconds (or the lockstep clock's).
+
+    Manoeuvre settings (None: the rig's ``[loop]`` field of that name):
+    ``manoeuvre_sigma``: normalised innovation above which a frame's step gets more process
+    noise (``math.inf``: never); ``manoeuvre_accel_mm_s2``: white-acceleration level
+    ((mm/s^2)^2/Hz) of the sharpest turn, widens the gate (0: the gate as set);
+    ``max_tip_speed_mm_s``: fastest plausible tip, bounds how far apart two gated frames of one
+    jump may be (0: no jumps, gated frames are only rejected).
     """
 
-    def __init__(self, loop: LoopConfig, tracker: TrackerConfig, safety: SafetyConfig) -> None:
+    def __init__(self, loop: LoopConfig, tracker: TrackerConfig, safety: SafetyConfig, *,
+                 manoeuvre_sigma: float | None = None,
+                 manoeuvre_accel_mm_s2: float | None = None,
+                 max_tip_speed_mm_s: float | None = None) -> None:
         self.q = float(loop.process_accel_mm_s2)
         self.r2 = float(loop.measurement_noise_mm) ** 2
         self.gate2 = float(loop.gate_sigma) ** 2
+        # None: the rig's [loop] value
+        if manoeuvre_sigma is None:
+            manoeuvre_sigma = loop.manoeuvre_sigma
+        if manoeuvre_accel_mm_s2 is None:
+            manoeuvre_accel_mm_s2 = loop.manoeuvre_accel_mm_s2
+        if max_tip_speed_mm_s is None:
+            max_tip_speed_mm_s = loop.max_tip_speed_mm_s
+        man = float(manoeuvre_sigma)
+        if not man > 0.0:
+            raise TipFilterError(f"manoeuvre_sigma = {manoeuvre_sigma!r}: must be > 0 "
+                                 "(math.inf: no manoeuvre adaptation)")
+        self.man2 = man * man  # above it (and inside the gate) the step gets more process noise
+        q_man = float(manoeuvre_accel_mm_s2)
+        if not q_man >= 0.0 or q_man == math.inf:
+            raise TipFilterError(f"manoeuvre_accel_mm_s2 = {manoeuvre_accel_mm_s2!r}: must be "
+                                 "finite and >= 0 (0: the gate as set)")
+        self.q_man_max = q_man
+        vmax = float(max_tip_speed_mm_s)
+        if not vmax >= 0.0:
+            raise TipFilterError(f"max_tip_speed_mm_s = {max_tip_speed_mm_s!r}: must be >= 0 "
+                                 "(0: no two-frame restart)")
+        self.max_speed = vmax
+        # two gated frames closer than this plus max_speed * dt are one jump, not two outliers
+        self.jump_tol = float(loop.gate_sigma) * math.sqrt(2.0 * self.r2)
         self.frame_period_s = 1.0 / float(tracker.frame_rate_hz)
         self.latency_s = float(tracker.latency_s)
         self.lost_after_s = float(safety.tracker_lost_s)
@@ -201,6 +254,7 @@ class TipFilter:
         self._x = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._nu = [0.0, 0.0, 0.0]
+        self._pend = [0.0, 0.0, 0.0]  # the last gated frame (mm, B)
         self.reset()
 
     @classmethod
@@ -215,10 +269,11 @@ class TipFilter:
         self.now_s = -math.inf  # time of position / velocity
         self.last_accepted_s = -math.inf
         self.accepted = self.gated = self.stale = self.duplicates = 0
-        self.missing = self.reinitialised = 0
+        self.missing = self.reinitialised = self.manoeuvres = self.jumps = 0
         self.last_distance = math.nan  # Mahalanobis distance of the last fused or gated frame
         self._pa = self._pb = self._pc = 0.0  # 2x2 covariance block [[a, b], [b, c]]
         self._rejects = 0
+        self._pend_t = -math.inf  # frame time of the pending (gated) frame; -inf: none
         self._k_seen: float | None = None  # unwrapped number of the newest frame seen
         self._raw_seen = 0
         self._offset_s = math.nan  # t0 of the frame clock in host time
@@ -286,7 +341,13 @@ class TipFilter:
                 self.reinitialised += 1
             self._init_at(t_m, px, py, pz)
             return FuseResult.INITIALISED
-        # prior at the frame time: predict the posterior forward (t_m > fused time here)
+        if self._update(t_m, px, py, pz):
+            return FuseResult.ACCEPTED
+        return self._reject(t_m, px, py, pz)
+
+    def _update(self, t_m: float, px: float, py: float, pz: float) -> bool:
+        """Kalman update with the frame at ``t_m`` (> the fused time); False (nothing changed)
+        when it is outside the gate."""
         dt = max(0.0, t_m - self.fused_time_s)
         x, v, nu = self._x, self._v, self._nu
         a, b, c = self._predicted_cov(dt)
@@ -296,10 +357,20 @@ class TipFilter:
         nu[2] = pz - (x[2] + dt * v[2])
         d2 = (nu[0] * nu[0] + nu[1] * nu[1] + nu[2] * nu[2]) / s
         self.last_distance = math.sqrt(d2)
-        if d2 > self.gate2:
-            self.gated += 1
-            self._rejects += 1
-            return FuseResult.GATED
+        # the gate holds for the largest manoeuvre: a turn a little past the plain gate is fused
+        # (inflated below), an outlier beyond what the tip can do is not
+        if d2 * s > self.gate2 * (s + self.q_man_max * dt * dt * dt / 3.0):
+            return False
+        if d2 > self.man2 and dt > 0.0:
+            # manoeuvre: more white acceleration over this step, just enough to bring the
+            # innovation down to the manoeuvre level; the gains (velocity's most) rise for
+            # this update only
+            dq = (d2 / self.man2 - 1.0) * s * 3.0 / (dt * dt * dt)
+            a += dq * dt * dt * dt / 3.0
+            b += dq * dt * dt / 2.0
+            c += dq * dt
+            s = a + self.r2
+            self.manoeuvres += 1
         k0 = a / s
         k1 = b / s
         x[0] += dt * v[0] + k0 * nu[0]
@@ -313,7 +384,34 @@ class TipFilter:
         self._pc = c - b * b / s
         self._fused(t_m)
         self.accepted += 1
-        return FuseResult.ACCEPTED
+        return True
+
+    def _reject(self, t_m: float, px: float, py: float, pz: float) -> FuseResult:
+        """A frame outside the gate: held as pending; if the frame before was pending too and
+        the two agree, they are a jump of the tip (a sharp manoeuvre): restart from them."""
+        pp = self._pend
+        dtp = t_m - self._pend_t
+        if dtp < math.inf:
+            ex, ey, ez = px - pp[0], py - pp[1], pz - pp[2]
+            lim = self.max_speed * dtp + self.jump_tol
+            if ex * ex + ey * ey + ez * ez <= lim * lim:
+                self.gated -= 1  # the pending frame was no outlier after all
+                self.jumps += 1
+                self.reinitialised += 1
+                # restart from the two frames: the newer position, their velocity (not zero),
+                # the covariance of a two-point difference
+                r2, v = self.r2, self._v
+                self._init_at(t_m, px, py, pz)
+                v[0], v[1], v[2] = ex / dtp, ey / dtp, ez / dtp
+                self._pb = r2 / dtp
+                self._pc = 2.0 * r2 / (dtp * dtp)
+                return FuseResult.INITIALISED
+        self.gated += 1
+        self._rejects += 1
+        if self.max_speed > 0.0:
+            self._pend_t = t_m
+            pp[0], pp[1], pp[2] = px, py, pz
+        return FuseResult.GATED
 
     def _init_at(self, t_m: float, px: float, py: float, pz: float) -> None:
         x = self._x
@@ -331,6 +429,7 @@ class TipFilter:
         self.fused_time_s = t_m
         self.last_accepted_s = t_m
         self._rejects = 0
+        self._pend_t = -math.inf
         fp = self.fused_position
         fp[0], fp[1], fp[2] = self._x[0], self._x[1], self._x[2]
 

@@ -48,8 +48,12 @@ def run_circle(rig, seed: int = 3, n: int = 1500):
     return f, np.array(errs), np.array(raws)
 
 
-def test_same_as_filterpy_six_state(rig):
-    f = TipFilter.from_rig(rig)
+@pytest.mark.parametrize("plain", [True, False])
+def test_same_as_filterpy_six_state(rig, plain):
+    """The constant-velocity model, and the default filter where no frame is a manoeuvre."""
+    f = (TipFilter(rig.loop, rig.tracker, rig.safety, manoeuvre_sigma=math.inf,
+                   manoeuvre_accel_mm_s2=0.0, max_tip_speed_mm_s=0.0)
+         if plain else TipFilter.from_rig(rig))
     q, r = rig.loop.process_accel_mm_s2, rig.loop.measurement_noise_mm
     kf = KalmanFilter(dim_x=6, dim_z=3)
     kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
@@ -82,6 +86,7 @@ def test_same_as_filterpy_six_state(rig):
         np.testing.assert_allclose(f.position, kf.x[:3] + 0.01 * kf.x[3:], atol=1e-9)
         np.testing.assert_allclose(f.velocity, kf.x[3:], atol=1e-9)
         np.testing.assert_allclose(f.covariance(t), kf.P, rtol=1e-9, atol=1e-12)
+    assert (f.manoeuvres, f.jumps, f.gated) == (0, 0, 0)
 
 
 def test_noise_reduced(rig):
@@ -135,8 +140,9 @@ def test_outlier_gated_and_counted(rig):
 
 
 def test_run_of_outliers_reinitialises(rig):
-    """A real jump (e.g. a bumped marker) must not lock the filter out for good."""
-    f = TipFilter.from_rig(rig)
+    """A real jump (e.g. a bumped marker) must not lock the filter out for good, even without
+    the two-frame jump restart (tests/test_tip_filter_manoeuvre.py has that one)."""
+    f = TipFilter(rig.loop, rig.tracker, rig.safety, max_tip_speed_mm_s=0.0)
     for k in range(50):
         f.fuse(N0 + k, np.array([0.0, 0.0, 200.0]), k / RATE)
     jump = np.array([30.0, 0.0, 200.0])
