@@ -15,7 +15,10 @@ Processes and channels (all shared memory, created and owned by the handle):
 * **status / control**: two small ``multiprocessing`` raw double arrays (no lock): the learner's
   counters and heartbeat; the handle's stop and accumulator-reset requests.
 
-The learner is spawned (``multiprocessing`` spawn context), runs torch with one thread, polls the
+The learner is forked when the controller has no other thread yet (the first start, before the
+bus is opened: a fork starts in tens of ms, a spawned interpreter importing torch takes ~2.5 s
+of CPU), else spawned (a restart while the loop runs: forking a process whose other threads
+may hold locks can deadlock the child). It runs torch with one thread, polls the
 inbox every ``poll_interval_s``, trains each new pool with :class:`~controller.online_training.
 Trainer` (FTRL, validation) and publishes accepted candidates. If it dies, ``is_alive()`` says so
 and ``restart()`` starts a new one from the last good weights: the last version the handle
@@ -27,6 +30,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -38,12 +42,15 @@ from controller.weight_share import SharedVector
 
 __all__ = [
     "POOL_COLUMNS",
+    "PROCESS_NAME",
     "STATUS_FIELDS",
     "LearnerError",
     "LearnerHandle",
     "LearnerOptions",
+    "set_process_name",
 ]
 
+PROCESS_NAME = "tdcr-learner"  # the learner process's name in ps / top / pgrep
 POOL_COLUMNS = 6  # x, y, l1..l4
 STATUS_FIELDS = (
     "heartbeat", "ready", "pid", "pools_received", "pools_superseded", "bad_pools", "updates",
@@ -74,11 +81,25 @@ class LearnerOptions:
             raise ValueError(f"poll_interval_s = {self.poll_interval_s} must be in (0, 1] s")
 
 
+def set_process_name(name: str) -> bool:
+    """Set this process's name as ps, top and pgrep show it (Linux ``PR_SET_NAME``, at most
+    15 bytes); a forked learner would otherwise show the controller's name. False where the
+    system has no prctl."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(15, name.encode()[:15], 0, 0, 0) == 0  # 15: PR_SET_NAME
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        return False
+
+
 def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inbox_name: str,
                   poll_s: float, status: Any, control: Any) -> None:
     """Body of the learner process."""
     # Ctrl-C reaches the whole process group; the controller stops the learner itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    set_process_name(PROCESS_NAME)
     parent = os.getppid()
     import torch
 
@@ -144,6 +165,15 @@ def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inb
         in_sv.close()
 
 
+def _start_context(spawn: Any) -> Any:
+    """The multiprocessing context to start a learner with: fork while this process runs one
+    (Python) thread, else ``spawn``. The child sets torch to one thread first, as a forked
+    DataLoader worker does; BLAS thread pools re-initialise after a fork themselves."""
+    if threading.active_count() == 1 and "fork" in mp.get_all_start_methods():
+        return mp.get_context("fork")
+    return spawn
+
+
 class LearnerHandle:
     """The controller's end of the learner: start, feed, adopt, supervise, restart, stop.
 
@@ -174,6 +204,7 @@ class LearnerHandle:
         self._proc: Any = None
         self.version = 0  # last adopted weights version (0: the initial weights)
         self.starts = 0
+        self.start_method = ""  # of the current learner: "fork" or "spawn" (_start_context)
         self.deaths = 0  # learner exits noticed while it should have been running
         self.last_exitcode: int | None = None
         self._dead_noted = False
@@ -197,7 +228,9 @@ class LearnerHandle:
         for i in range(len(STATUS_FIELDS)):
             self._status[i] = 0.0
         self._control[_C_STOP] = 0.0
-        self._proc = self._ctx.Process(
+        ctx = _start_context(self._ctx)
+        self.start_method = ctx.get_start_method()
+        self._proc = ctx.Process(
             target=_learner_main, name="tdcr-learner", daemon=True,
             args=(self.spec, self._last_good.copy(), self._weights_sv.name, self._inbox_sv.name,
                   self.options.poll_interval_s, self._status, self._control))

@@ -150,6 +150,9 @@ def test_short_free_space_experiment_end_to_end(tmp_path):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"figures/{name}" in report
     run_dir = out / "sessions" / "free-space" / "circle-ccminn-r0"
     assert (run_dir / "run_log.csv").exists() and (run_dir / "weights_final.safetensors").exists()
+    console = (run_dir / "console.log").read_text()
+    assert "(forked from the controller host)" in console.splitlines()[0]
+    assert "run folder:" in console  # the forked tdcr run's own output, after the command line
     assert json.loads((run_dir / "rig_overrides.json").read_text()) == {
         "safety": {"out_of_travel": "clamp"}}
 
@@ -166,8 +169,8 @@ def test_sessions_of_two_experiments_with_one_key_stay_apart(tmp_path, monkeypat
     """constant-load and variable-load both have ``circle-ccminn-r0``: each keeps its own."""
     from simulator.experiments import sessions as mod
 
-    monkeypatch.setattr(mod, "run_session", lambda s, c, out, rig_path=None: SessionResult(
-        s, out, summary={"condition": s.condition}))
+    monkeypatch.setattr(mod, "run_session", lambda s, c, out, rig_path=None, host=None:
+                        SessionResult(s, out, summary={"condition": s.condition}))
     a = Session("circle-ccminn-r0", "constant-load", "circle", condition="constant_load")
     b = Session("circle-ccminn-r0", "variable-load", "circle", condition="variable_load")
     res = mod.run_sessions([a, b], tmp_path / "c.json", tmp_path, jobs=2)

@@ -20,6 +20,7 @@ from calibration.pose_sweep import register
 from calibration.result import CalibrationResult
 from calibration.rig_io import RigIO
 from calibration.zeroing import zero_tendons
+from controller.learner import PROCESS_NAME
 from controller.rig_config import load_rig
 from controller.run_log import read_run_log
 from simulator.sim_process import SimProcess, rig_on_sim
@@ -106,7 +107,7 @@ def test_killed_learner_is_restarted_and_the_loop_goes_on(calibration_file, tmp_
     with SimProcess("--lockstep") as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "4")
         _wait_run_time(out, proc, LOOP_S * 1.5)
-        children = subprocess.run(["pgrep", "-f", "-P", str(proc.pid), "spawn_main"],
+        children = subprocess.run(["pgrep", "-x", "-P", str(proc.pid), PROCESS_NAME],
                                   capture_output=True, text=True).stdout.split()
         assert children, "no learner process found"
         os.kill(int(children[0]), signal.SIGKILL)

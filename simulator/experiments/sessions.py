@@ -3,9 +3,11 @@
 A session is one run of the real stack (controller, its learner, the emulated rig) for one
 trajectory, model and condition: the simulator is started with the condition's plant settings
 (``--set plant.payload_g=50`` ...), ``tdcr run`` is started against it as a subprocess with the
-suite's calibration, and its run folder (``summary.json``, ``run_log.csv``, weights) is the
-session's result. Sessions are independent processes, so :func:`run_sessions` runs several at
-once (``jobs``); a failed session is recorded with its reason, never silently dropped.
+suite's calibration (or forked from a ``ControllerHost`` that has imported the controller
+already: :mod:`simulator.experiments.controller_host`), and its run folder (``summary.json``,
+``run_log.csv``, weights) is the session's result. Sessions are independent processes, so
+:func:`run_sessions` runs several at once (``jobs``); a failed session is recorded with its
+reason, never silently dropped.
 """
 
 from __future__ import annotations
@@ -22,9 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from simulator.experiments.controller_host import ControllerHost
 from simulator.sim_process import SimProcess
 
-__all__ = ["CONTROLLER_SET", "Session", "SessionResult", "run_session", "run_sessions"]
+__all__ = ["CONTROLLER_SET", "Session", "SessionResult", "expected_loops", "run_session",
+           "run_sessions", "session_env"]
 
 ROOT = Path(__file__).resolve().parents[2]
 #: the controller's settings in every session: the paper's limit protection (a model output
@@ -32,6 +36,9 @@ ROOT = Path(__file__).resolve().parents[2]
 #: unconverged model (the de novo FNN) keeps running and learning, as in the paper's Fig. 6
 CONTROLLER_SET = ("safety.out_of_travel=clamp",)
 RUN_TIMEOUT_S = 1800.0  # one session's wall-clock limit (a 10-loop session takes ~1-2 min)
+#: loops a learning session with an open-loop run usually takes (the 1 % threshold in ~4 loops,
+#: then the open-loop loop); only orders the sessions, longest first
+TYPICAL_LEARNING_LOOPS = 5
 
 
 @dataclass(frozen=True)
@@ -97,29 +104,52 @@ class SessionResult:
         return self.out / "weights_final.safetensors"
 
 
+def session_env() -> dict[str, str]:
+    """The environment of a session's processes: the project importable, torch on one thread."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+def expected_loops(session: Session) -> int:
+    """Loops ``session`` will probably run (learning sessions usually stop early)."""
+    if session.learning and session.stop_after_application:
+        return min(session.loops, TYPICAL_LEARNING_LOOPS)
+    return session.loops
+
+
 def run_session(session: Session, calibration: Path, out: Path,
-                rig_path: str | None = None) -> SessionResult:
-    """Run one session into ``out`` (created); never raises for a failed run (see ``error``)."""
+                rig_path: str | None = None, host: ControllerHost | None = None
+                ) -> SessionResult:
+    """Run one session into ``out`` (created); never raises for a failed run (see ``error``).
+
+    ``host``: fork ``tdcr run`` from this :class:`ControllerHost` (the controller already
+    imported) instead of starting a new interpreter; the run is the same either way.
+    """
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     sim_args = ["--lockstep", *(["--rig", rig_path] if rig_path else [])]
     for item in session.sim_set:
         sim_args += ["--set", item]
     res = SessionResult(session, out)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("OMP_NUM_THREADS", "1")
+    console_path = out / "console.log"
     try:
-        with SimProcess(*sim_args) as sp, open(out / "console.log", "w") as console:
-            cmd = [sys.executable, "-m", "controller.cli",
-                   *session.run_args(calibration, out, sp.bus, sp.pty)]
+        with SimProcess(*sim_args) as sp:
+            cli = session.run_args(calibration, out, sp.bus, sp.pty)  # "run", options...
             if rig_path:
-                cmd[4:4] = ["--rig", rig_path]
-            console.write(" ".join(cmd) + "\n")
-            console.flush()
-            proc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=console,
-                                  stderr=subprocess.STDOUT, timeout=RUN_TIMEOUT_S, check=False)
-            res.exit_code = proc.returncode
+                cli[1:1] = ["--rig", rig_path]
+            cmd = [sys.executable, "-m", "controller.cli", *cli]
+            console_path.write_text(" ".join(cmd) + ("  (forked from the controller host)"
+                                                     if host else "") + "\n")
+            if host is not None:
+                res.exit_code = host.run(cli, console_path, ROOT, RUN_TIMEOUT_S)
+            else:
+                with open(console_path, "a") as console:
+                    proc = subprocess.run(cmd, cwd=ROOT, env=session_env(), stdout=console,
+                                          stderr=subprocess.STDOUT, timeout=RUN_TIMEOUT_S,
+                                          check=False)
+                res.exit_code = proc.returncode
     except (RuntimeError, subprocess.TimeoutExpired, OSError) as exc:
         res.error = f"{type(exc).__name__}: {exc}"
     res.wall_s = time.monotonic() - t0
@@ -127,16 +157,17 @@ def run_session(session: Session, calibration: Path, out: Path,
     if summary_path.exists():
         res.summary = json.loads(summary_path.read_text())
     elif not res.error:
-        tail = (out / "console.log").read_text()[-2000:] if (out / "console.log").exists() else ""
+        tail = console_path.read_text()[-2000:] if console_path.exists() else ""
         res.error = f"tdcr run exited with {res.exit_code} and no summary: {tail}"
     return res
 
 
 def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, jobs: int = 1,
                  rig_path: str | None = None,
-                 on_done: Callable[[SessionResult], None] | None = None
-                 ) -> dict[str, SessionResult]:
-    """Run ``sessions`` (``jobs`` at a time), each into ``root/<experiment>/<key>``; the
+                 on_done: Callable[[SessionResult], None] | None = None,
+                 host: ControllerHost | None = None) -> dict[str, SessionResult]:
+    """Run ``sessions`` (``jobs`` at a time, the longest first, see :func:`expected_loops`),
+    each into ``root/<experiment>/<key>``, ``tdcr run`` forked from ``host`` when given; the
     results keyed ``"<experiment>/<key>"``, in the order given."""
     if jobs < 1:
         raise ValueError(f"jobs = {jobs}: must be >= 1")
@@ -148,10 +179,12 @@ def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, job
     lock = threading.Lock()
 
     def one(s: Session) -> SessionResult:
-        return run_session(s, calibration, root / s.experiment / s.key, rig_path)
+        return run_session(s, calibration, root / s.experiment / s.key, rig_path, host=host)
 
+    # longest first: the last sessions of a stage, run while a job slot idles, are short ones
+    order = sorted(sessions, key=expected_loops, reverse=True)
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(one, s) for s in sessions]
+        futures = [pool.submit(one, s) for s in order]
         for fut in as_completed(futures):
             r = fut.result()
             with lock:

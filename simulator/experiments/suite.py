@@ -5,10 +5,13 @@ Stages (each waits for the one before, its sessions run ``jobs`` at a time):
 1. calibration on ``tdcr sim --lockstep`` (tendon zeroing, registration), saved once and used by
    every session: each session's simulator starts from the same state;
 2. ``free-space``;
-3. ``transfer``, ``constant-load``, ``variable-load`` (from the free-space weights);
-4. the forward models for ``closed-loop`` (an MLP per repeat, fitted on the run logs of that
-   repeat's free-space CCMINN sessions: actual cable lengths -> filtered tip), then
-   ``closed-loop``.
+3. ``transfer``, ``constant-load``, ``variable-load`` (from the free-space weights), and beside
+   them the forward models for ``closed-loop`` (an MLP per repeat, fitted on the run logs of
+   that repeat's free-space CCMINN sessions: actual cable lengths -> filtered tip);
+4. ``closed-loop``.
+
+Every session's ``tdcr run`` is forked from one :class:`ControllerHost` (torch and the
+controller imported once, while the calibration runs) instead of a new interpreter each.
 
 The output folder holds ``calibration.json``, ``sessions/<experiment>/<session>/`` (each a
 ``tdcr run`` folder with its console output), ``fkm/``, ``results.json``, ``report.md`` and
@@ -17,6 +20,7 @@ The output folder holds ``calibration.json``, ``sessions/<experiment>/<session>/
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -26,6 +30,7 @@ import numpy as np
 
 from controller.atomic_io import atomic_write_json
 from controller.rig_config import RigConfig, load_rig
+from simulator.experiments.controller_host import ControllerHost
 from simulator.experiments.protocol import (
     CONDITIONS,
     SuiteOptions,
@@ -36,7 +41,7 @@ from simulator.experiments.protocol import (
     resolve_names,
     transfer_sessions,
 )
-from simulator.experiments.sessions import Session, SessionResult, run_sessions
+from simulator.experiments.sessions import Session, SessionResult, run_sessions, session_env
 from simulator.experiments.tables import (
     LOAD_COLUMNS,
     OPEN_LOOP_COLUMNS,
@@ -157,6 +162,68 @@ def collect_results(sessions: Mapping[str, Mapping[str, SessionResult]], o: Suit
     return out
 
 
+def _run_stages(todo: list[str], o: SuiteOptions, rig: RigConfig, calibration: Path, out: Path,
+                rig_path: str | None, say: Callable[[str, SessionResult | None], None],
+                host: ControllerHost) -> tuple[dict[str, dict[str, SessionResult]],
+                                               dict[str, float]]:
+    """The stages of :func:`run_suite`: the sessions of each experiment, and the stage walls."""
+    sroot = out / "sessions"
+    done: dict[str, dict[str, SessionResult]] = {}
+    walls: dict[str, float] = {}
+    live = host if host.running else None  # a host that failed to start: plain subprocesses
+
+    def stage(sessions: dict[str, list[Session]]) -> None:
+        flat = [s for group in sessions.values() for s in group]
+        if not flat:
+            return
+        say(f"{len(flat)} sessions: " + ", ".join(f"{k} {len(v)}" for k, v in sessions.items()),
+            None)
+        ts = time.monotonic()
+        res = run_sessions(flat, calibration, sroot, o.jobs, rig_path,
+                           on_done=lambda r: say("", r), host=live)
+        for name, group in sessions.items():
+            done[name] = {s.key: res[f"{s.experiment}/{s.key}"] for s in group}
+        walls[" + ".join(sessions)] = time.monotonic() - ts
+
+    if "free-space" in todo:
+        stage({"free-space": free_space_sessions(o)})
+    fs = done.get("free-space", {})
+    fkm: dict[int, Path] = {}
+    failed: list[BaseException] = []
+    fitter = None
+    if "closed-loop" in todo:
+        # needs only the free-space runs: fitted beside the second stage, not after it
+        say("fitting the forward models (MLP) for the closed loop", None)
+
+        def fit() -> None:
+            try:
+                fkm.update(_fit_fkms(rig, fs, calibration, out / "fkm",
+                                     min(o.repeats, o.closed_loop_repeats)))
+            except BaseException as exc:  # raised again below, in the suite's thread
+                failed.append(exc)
+
+        fitter = threading.Thread(target=fit, name="fkm-fit")
+        fitter.start()
+    second = {}
+    if "transfer" in todo:
+        second["transfer"] = transfer_sessions(o, fs)
+    for exp in ("constant-load", "variable-load"):
+        if exp in todo:
+            second[exp] = load_sessions(o, fs, experiment_key(exp))
+    try:
+        stage(second)
+    finally:
+        if fitter is not None:
+            fitter.join()
+    if failed:
+        raise failed[0]
+    if fitter is not None:
+        learned = {"free_space": fs, "constant_load": done.get("constant-load", {}),
+                   "variable_load": done.get("variable-load", {})}
+        stage({"closed-loop": closed_loop_sessions(o, learned, fkm)})
+    return done, walls
+
+
 def run_suite(names: list[str], out: Path, o: SuiteOptions | None = None,
               rig_path: str | None = None,
               progress: Callable[[str, SessionResult | None], None] | None = None,
@@ -171,42 +238,22 @@ def run_suite(names: list[str], out: Path, o: SuiteOptions | None = None,
     out.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda text, res: None)
     calibration = out / "calibration.json"
-    if not calibration.exists():
-        say("calibrating the simulated rig (zeroing, registration)", None)
-        calibrate_once(rig, calibration, rig_path)
-    sroot = out / "sessions"
-    done: dict[str, dict[str, SessionResult]] = {}
-    walls: dict[str, float] = {}
-
-    def stage(sessions: dict[str, list[Session]]) -> None:
-        flat = [s for group in sessions.values() for s in group]
-        if not flat:
-            return
-        say(f"{len(flat)} sessions: " + ", ".join(f"{k} {len(v)}" for k, v in sessions.items()),
-            None)
-        ts = time.monotonic()
-        res = run_sessions(flat, calibration, sroot, o.jobs, rig_path,
-                           on_done=lambda r: say("", r))
-        for name, group in sessions.items():
-            done[name] = {s.key: res[f"{s.experiment}/{s.key}"] for s in group}
-        walls[" + ".join(sessions)] = time.monotonic() - ts
-
-    if "free-space" in todo:
-        stage({"free-space": free_space_sessions(o)})
-    fs = done.get("free-space", {})
-    second = {}
-    if "transfer" in todo:
-        second["transfer"] = transfer_sessions(o, fs)
-    for exp in ("constant-load", "variable-load"):
-        if exp in todo:
-            second[exp] = load_sessions(o, fs, experiment_key(exp))
-    stage(second)
-    if "closed-loop" in todo:
-        say("fitting the forward models (MLP) for the closed loop", None)
-        fkm = _fit_fkms(rig, fs, calibration, out / "fkm", min(o.repeats, o.closed_loop_repeats))
-        learned = {"free_space": fs, "constant_load": done.get("constant-load", {}),
-                   "variable_load": done.get("variable-load", {})}
-        stage({"closed-loop": closed_loop_sessions(o, learned, fkm)})
+    # the controller host imports torch and the controller while the calibration runs (on one
+    # core); every session's ``tdcr run`` is then forked from it
+    host = ControllerHost(session_env())
+    host_start = threading.Thread(target=host.try_start, name="controller-host-start")
+    host_start.start()
+    try:
+        if not calibration.exists():
+            say("calibrating the simulated rig (zeroing, registration)", None)
+            calibrate_once(rig, calibration, rig_path)
+        host_start.join()
+        if not host.running:
+            say(f"no controller host ({host.error}): a new interpreter per session", None)
+        done, walls = _run_stages(todo, o, rig, calibration, out, rig_path, say, host)
+    finally:
+        host_start.join()
+        host.close()
     results = collect_results(done, o, rig.learning.threshold_pct)
     failed = {name: {k: r.error or r.summary["stop"]["text"] for k, r in group.items()
                      if not r.ok or r.summary["stop"]["reason"] != "RUN_COMPLETE"}
