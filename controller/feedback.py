@@ -24,10 +24,30 @@ Anti-windup: the integral does not move towards a limit it is at, nor while the 
 holds the output back, and :meth:`limited` takes back a tick's step when the safety filter
 clamped, rate-limited or held the command.
 
+Repeating error (iterative learning, ``controller.repeat_memory``): the trajectory repeats
+every loop, and an error the plant makes at the same point of every loop (a friction reversal at
+a corner, the pulley load's configuration-dependent pull) returns every loop, while feedback
+only acts after it has appeared. With :meth:`repeat_every` (the loop calls it with the
+trajectory's loop period) and ``step(..., t_s=)`` (trajectory time), a per-phase memory m(t)
+is played back as a feed-forward: the output is u = u_I + proportional * v + m(t), under the
+same rate and authority limits. Each loop it learns, per phase and ``repeat_lead_s`` earlier,
+what the feedback added and what it still missed,
+
+    m_(k+1)(t) = m_k(t) + Q[u_I + repeat_error_gain * v](t + repeat_lead_s)
+
+(Q: the mean over a bin, ``repeat_bins`` per loop, then a three-bin smoothing: the memory
+holds the path's slow error, not the loop's own ringing), clipped to ``max_correction_mm``,
+adopted at the start of the next loop, where the integral gives up
+the part the memory now plays (u_I -= m_(k+1)(0) - m_k(0), the output stays continuous). Moving
+the integral into the memory learns the slow part of the repeating error at once; the error
+term adds the fast part (after a corner) that the integral reached too late. ``[feedback] repeat
+= false`` turns it off.
+
 Tracker loss: when the newest accepted frame is older than the tracker latency plus
 ``STALE_FRAMES`` frame periods the correction is frozen; after ``freeze_s`` it decays to zero
-at ``max_rate_mm_s``: the loop runs pure feed-forward (and holds, as always, once the tracker
-has been lost for ``safety.tracker_lost_s``).
+at ``max_rate_mm_s``, the memory's part included: the loop runs pure feed-forward (and holds,
+as always, once the tracker has been lost for ``safety.tracker_lost_s``). The memory learns
+nothing while the correction is frozen or decaying.
 
 Per tick nothing is allocated: Python floats for the 2 x 2 algebra, preallocated arrays.
 """
@@ -39,11 +59,13 @@ import math
 import numpy as np
 
 from controller.models.fkm import MLPForward
+from controller.repeat_memory import RepeatMemory
 from controller.rig_config import FeedbackConfig, RigConfig
 
 __all__ = ["STALE_FRAMES", "FeedbackCorrector", "FeedbackError"]
 
 STALE_FRAMES = 2.5  # frame periods without an accepted frame before the correction freezes
+# the repeating-error memory (wanted as [feedback] fields repeat, repeat_error_gain, ...)
 
 
 class FeedbackError(ValueError):
@@ -80,8 +102,24 @@ class FeedbackCorrector:
         self._J = np.empty((3, 4))
         self.counts = dict.fromkeys(
             ("integrating", "frozen", "decaying", "saturated", "rate_limited", "undone",
-             "jacobian_updates", "jacobian_failures"), 0)
+             "jacobian_updates", "jacobian_failures", "repeat_updates"), 0)
+        self.memory: RepeatMemory | None = None
+        self._m = [0.0, 0.0]  # the memory's value played this tick, per pair (mm)
         self.reset()
+
+    def repeat_every(self, period_s: float) -> None:
+        """The trajectory repeats every ``period_s`` (s): learn its repeating error (a new,
+        empty memory; none when ``[feedback] repeat`` is false)."""
+        cfg = self.cfg
+        if not cfg.repeat:
+            self.memory = None
+            return
+        try:
+            self.memory = RepeatMemory(period_s, cfg.repeat_bins,
+                                       min(cfg.repeat_lead_s, period_s / 2),
+                                       cfg.repeat_smooth, self.max_u)
+        except ValueError as exc:
+            raise FeedbackError(f"repeat_every({period_s!r}): {exc}") from None
 
     @classmethod
     def from_rig(cls, rig: RigConfig, fkm: MLPForward) -> FeedbackCorrector:
@@ -99,6 +137,9 @@ class FeedbackCorrector:
         self._K = (0.0, 0.0, 0.0, 0.0)  # row-major 2 x 2: v = K e
         self._have_K = False
         self._ticks = 0
+        self._m[0] = self._m[1] = 0.0
+        if self.memory is not None:
+            self.memory.reset()
 
     @property
     def pair_mm(self) -> tuple[float, float]:
@@ -108,12 +149,14 @@ class FeedbackCorrector:
     # ------------------------------------------------------------------ per tick
 
     def step(self, desired_xy: np.ndarray, tip_xy: np.ndarray, frame_age_s: float,
-             lengths_mm: np.ndarray) -> np.ndarray:
+             lengths_mm: np.ndarray, t_s: float = math.nan) -> np.ndarray:
         """One tick: the correction (4,) mm for this tick's command (also ``correction_mm``).
 
         ``desired_xy``, ``tip_xy``: desired and filtered tip in B (mm; the first two entries
         are used); ``frame_age_s``: time since the last accepted tracker frame (s, inf when
-        none); ``lengths_mm`` (4,): the actual cable lengths, where the Jacobian is taken.
+        none); ``lengths_mm`` (4,): the actual cable lengths, where the Jacobian is taken;
+        ``t_s``: trajectory time (s, NaN: none, e.g. the approach), where the repeating-error
+        memory plays and learns (after :meth:`repeat_every`).
         """
         self._last_dui[0] = self._last_dui[1] = 0.0
         self._last_du[0] = self._last_du[1] = 0.0
@@ -121,6 +164,8 @@ class FeedbackCorrector:
             return self._decay()
         if frame_age_s > self.stale_after_s:
             self.counts["frozen"] += 1
+            if self.memory is not None:
+                self.memory.pause()
             return self.correction_mm
         if self._ticks % self.cfg.jacobian_every_n_ticks == 0 or not self._have_K:
             self._update_gain(lengths_mm)
@@ -132,6 +177,17 @@ class FeedbackCorrector:
             return self.correction_mm
         k0, k1, k2, k3 = self._K
         v = (k0 * ex + k1 * ey, k2 * ex + k3 * ey)
+        mem = self.memory
+        repeat = mem is not None and math.isfinite(t_s)
+        if repeat:
+            adopted = mem.advance(t_s)
+            for j in (0, 1):
+                m = mem.value(t_s, j)
+                if adopted:  # the memory now plays what the integral held: hand it over
+                    self._ui[j] -= m - self._m[j]
+                self._m[j] = m
+        else:
+            self._m[0] = self._m[1] = 0.0
         cfg = self.cfg
         gdt = cfg.gain_per_s * self.dt
         lim = self.max_u
@@ -143,7 +199,7 @@ class FeedbackCorrector:
                 dui = 0.0  # at the authority limit: do not wind up
                 saturated = True
             ui_new = min(max(ui + dui, -lim), lim)
-            target = ui_new + cfg.proportional * v[j]
+            target = ui_new + cfg.proportional * v[j] + self._m[j]
             du = target - u
             if du > self.max_step or du < -self.max_step:
                 du = self.max_step if du > 0.0 else -self.max_step
@@ -157,6 +213,11 @@ class FeedbackCorrector:
             self._last_du[j] = u_new - u
             self._ui[j] = ui_new
             self._u[j] = u_new
+        if repeat:
+            n = mem.updates
+            ge = cfg.repeat_error_gain
+            mem.learn(t_s, self._ui[0] + ge * v[0], self._ui[1] + ge * v[1])
+            self.counts["repeat_updates"] += mem.updates - n
         self.counts["integrating"] += 1
         self.counts["saturated"] += saturated
         self.counts["rate_limited"] += rate_limited
@@ -183,14 +244,18 @@ class FeedbackCorrector:
     # ------------------------------------------------------------------ parts
 
     def _decay(self) -> np.ndarray:
+        if self.memory is not None:
+            self.memory.pause()
         if self._u[0] == 0.0 and self._u[1] == 0.0:
             self._ui[0] = self._ui[1] = 0.0
+            self._m[0] = self._m[1] = 0.0
             return self.correction_mm
         step = self.max_step
         for j in (0, 1):
             u = self._u[j]
             u = 0.0 if abs(u) <= step else u - step if u > 0.0 else u + step
-            self._u[j] = self._ui[j] = u
+            self._u[j] = u
+            self._ui[j] = u - self._m[j]  # the integral part: the memory's is added back
         self.counts["decaying"] += 1
         return self._publish()
 

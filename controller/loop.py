@@ -138,6 +138,9 @@ class ControlLoop:
         self.lockstep = lockstep
         self.run_log = run_log
         self.corrector = corrector  # closed-loop mode: tracker feedback on the feed-forward
+        if corrector is not None:  # it learns the error that repeats every loop
+            corrector.repeat_every(trajectory.loop_period_s)
+        self._traj_t_s = math.nan  # trajectory time of this tick (s; NaN before it starts)
         # the paper's protocol: learn until the threshold, then this many open-loop loops
         self.stop_after_application_loops = int(stop_after_application_loops)
         self._application_loops = 0
@@ -224,6 +227,7 @@ class ControlLoop:
                 points += 1
                 next_point_tick = self._preroll_ticks + points * self.ticks_per_point
             self.traj.position_at(t, out=self._xy)
+            self._traj_t_s = t
             self._command(now)
             self.drives.tick(self.safety.setpoint)
             self._log(t, lateness)
@@ -385,7 +389,7 @@ class ControlLoop:
         else:
             np.subtract(self._zero_plus_s, self.drives.position_mm, out=self._lengths_now)
             corr = c.step(self._xy, self.filter.position, now - self.filter.last_accepted_s,
-                          self._lengths_now)
+                          self._lengths_now, t_s=self._traj_t_s)
         np.subtract(self._cmd, corr, out=self._cmd)
 
     def _point_done(self, index: int, now: float) -> None:

@@ -205,7 +205,7 @@ class FeedbackConfig:
     corrects the feed-forward cable lengths through the learned forward model's Jacobian.
     Corrections are cable lengths per antagonistic pair (mm, tendon i and i + 2 opposite)."""
 
-    gain_per_s: float = _f(8.0, 0.0, 100.0, "integral gain: the tip error decays at this rate "
+    gain_per_s: float = _f(5.0, 0.0, 100.0, "integral gain: the tip error decays at this rate "
                            "(1/s) where the forward model's Jacobian is right")
     proportional: float = _f(0.0, 0.0, 2.0, "proportional gain on the same mapped error "
                              "(dimensionless; 0: integral only)")
@@ -222,6 +222,15 @@ class FeedbackConfig:
                          "feed-forward)")
     in_learning: bool = _f(False, doc="also correct in learning mode (false: the feed-forward "
                            "learns alone, feedback in application mode only)")
+    repeat: bool = _f(True, doc="learn the error that repeats every trajectory loop and play it "
+                      "back as a feed-forward (iterative learning); false: feedback alone")
+    repeat_error_gain: float = _f(0.3, 0.0, 1.0, "share of a loop's mapped error learned into "
+                                  "the next loop, on top of the integral's output")
+    repeat_bins: int = _f(100, 3, 100_000, "memory bins per trajectory loop")
+    repeat_lead_s: float = _f(0.05, 0.0, 1.0, "what is seen at t is learned into t minus this "
+                              "(s): the delay from command to filtered tip")
+    repeat_smooth: float = _f(0.25, 0.0, 1.0 / 3.0, "neighbours' weight in the memory's "
+                              "three-bin smoothing (0.25: nothing passes at half the bin rate)")
 
 
 @dataclass(frozen=True)

@@ -126,3 +126,26 @@ def test_closed_loop_needs_a_forward_model(tmp_path, capsys):
                  "--out", str(tmp_path / "c"), "--quiet"])
     assert code == 2
     assert "--fkm is only used with --closed-loop" in capsys.readouterr().err
+
+
+def test_the_loop_gives_the_corrector_its_trajectory_time(rig):
+    """The corrector learns the repeating error by trajectory time: the loop sets the period
+    and passes the time of each tick; the approach (no trajectory time yet) teaches nothing."""
+    c = _corrector(rig, repeat=True)
+    loop = _loop(rig, S - FF_LENGTHS, c)
+    assert c.memory is not None and c.memory.period_s == loop.traj.loop_period_s
+    tip = np.array([20.0, 0.0, 195.0])
+
+    def ticks(n: int, k0: int, traj_time: bool) -> None:
+        for k in range(k0, k0 + n):
+            now = 1.0 + k * loop.cycle_s
+            loop.filter.fuse(100 + k, tip, now)  # a fresh frame every tick: never stale
+            loop.filter.predict(now)
+            if traj_time:
+                loop._traj_t_s = (k - k0) * loop.cycle_s
+            loop._command(now)
+
+    ticks(100, 0, traj_time=False)  # the approach
+    assert c.counts["integrating"] == 100 and c.memory.updates == 0 and c.memory._bin == -1
+    ticks(round(1.0 * loop.rate_hz), 100, traj_time=True)
+    assert c.memory.updates > 0 and c.counts["repeat_updates"] == c.memory.updates

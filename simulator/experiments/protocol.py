@@ -65,7 +65,8 @@ class SuiteOptions:
     max_loops: int = 10  # loops of a learning session at most, its open-loop run included
     fnn_loops: int = 3  # the paper's FNN learning loops (its Table 2: first and third)
     loop_period_s: float = 10.0
-    closed_loop_loops: int = 2  # the first lets the correction settle; the last is reported
+    closed_loop_loops: int = 3  # the first ones let the correction and its repeating-error
+    # memory settle (the memory plays from the second loop on); the last is reported
     closed_loop_repeats: int = 1  # beyond the paper: one run per trajectory and condition
     trajectories: tuple[str, ...] = TRAJECTORIES
     jobs: int = 2
