@@ -239,13 +239,6 @@ class TickMeter:
                 "tick_compute_us_p99_unswitched": un.percentile(99) if un.count else None}
 
 
-def _autograd_off() -> None:
-    """In the calling thread (grad mode is per thread)."""
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.set_grad_enabled(False)
-
-
 def _inference_mode() -> contextlib.AbstractContextManager:
     """``torch.inference_mode()`` as ``ControlLoop.run`` holds it (a no-op without torch)."""
     torch = sys.modules.get("torch")
@@ -288,7 +281,6 @@ def run_project_chunk(tick: Tick, rate_hz: float, seconds: float, tally: LoopTal
     def body() -> None:
         try:
             report = None
-            _autograd_off()
             if rt.priority > 0 or rt.cpu is not None:
                 report = realtime_setup(cpu=rt.cpu, priority=max(rt.priority, 1),
                                         sched_fifo=rt.priority > 0, lock_memory=rt.priority > 0,

@@ -79,20 +79,18 @@ class Scenario:
     seed: int = 0
 
 
-def _make_current(rig: RigConfig) -> TipFilter:
-    return TipFilter(rig.loop, rig.tracker, rig.safety, manoeuvre_sigma=math.inf,
-                     manoeuvre_accel_mm_s2=0.0, max_tip_speed_mm_s=0.0)
-
-
-def _make_q2000(rig: RigConfig) -> TipFilter:
-    loop = dataclasses.replace(rig.loop, process_accel_mm_s2=2000.0)
+def _make_current(rig: RigConfig, process_accel_mm_s2: float | None = None) -> TipFilter:
+    """The constant-velocity filter as it was (no manoeuvre adaptation), optionally with
+    another process noise."""
+    loop = rig.loop if process_accel_mm_s2 is None else dataclasses.replace(
+        rig.loop, process_accel_mm_s2=process_accel_mm_s2)
     return TipFilter(loop, rig.tracker, rig.safety, manoeuvre_sigma=math.inf,
                      manoeuvre_accel_mm_s2=0.0, max_tip_speed_mm_s=0.0)
 
 
 FILTERS: dict[str, Callable[[RigConfig], TipFilter] | None] = {
     "current": _make_current,
-    "q2000": _make_q2000,
+    "q2000": lambda rig: _make_current(rig, process_accel_mm_s2=2000.0),
     "adaptive": TipFilter.from_rig,
     "newest": None,
 }

@@ -65,7 +65,6 @@ from controller.rig_config import FeedbackConfig, RigConfig
 __all__ = ["STALE_FRAMES", "FeedbackCorrector", "FeedbackError"]
 
 STALE_FRAMES = 2.5  # frame periods without an accepted frame before the correction freezes
-# the repeating-error memory (wanted as [feedback] fields repeat, repeat_error_gain, ...)
 
 
 class FeedbackError(ValueError):

@@ -82,10 +82,11 @@ class RepeatMemory:
             return False
         n = self.bins
         for j in (0, 1):
-            play, nxt = self._next[j], self._play[j]
-            self._play[j], self._next[j] = play, nxt
-            for i in range(n):  # bins not learned next loop keep what plays now
-                nxt[i] = play[i]
+            # the learned memory plays (item by item: a slice assignment allocates);
+            # bins not learned next loop keep what plays now
+            play, nxt = self._play[j], self._next[j]
+            for i in range(n):
+                play[i] = nxt[i]
         self.loops += 1
         return True
 

@@ -60,6 +60,17 @@ def test_gradient_matches_the_numpy_gradient(pool) -> None:
     np.testing.assert_allclose(g, ref.grad, rtol=1e-9, atol=1e-12 * np.abs(ref.grad).max())
 
 
+def _fit(pool, params: FtrlParams, steps: int, mu: float, avg_start: int):
+    """``fit_full_batch`` from a fresh FTRL state: weights, accumulator, linear term, average,
+    and the number of iterates averaged."""
+    m, w, X, k, y = pool
+    wk, acc, lin = (a.copy() for a in FtrlProximal(w, params).arrays())
+    avg = np.empty_like(w)
+    count = fit_full_batch(wk, acc, lin, m.hidden, X, k, y, float(m.s_mm), steps, mu, avg_start,
+                           params.alpha, params.l1, params.l2_eff, params.max_accum, avg)
+    return wk, acc, lin, avg, count
+
+
 @pytest.mark.parametrize("params", [
     FtrlParams(alpha=1e-3, beta=1.0, initial_accumulator_value=0.1),
     FtrlParams(alpha=2e-3, beta=0.0, l1=1e-4, l2=1e-3, initial_accumulator_value=1e-8,
@@ -69,11 +80,7 @@ def test_steps_are_ftrl_proximal_steps(pool, params) -> None:
     m, w, X, k, y = pool
     steps = 25
     ref, _ = _reference(m, w, X, k, y, params, steps, mu=0.0, avg_start=steps)
-    opt = FtrlProximal(w, params)
-    wk, acc, lin = (a.copy() for a in opt.arrays())
-    avg = np.empty_like(w)
-    count = fit_full_batch(wk, acc, lin, m.hidden, X, k, y, float(m.s_mm), steps, 0.0, steps,
-                           params.alpha, params.l1, params.l2_eff, params.max_accum, avg)
+    wk, acc, lin, _, count = _fit(pool, params, steps, 0.0, steps)
     assert count == 0
     rw, racc, rlin = ref.arrays()
     np.testing.assert_allclose(acc, racc, rtol=1e-9)
@@ -87,11 +94,7 @@ def test_momentum_and_the_iterate_average(pool) -> None:
     params = FtrlParams(alpha=1e-3, beta=0.0, initial_accumulator_value=1e-8)
     steps, start = 30, 18
     ref, ref_avg = _reference(m, w, X, k, y, params, steps, mu=0.9, avg_start=start)
-    opt = FtrlProximal(w, params)
-    wk, acc, lin = (a.copy() for a in opt.arrays())
-    avg = np.empty_like(w)
-    count = fit_full_batch(wk, acc, lin, m.hidden, X, k, y, float(m.s_mm), steps, 0.9, start,
-                           params.alpha, params.l1, params.l2_eff, params.max_accum, avg)
+    wk, _, _, avg, count = _fit(pool, params, steps, 0.9, start)
     assert count == steps - start
     np.testing.assert_allclose(wk, ref.arrays()[0], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(avg, ref_avg, rtol=1e-9, atol=1e-12)

@@ -32,7 +32,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["ControllerHost", "ControllerHostError", "main"]
+__all__ = ["ControllerHost", "ControllerHostError", "main", "session_env"]
 
 ROOT = Path(__file__).resolve().parents[2]
 #: what ``tdcr run`` imports on its way to the loop (``controller.run.run``'s local imports)
@@ -47,6 +47,15 @@ PRELOAD = ("torch", "numpy", "torch.optim",
            "firmware_bridge.ndi.client", "firmware_bridge.transport", "rich.console",
            "rich.table")
 STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL for children left when the host stops
+
+
+def session_env() -> dict[str, str]:
+    """The environment of a session's processes (and of the host they are forked from): the
+    project importable, torch on one thread."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
 
 
 class ControllerHostError(RuntimeError):
@@ -219,7 +228,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 class ControllerHost:
-    """The suite's handle on a host process; ``run`` may be called from several threads."""
+    """The suite's handle on a host process; ``run`` may be called from several threads.
+
+    ``env``: the host's (and so every child's) environment, used as given; None:
+    :func:`session_env`.
+    """
 
     def __init__(self, env: dict[str, str] | None = None, ready_timeout_s: float = 120.0
                  ) -> None:
@@ -248,8 +261,7 @@ class ControllerHost:
 
     def start(self) -> ControllerHost:
         """Start the host and wait until it has imported the controller."""
-        env = dict(self.env if self.env is not None else os.environ)
-        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        env = self.env if self.env is not None else session_env()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "simulator.experiments.controller_host"], cwd=ROOT, env=env,
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)

@@ -13,10 +13,8 @@ reason, never silently dropped.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -24,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from simulator.experiments.controller_host import ControllerHost
+from simulator.experiments.controller_host import ControllerHost, session_env
 from simulator.sim_process import SimProcess
 
 __all__ = ["CONTROLLER_SET", "Session", "SessionResult", "expected_loops", "run_session",
@@ -104,14 +102,6 @@ class SessionResult:
         return self.out / "weights_final.safetensors"
 
 
-def session_env() -> dict[str, str]:
-    """The environment of a session's processes: the project importable, torch on one thread."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("OMP_NUM_THREADS", "1")
-    return env
-
-
 def expected_loops(session: Session) -> int:
     """Loops ``session`` will probably run (learning sessions usually stop early)."""
     if session.learning and session.stop_after_application:
@@ -175,8 +165,7 @@ def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, job
     if len(set(names)) != len(names):
         raise ValueError("two sessions share an experiment and key: "
                          f"{sorted(n for n in names if names.count(n) > 1)}")
-    results: dict[str, SessionResult] = {}
-    lock = threading.Lock()
+    results: dict[str, SessionResult] = {}  # filled in this thread, as sessions finish
 
     def one(s: Session) -> SessionResult:
         return run_session(s, calibration, root / s.experiment / s.key, rig_path, host=host)
@@ -187,8 +176,7 @@ def run_sessions(sessions: Sequence[Session], calibration: Path, root: Path, job
         futures = [pool.submit(one, s) for s in order]
         for fut in as_completed(futures):
             r = fut.result()
-            with lock:
-                results[f"{r.session.experiment}/{r.session.key}"] = r
+            results[f"{r.session.experiment}/{r.session.key}"] = r
             if on_done is not None:
                 on_done(r)
     return {n: results[n] for n in names}
