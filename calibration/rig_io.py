@@ -132,17 +132,10 @@ class RigIO:
             raise RigIOError(f"drives entered the safe state: {self.drives.safe_reason}")
 
     def _wait_tpdos(self) -> None:
-        deadline = time.monotonic() + TPDO_WAIT_S
-        while True:
-            self.drives.poll()
-            if all(age == 0 for age in self.drives.tpdo_age):
-                return
-            if time.monotonic() > deadline:
-                late = [n for n, a in zip(self.drives.node_ids, self.drives.tpdo_age, strict=True)
-                        if a]
-                raise RigIOError(f"no TPDO from node(s) {late} within {TPDO_WAIT_S:g} s of a "
-                                 "SYNC (is tdcr sim running in lockstep on this bus?)")
-            time.sleep(0.0002)
+        if not self.drives.wait_for_tpdos(TPDO_WAIT_S):
+            raise RigIOError(f"no TPDO from node(s) {self.drives.late_nodes()} within "
+                             f"{TPDO_WAIT_S:g} s of a SYNC (is tdcr sim running in lockstep on "
+                             "this bus?)")
 
     def _read_tracker(self) -> None:
         if self.tracker is None:

@@ -19,6 +19,7 @@ module positions in mm of the drives' encoder frame (+ = pulled in).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -27,17 +28,21 @@ from typing import Any
 import numpy as np
 
 from calibration.rig_io import DEFAULT_MOVE_SPEED_MM_S, RigIO
+from firmware_bridge.pdo_frames import CURRENT_EVERY_N_SYNC
 
 __all__ = [
     "DEFAULT_PRETENSION_MM",
     "DEFAULT_RELEASE_MM",
     "DEFAULT_RISE_MA",
+    "SweepStartsTautError",
     "TautFit",
     "ZeroingError",
     "ZeroingResult",
     "fit_taut_point",
     "zero_tendons",
 ]
+
+log = logging.getLogger(__name__)
 
 # want in the rig file as a [calibration] section (see the report of task H8)
 DEFAULT_PRETENSION_MM = 0.2  # module travel past the taut point at the zero (0.5 N / 2.5 N/mm)
@@ -49,7 +54,10 @@ COARSE_STEP_MM = 0.25
 FINE_STEP_MM = 0.031  # not a round number: the whole-mA steps of the current fall at varied phases
 FINE_START_BEFORE_MM = 0.35  # fine sweep start before the coarse taut point (> 5 fine steps
 #                              plus the coarse sweep's error, ~0.1 mm)
-HOLD_TICKS = 11  # per sweep point: longer than the current's TPDO period (10 SYNCs)
+FINE_RETRY_BACK_MM = 1.0  # a fine sweep that started taut is repeated from this far back
+HOLD_TICKS = 11  # hold at the zero: longer than the current's TPDO period (10 SYNCs)
+SETTLE_POINT_TICKS = 6  # per sweep point: the module settles this long before the current
+#                         that counts is sampled (the next TPDO2 after it)
 BASELINE_POINTS = 4  # first points of a sweep that give the no-load current
 CURRENT_QUANTUM_MA = 1.0  # the drives report whole mA
 FIT_FROM_SIGMA = 5.0  # fit points whose rise is beyond this many noise sigmas...
@@ -59,6 +67,10 @@ MIN_FIT_POINTS = 4
 
 class ZeroingError(RuntimeError):
     """A tendon could not be zeroed; the message names the tendon and what to check."""
+
+
+class SweepStartsTautError(ZeroingError):
+    """A sweep's first points are not slack: it started past the taut point."""
 
 
 @dataclass(frozen=True)
@@ -102,10 +114,10 @@ def fit_taut_point(positions_mm: Sequence[float] | np.ndarray,
                 CURRENT_QUANTUM_MA / math.sqrt(12.0))
     # a slack start is flat: its points differ by noise, not by a slope
     if float(base[-1] - base[0]) > max(6.0 * noise, 2.0 * CURRENT_QUANTUM_MA):
-        raise ZeroingError(f"{name}: the current already rises at the start of the sweep "
-                           f"({base[0]:.1f} -> {base[-1]:.1f} mA over the first "
-                           f"{BASELINE_POINTS} points): the tendon is taut there; release it "
-                           "further (calibration release_mm)")
+        raise SweepStartsTautError(
+            f"{name}: the current already rises at the start of the sweep ({base[0]:.1f} -> "
+            f"{base[-1]:.1f} mA over the first {BASELINE_POINTS} points): the tendon is taut "
+            "there; release it further (calibration release_mm)")
     rise = i_ma - no_load
     threshold = max(fit_from_ma, FIT_FROM_SIGMA * noise)
     above = np.flatnonzero(rise >= threshold)
@@ -126,9 +138,10 @@ def fit_taut_point(positions_mm: Sequence[float] | np.ndarray,
                            "current reading")
     taut = float(-icept / slope)
     if taut < q[BASELINE_POINTS - 1]:
-        raise ZeroingError(f"{name}: the fitted taut point {taut:.3f} mm lies among the first "
-                           f"{BASELINE_POINTS} points, which should be slack: the tendon is "
-                           "taut there; release it further (calibration release_mm)")
+        raise SweepStartsTautError(
+            f"{name}: the fitted taut point {taut:.3f} mm lies among the first "
+            f"{BASELINE_POINTS} points, which should be slack: the tendon is taut there; "
+            "release it further (calibration release_mm)")
     resid = rise[sel] - (slope * q[sel] + icept)
     return TautFit(taut_mm=taut, slope_ma_per_mm=float(slope),
                    no_load_ma=no_load, noise_ma=noise,
@@ -175,6 +188,21 @@ class ZeroingResult:
         return cls(**kw)
 
 
+def _settle_and_sample(io: RigIO, i: int) -> None:
+    """Hold ``SETTLE_POINT_TICKS`` ticks, then until drive i's next current (TPDO2) arrives,
+    so that every point's current is sampled the same time after its step whatever the TPDO2's
+    phase. Raises ZeroingError when the current does not come."""
+    drives = io.drives
+    for _ in range(SETTLE_POINT_TICKS - 1):
+        io.tick(None)
+    for _ in range(3 * CURRENT_EVERY_N_SYNC):
+        io.tick(None)
+        if drives.current_age[i] == 0:
+            return
+    raise ZeroingError(f"tendon {i + 1}: drive {drives.node_ids[i]} sent no current (TPDO2) "
+                       f"for {3 * CURRENT_EVERY_N_SYNC} cycles")
+
+
 def _sweep(io: RigIO, base: np.ndarray, i: int, start: float, step: float, rise_ma: float,
            max_travel_mm: float, speed: float) -> tuple[np.ndarray, np.ndarray]:
     """Reel tendon i in from ``start`` in steps, others at ``base``; stop ``rise_ma`` above the
@@ -193,8 +221,7 @@ def _sweep(io: RigIO, base: np.ndarray, i: int, start: float, step: float, rise_
                 f"(to {q[i] - step:.2f} mm): is the tendon attached, does drive "
                 f"{io.drives.node_ids[i]} report its current?")
         io.tick(q)
-        for _ in range(HOLD_TICKS - 1):
-            io.tick(None)
+        _settle_and_sample(io, i)
         pos.append(float(io.position_mm[i]))
         cur.append(float(io.current_ma[i]))
         k += 1
@@ -236,7 +263,16 @@ def zero_tendons(io: RigIO, *, pretension_mm: float = DEFAULT_PRETENSION_MM,
         # far enough before the knee for the fine sweep's own slack baseline
         start = max(float(base[i]), coarse[i] - FINE_START_BEFORE_MM)
         pos, cur = _sweep(io, base, i, start, FINE_STEP_MM, rise_ma, max_travel_mm, speed)
-        fits.append(fit_taut_point(pos, cur, tendon=i + 1))
+        try:
+            fits.append(fit_taut_point(pos, cur, tendon=i + 1))
+        except SweepStartsTautError as exc:
+            if start <= base[i]:
+                raise
+            # the coarse point was late (friction): once more from further back
+            log.warning("%s; repeating the fine sweep from %.2f mm", exc, start)
+            start = max(float(base[i]), start - FINE_RETRY_BACK_MM)
+            pos, cur = _sweep(io, base, i, start, FINE_STEP_MM, rise_ma, max_travel_mm, speed)
+            fits.append(fit_taut_point(pos, cur, tendon=i + 1))
     taut = np.array([f.taut_mm for f in fits])
     zero = taut + pretension_mm
     # all four reach taut together and pretension together: the pose stays straight

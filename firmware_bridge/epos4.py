@@ -134,6 +134,8 @@ class Epos4Drives:
         self.nmt_state = [0] * n
         self.controlword = [0] * n
         self.tpdo_age = [0] * n
+        self.current_age = [0] * n  # SYNCs since the last TPDO2 (current)
+        self._current_seen = [False] * n
         self.hb_age = [0] * n
         self.lost = [""] * n
         self.fault: list[EmcyMessage | None] = [None] * n
@@ -172,6 +174,8 @@ class Epos4Drives:
         self._cyclic = True
         self.nmt_state = [0x05] * len(self.node_ids)
         self.tpdo_age = [0] * len(self.node_ids)
+        self.current_age = [0] * len(self.node_ids)
+        self._current_seen = [False] * len(self.node_ids)
         self.hb_age = [0] * len(self.node_ids)
         if enable:
             self.enable(timeout)
@@ -405,6 +409,7 @@ class Epos4Drives:
         self.cycle += 1
         for i in range(n):
             self.tpdo_age[i] += 1
+            self.current_age[i] += 1
             self.hb_age[i] += 1
 
     def poll(self) -> int:
@@ -444,8 +449,28 @@ class Epos4Drives:
                 self._armed = True
         return count
 
+    def tpdos_fresh(self) -> bool:
+        """True when every TPDO of the last SYNC has arrived: each drive's TPDO1, and its TPDO2
+        (current) when one was due, i.e. ``CURRENT_EVERY_N_SYNC`` SYNCs after the last one.
+
+        The drive sends TPDO2 just after TPDO1, so waiting for TPDO1 alone would let the
+        current of a due SYNC arrive a tick late or not, depending on the machine's speed.
+        """
+        every = pf.CURRENT_EVERY_N_SYNC
+        for i in range(len(self.node_ids)):
+            if self.tpdo_age[i] or (self._current_seen[i] and self.current_age[i] == every):
+                return False
+        return True
+
+    def late_nodes(self) -> list[int]:
+        """Node IDs whose TPDOs of the last SYNC have not all arrived (see tpdos_fresh)."""
+        every = pf.CURRENT_EVERY_N_SYNC
+        return [nid for i, nid in enumerate(self.node_ids)
+                if self.tpdo_age[i] or (self._current_seen[i] and self.current_age[i] == every)]
+
     def wait_for_tpdos(self, timeout: float) -> bool:
-        """Poll until every drive's TPDO1 of the last SYNC arrived, or ``timeout`` s passed.
+        """Poll until every TPDO of the last SYNC arrived (:meth:`tpdos_fresh`), or ``timeout``
+        s passed.
 
         For lockstep loops (one SYNC = one simulated cycle) and measurements; a real-time loop
         just calls :meth:`poll` once per cycle. Waits on the bus's file descriptor when it
@@ -458,7 +483,7 @@ class Epos4Drives:
             fd = -1
         while True:
             self.poll()
-            if all(a == 0 for a in self.tpdo_age):
+            if self.tpdos_fresh():
                 return True
             left = deadline - time.monotonic()
             if left <= 0:
@@ -482,6 +507,8 @@ class Epos4Drives:
                 self._enter_safe_state(f"node {self.node_ids[i]} reports FAULT")
         elif kind == pf.KIND_TPDO2:
             self.current_ma[i] = pf.parse_tpdo2(data)
+            self.current_age[i] = 0
+            self._current_seen[i] = True
         elif kind == pf.KIND_EMCY:
             msg = parse_emcy(self.node_ids[i], data)
             self.emcy_log.append(msg)

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from firmware_bridge import pdo_frames as pf
 from firmware_bridge.cia402 import State
 from firmware_bridge.epos4 import Epos4Drives, Epos4Error, SdoConfigError
 from simulator.epos4_emulator import Epos4EmulatorGroup, follower
@@ -85,6 +86,25 @@ def test_wait_for_tpdos_lockstep_style(setup, rig):
     group.stop()
     drv.tick(None)
     assert not drv.wait_for_tpdos(0.05)
+
+
+def test_wait_for_tpdos_also_waits_for_a_due_current(setup, rig):
+    """TPDO2 (current) follows TPDO1: a due one is waited for, so lockstep readings do not
+    depend on how fast the machine is."""
+    group, drv = setup
+    drv.bring_up()
+    seen = 0
+    for _ in range(4 * pf.CURRENT_EVERY_N_SYNC):
+        drv.tick([0.0] * 4)
+        assert drv.wait_for_tpdos(1.0)
+        assert max(drv.current_age) < pf.CURRENT_EVERY_N_SYNC, drv.current_age
+        seen += drv.current_age.count(0)
+    assert seen >= 3 * 4  # every drive's current came every CURRENT_EVERY_N_SYNC SYNCs
+    # a due current that has not come: not fresh, and the late node is named
+    drv.current_age[2] = pf.CURRENT_EVERY_N_SYNC
+    assert not drv.tpdos_fresh() and drv.late_nodes() == [drv.node_ids[2]]
+    drv.current_age[2] = pf.CURRENT_EVERY_N_SYNC + 1  # a lost one is not waited for forever
+    assert drv.tpdos_fresh()
 
 
 def test_lockstep_with_simulated_clock_has_no_false_losses(rig):

@@ -36,6 +36,12 @@ class _Drives:
     def poll(self) -> int:
         return 0
 
+    def wait_for_tpdos(self, timeout: float) -> bool:
+        return all(a == 0 for a in self.tpdo_age)
+
+    def late_nodes(self) -> list[int]:
+        return [n for n, a in zip(self.node_ids, self.tpdo_age, strict=True) if a]
+
 
 def _io(rig, drives) -> RigIO:
     return RigIO(drives, None, rig, lockstep=True, min_tick_wall_s=0.0)

@@ -12,7 +12,9 @@ from calibration.zeroing import (
     ZeroingError,
     ZeroingResult,
     fit_taut_point,
+    zero_tendons,
 )
+from firmware_bridge.pdo_frames import CURRENT_EVERY_N_SYNC
 
 
 def _sweep(taut: float, *, slope: float = 20.5, no_load: float = 20.0, noise: float = 0.0,
@@ -80,3 +82,82 @@ def test_result_round_trips_through_json():
         ZeroingResult.from_dict(data)
     with pytest.raises(ValueError, match="taut_mm"):
         ZeroingResult.from_dict({k: v for k, v in res.to_dict().items() if k != "taut_mm"})
+
+
+class _Drives:
+    node_ids = (1, 2, 3, 4)
+
+    def __init__(self) -> None:
+        self.current_age = [0] * 4
+
+
+class _TendonRig:
+    """Stand-in for RigIO: modules approach their targets with a lag (half the gap per tick),
+    the current (whole mA) comes every CURRENT_EVERY_N_SYNC ticks at phase ``phase``. With
+    ``late_coarse`` a tendon reeled in by coarse steps reads taut 0.5 mm late (friction), more
+    than the fine sweep's head start."""
+
+    cycle_s = 0.004
+    position_max_mm = 30.0
+
+    def __init__(self, taut, phase: int, late_coarse: bool = False) -> None:
+        self.taut = np.asarray(taut, float)
+        self.phase = phase
+        self.drives = _Drives()
+        self.ticks = 0
+        self.q = np.zeros(4)
+        self.target = np.zeros(4)
+        self._current = np.full(4, 20.0)
+        self.late = np.zeros(4)
+        self.late_coarse = late_coarse
+
+    def tick(self, targets=None) -> None:
+        if targets is not None:
+            t = np.asarray(targets, float)
+            step = t - self.target
+            if self.late_coarse:
+                self.late[(step > 0.2) & (step < 0.3)] = 0.5
+                self.late[(step > 0.0) & (step < 0.1)] = 0.0
+            self.target = t.copy()
+        self.q += 0.5 * (self.target - self.q)
+        self.ticks += 1
+        self.drives.current_age = [a + 1 for a in self.drives.current_age]
+        if self.ticks % CURRENT_EVERY_N_SYNC == self.phase:
+            taut = self.taut + self.late
+            self._current = np.round(20.0 + 20.5 * np.maximum(self.q - taut, 0.0))
+            self.drives.current_age = [0] * 4
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        return self.q.copy()
+
+    @property
+    def current_ma(self) -> np.ndarray:
+        return self._current.copy()
+
+    def move_to(self, targets, speed_mm_s=None) -> None:
+        for _ in range(20):
+            self.tick(targets)
+
+    def hold(self, seconds: float) -> None:
+        for _ in range(round(seconds / self.cycle_s)):
+            self.tick(None)
+
+
+TAUT = (0.6, 1.0, -0.4, 0.3)
+
+
+def test_zeroing_does_not_depend_on_the_phase_of_the_current_tpdo():
+    """Each point's current is sampled the same time after its step, whatever the phase."""
+    results = [zero_tendons(_TendonRig(TAUT, phase)).taut_mm
+               for phase in range(CURRENT_EVERY_N_SYNC)]
+    assert all(r == results[0] for r in results), results
+    assert np.max(np.abs(np.asarray(results[0]) - TAUT)) < 0.02
+
+
+def test_a_fine_sweep_that_starts_taut_is_repeated_from_further_back(caplog):
+    rig = _TendonRig(TAUT, 3, late_coarse=True)
+    res = zero_tendons(rig)
+    assert np.max(np.abs(np.asarray(res.coarse_taut_mm) - TAUT)) > 0.4  # the coarse was late
+    assert np.max(np.abs(np.asarray(res.taut_mm) - TAUT)) < 0.02
+    assert "repeating the fine sweep" in caplog.text
