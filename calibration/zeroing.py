@@ -100,6 +100,12 @@ def fit_taut_point(positions_mm: Sequence[float] | np.ndarray,
                            f"got {q.shape} and {i_ma.shape}")
     min_points = max(2, int(min_points))
     if q.size < BASELINE_POINTS + min_points:
+        if q.size >= 2 and float(i_ma[-1] - i_ma[0]) > 2.0 * CURRENT_QUANTUM_MA:
+            raise SweepStartsTautError(
+                f"{name}: the current rose {i_ma[-1] - i_ma[0]:.0f} mA within the first "
+                f"{q.size} points ({q[0]:.2f} -> {q[-1]:.2f} mm): the tendon is taut at the start "
+                "of the sweep; take any load off the tip and release it further (calibration "
+                "release_mm)")
         raise ZeroingError(f"{name}: {q.size} sweep points, need at least "
                            f"{BASELINE_POINTS + min_points}")
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(i_ma))):

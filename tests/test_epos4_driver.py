@@ -91,7 +91,7 @@ def test_wait_for_tpdos_lockstep_style(setup, rig):
 def test_wait_for_tpdos_also_waits_for_a_due_current(setup, rig):
     """TPDO2 (current) follows TPDO1: a due one is waited for, so lockstep readings do not
     depend on how fast the machine is."""
-    group, drv = setup
+    _group, drv = setup
     drv.bring_up()
     seen = 0
     for _ in range(4 * pf.CURRENT_EVERY_N_SYNC):

@@ -48,6 +48,10 @@ def test_tendon_already_taut_at_the_start_is_named():
         q, i = _sweep(0.0, start=start, step=step, stop=3.0)
         with pytest.raises(ZeroingError, match=r"tendon 3: .*taut there.*release"):
             fit_taut_point(q, i, tendon=3)
+    # a sweep that rose at once and stopped after a few points
+    with pytest.raises(ZeroingError, match=r"tendon 2: the current rose 15 mA within the first "
+                                           r"5 points.*taut at the start.*load off the tip"):
+        fit_taut_point([0.0, 0.25, 0.5, 0.75, 1.0], [20, 24, 28, 31, 35], tendon=2)
 
 
 def test_current_that_never_rises_is_named():
