@@ -140,11 +140,12 @@ class RigIO:
     def _read_tracker(self) -> None:
         if self.tracker is None:
             return
-        if self.lockstep and self.tracker.outstanding:
-            # simulated time only moves with our SYNCs: wait for the reply of the last request
-            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         sample = self.tracker.poll()
         self.tracker.request(self.reply_mode)
+        if self.lockstep:
+            # simulated time only moves with our SYNCs: the reply comes before the next SYNC,
+            # so its frame is of this tick's simulated time whatever the machine's speed
+            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         if sample is None:
             return
         hs = sample.reply.handles

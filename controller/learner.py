@@ -334,6 +334,21 @@ class LearnerHandle:
             self.version = v
         return v
 
+    def finished(self) -> int:
+        """Pools the learner has finished with: trained (published or refused), bad or failed."""
+        st = self._status
+        return int(st[_S["updates"]] + st[_S["bad_pools"]] + st[_S["errors"]])
+
+    def wait_finished(self, count: int, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` until :meth:`finished` reaches ``count`` (lockstep
+        simulation only: a real-time loop never waits for the learner). True when it did."""
+        deadline = time.monotonic() + timeout_s
+        while self.finished() < count:
+            if time.monotonic() > deadline or not self.is_alive():
+                return False
+            time.sleep(0.0005)
+        return True
+
     def request_reset(self) -> None:
         """Ask the learner to restart its FTRL accumulator (e.g. the plant changed)."""
         self._control[_C_RESET] += 1.0

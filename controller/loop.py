@@ -62,6 +62,11 @@ log = logging.getLogger(__name__)
 LOCKSTEP_TPDO_TIMEOUT_S = 2.0  # a lockstep simulator that does not answer a SYNC is lost
 LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
+#: lockstep: an update's weights are adopted this much simulated time after its pool was
+#: handed over, never earlier or later, so that a run does not depend on how fast the machine
+#: trains (an update takes ~50-80 ms on the lab PC: benchmarks.loop's learner_update_ms)
+LOCKSTEP_LEARNER_S = 0.1
+LOCKSTEP_LEARNER_WAIT_S = 20.0  # lockstep: longest wall wait for an update to finish
 PREROLL_S = 2.0  # longest hold at the start waiting for the first tracker frame (loop time)
 APPROACH_MAX_S = 5.0  # longest move to the first trajectory point before the clock starts
 APPROACH_SETTLE_S = 0.5  # time held at the first point before the trajectory starts
@@ -134,6 +139,8 @@ class ControlLoop:
         self.traj = trajectory
         self.loops = int(loops)
         self.learner = learner
+        self._learner_goal = 0  # lockstep: the learner's finished count the next update makes
+        self._learner_due_s = 0.0  # lockstep: when (simulated s) its weights are adopted
         self.learning = bool(learning and learner is not None)
         self.lockstep = lockstep
         self.run_log = run_log
@@ -333,10 +340,6 @@ class ControlLoop:
         d.poll()
         if d.safe_state:
             return _drive_stop(d)
-        if self.lockstep and self.tracker.outstanding:
-            # simulated time only moves with our SYNCs: wait for the reply of the last tick's
-            # request, or a loaded machine would starve the filter of frames in simulated time
-            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         sample = self.tracker.poll()
         if sample is not None:
             h = sample.reply.handles[0]
@@ -346,6 +349,11 @@ class ControlLoop:
                 self.registration.tracker_to_base(h.position_mm, h.quaternion, out=self._p_B)
                 self.filter.fuse(h.frame_number, self._p_B, now)
         self.tracker.request(self.rig.tracker.reply_mode)
+        if self.lockstep:
+            # simulated time only moves with our SYNCs: the tracker answers this request
+            # before the next SYNC goes out, so its frame is of this tick's simulated time
+            # whatever the machine's speed (and a loaded machine cannot starve the filter)
+            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         self.filter.predict(now)
         self.pool.push_encoders(now, d.position_mm)
         lost = self.filter.lost
@@ -409,6 +417,9 @@ class ControlLoop:
                 tips, lengths = self.pool.snapshot()
                 self.learner.submit(tips, lengths)
                 self.pool.clear()
+                if self.lockstep:
+                    self._learner_due_s = now + LOCKSTEP_LEARNER_S
+                    self._learner_goal = self.learner.finished() + 1
         if j == n - 1 and complete:
             rec = self.monitor.end_loop()
             self.mode = rec.mode_after
@@ -432,6 +443,13 @@ class ControlLoop:
     def _adopt_weights(self, t: float) -> None:
         if self.learner is None:
             return
+        if self._learner_goal:  # lockstep: the update's result at its due time, not before
+            if self.clock.now_s() < self._learner_due_s:
+                return
+            if not self.learner.wait_finished(self._learner_goal, LOCKSTEP_LEARNER_WAIT_S):
+                log.warning("lockstep: the learner's update did not finish within %g s",
+                            LOCKSTEP_LEARNER_WAIT_S)
+            self._learner_goal = 0
         v = self.learner.poll_new_weights(self.weights)
         if v is not None:
             self._versions.append((v, t))

@@ -45,9 +45,9 @@ def pool_loss(model, tips, lengths) -> float:
 
 def submit_and_adopt(handle: LearnerHandle, live, *pool) -> int | None:
     """Submit one pool, wait until the learner has handled it, adopt what it published."""
-    done = handle.stats()["updates"]
+    goal = handle.finished() + 1
     handle.submit(*pool)
-    wait_for(lambda: handle.stats()["updates"] > done, what="the learner's update")
+    assert handle.wait_finished(goal, 60.0), handle.stats()
     into = live.flat.detach().numpy()
     return handle.poll_new_weights(into)
 
@@ -86,6 +86,9 @@ def test_nan_candidate_is_refused_in_the_process(setup) -> None:
     n_bad = handle.stats()["bad_pools"]
     handle.submit(tips, bad)
     wait_for(lambda: handle.stats()["bad_pools"] == n_bad + 1, what="bad pool counted")
+    # a bad pool is finished with too; nothing more is coming
+    assert handle.finished() == sum(handle.stats()[k] for k in ("updates", "bad_pools", "errors"))
+    assert not handle.wait_finished(handle.finished() + 1, 0.05)
 
 
 def test_killed_learner_is_detected_and_restarted_from_last_good(setup) -> None:

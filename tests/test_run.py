@@ -102,6 +102,23 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
     assert (out / "weights_final.safetensors").exists()
 
 
+def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
+    """Lockstep runs do not depend on the machine's speed: the tracker answers before the next
+    SYNC, a due current is waited for and the learner's weights come at a fixed simulated time
+    after the pool, so two runs write the same run log, byte for byte, learning included."""
+    logs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        with SimProcess("--lockstep") as sp:
+            code, _, err = _finish(_start_run(sp, calibration_file, out, "--loops", "2"))
+        assert code == 0, err[-3000:]
+        versions = _summary(out)["weights_versions"]
+        assert versions, "no update was adopted: the test would not cover the learner"
+        logs.append(((out / "run_log.csv").read_bytes(), versions))
+    assert logs[0][1] == logs[1][1]
+    assert logs[0][0] == logs[1][0]
+
+
 def test_killed_learner_is_restarted_and_the_loop_goes_on(calibration_file, tmp_path):
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
