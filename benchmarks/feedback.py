@@ -143,7 +143,7 @@ class SimBench:
         if corrector is not None:
             np.subtract(self.zero + self.s, self.sim.actuators.positions_mm, out=self._lengths)
             age = self.sim.t_s - self.filter.last_accepted_s
-            corr = corrector.step(self._xy, self.filter.position, age, self._lengths)
+            corr = corrector.step(self._xy, self.filter.position, age, self._lengths, t_s=t)
             np.subtract(self._cmd, corr, out=self._cmd)
         verdict = self.safety.apply(self._cmd)
         if corrector is not None and verdict is not Verdict.OK:
@@ -229,6 +229,7 @@ def compare(rig: RigConfig, trajectory: str = "circle", learn_loops: int = 6,
     inverse = scripted_inverse(model)
     ff = bench.run(inverse, eval_loops)
     corrector = FeedbackCorrector.from_rig(rig, fkm)
+    corrector.repeat_every(bench.traj.loop_period_s)  # as ControlLoop does
     fb = bench.run(inverse, eval_loops, corrector)
     # the first closed-loop loop includes the correction's build-up: the last ones count
     return {
