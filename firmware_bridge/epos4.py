@@ -456,17 +456,16 @@ class Epos4Drives:
         The drive sends TPDO2 just after TPDO1, so waiting for TPDO1 alone would let the
         current of a due SYNC arrive a tick late or not, depending on the machine's speed.
         """
-        every = pf.CURRENT_EVERY_N_SYNC
-        for i in range(len(self.node_ids)):
-            if self.tpdo_age[i] or (self._current_seen[i] and self.current_age[i] == every):
-                return False
-        return True
+        return not any(self._tpdo_late(i) for i in range(len(self.node_ids)))
 
     def late_nodes(self) -> list[int]:
         """Node IDs whose TPDOs of the last SYNC have not all arrived (see tpdos_fresh)."""
-        every = pf.CURRENT_EVERY_N_SYNC
-        return [nid for i, nid in enumerate(self.node_ids)
-                if self.tpdo_age[i] or (self._current_seen[i] and self.current_age[i] == every)]
+        return [nid for i, nid in enumerate(self.node_ids) if self._tpdo_late(i)]
+
+    def _tpdo_late(self, i: int) -> bool:
+        """Drive i's TPDO1 of the last SYNC, or its TPDO2 due with that SYNC, is missing."""
+        return bool(self.tpdo_age[i]) or (self._current_seen[i]
+                                          and self.current_age[i] == pf.CURRENT_EVERY_N_SYNC)
 
     def wait_for_tpdos(self, timeout: float) -> bool:
         """Poll until every TPDO of the last SYNC arrived (:meth:`tpdos_fresh`), or ``timeout``
