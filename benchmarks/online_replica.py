@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -78,6 +78,7 @@ class ReplicaResult:
     payload_mode: str = "hanging"
     switch_loop: int | None = None  # 1-based loop after which the model was frozen
     update_ms: list[float] = field(default_factory=list)
+    final_weights: np.ndarray | None = None  # the trainer's weights at the end (float32)
 
     @property
     def application_pct(self) -> float | None:
@@ -94,29 +95,41 @@ def proposed_rig(rig: RigConfig) -> RigConfig:
 
 def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, seed: int = 0,
                 released_target: str | None = None, noise_mm: float = NOISE_MM,
-                freeze_below_pct: float | None = None, **spec_overrides: object
-                ) -> ReplicaResult:
+                freeze_below_pct: float | None = None, *,
+                start_weights: np.ndarray | None = None, replay_pools: int = 0,
+                refine: Callable[[Trainer, np.ndarray, np.ndarray], None] | None = None,
+                noise_seed: int | None = None, **spec_overrides: object) -> ReplicaResult:
     """Learn online for ``loops`` loops of ``trajectory`` on a fresh plant of ``rig``.
 
     ``released_target`` overrides ``rig.learning.released_target``; everything else (FTRL,
     epochs, batch, limits) is the rig's, then ``spec_overrides`` (TrainerSpec fields).
-    ``freeze_below_pct``: stop learning after the first loop below it (RMVDPE %). Lengths mm,
-    tips in frame B (the plant's).
+    ``freeze_below_pct``: stop learning after the first loop below it (RMVDPE %).
+    ``start_weights``: begin from these (e.g. a free-space result's ``final_weights``) instead
+    of the one-epoch CC pretraining; ``replay_pools``: each update also trains on this many
+    previous pools (the batch grows to hold them all); ``refine(trainer, tips, lengths)``: runs
+    after each update (an experiment's extra step); ``noise_seed``: the tracker noise's seed
+    (default ``seed``). Lengths mm, tips in frame B (the plant's).
     """
     if loops < 1:
         raise ValueError(f"loops = {loops} must be >= 1")
+    if replay_pools < 0:
+        raise ValueError(f"replay_pools = {replay_pools} must be >= 0")
     s = rig.robot.length_mm
-    torch.manual_seed(seed)
-    model = make_inverse_model("ccminn", s, rig.robot.tendon_radius_mm, seed=seed)
-    pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
+    if start_weights is None:
+        torch.manual_seed(seed)
+        model = make_inverse_model("ccminn", s, rig.robot.tendon_radius_mm, seed=seed)
+        pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
+        start_weights = model.get_flat()
     over = dict(spec_overrides)
     if released_target is not None:
         over["released_target"] = released_target
-    spec = TrainerSpec.from_rig(rig, seed=seed, **over)
-    trainer = Trainer(spec, model.get_flat().astype(np.float32))
-    plant = Plant(rig)
-    rng = np.random.default_rng(seed)
     traj = make_trajectory(trajectory)
+    if replay_pools:
+        over.setdefault("batch_size", traj.n_points * (replay_pools + 1))
+    spec = TrainerSpec.from_rig(rig, seed=seed, **over)
+    trainer = Trainer(spec, np.asarray(start_weights, dtype=np.float32))
+    plant = Plant(rig)
+    rng = np.random.default_rng(seed if noise_seed is None else noise_seed)
     pts = torch.tensor(traj.points, dtype=torch.float32)
     lo, hi = rig.safety.tendon_min_mm, rig.safety.tendon_max_mm
     n = traj.n_points
@@ -125,6 +138,7 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
     errs: list[float] = []
     accepted: list[bool] = []
     update_ms: list[float] = []
+    history: list[tuple[np.ndarray, np.ndarray]] = []  # the pools replayed
     switch: int | None = None
     for j in range(loops):
         with torch.no_grad():
@@ -137,13 +151,20 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
         errs.append(float(np.linalg.norm(tips[:, :2] - traj.points, axis=1).mean() / s * 100))
         if switch is not None:
             continue
-        res = trainer.update(tips[:, :2], lengths)
+        history = [*history[-replay_pools:], (tips[:, :2].copy(), lengths.copy())] \
+            if replay_pools else [(tips[:, :2], lengths)]
+        pool_tips = np.concatenate([h[0] for h in history])
+        pool_lengths = np.concatenate([h[1] for h in history])
+        res = trainer.update(pool_tips, pool_lengths)
         accepted.append(res.accepted)
         update_ms.append(res.elapsed_ms)
+        if refine is not None:
+            refine(trainer, pool_tips, pool_lengths)
         if freeze_below_pct is not None and errs[-1] < freeze_below_pct:
             switch = j + 1
     return ReplicaResult(trajectory, float(rig.plant.payload_g), spec.released_target, seed,
-                         errs, accepted, str(rig.plant.payload_mode), switch, update_ms)
+                         errs, accepted, str(rig.plant.payload_mode), switch, update_ms,
+                         trainer.weights)
 
 
 def loops_to(rmvdpe_pct: Sequence[float], threshold_pct: float = 1.0) -> int | None:

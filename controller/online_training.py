@@ -242,6 +242,12 @@ class Trainer:
             pred = self.model(x)
             return float(mape(pred, y)), pred.numpy().copy()
 
+    def adopt(self, weights: np.ndarray) -> None:
+        """Make ``weights`` (n_params) the current weights, FTRL warm-started there (weights
+        set from outside, e.g. an experiment's refinement of an update's result)."""
+        self._flat[:] = weights
+        self.ftrl.warm_start(self._flat)
+
     def reset_accumulator(self) -> None:
         """Restart FTRL's accumulator (bigger steps again, e.g. after the plant changed)."""
         self.ftrl.reset(self._flat)

@@ -40,3 +40,17 @@ def test_proposed_update_switches_sooner_and_applies_a_more_precise_model(runs) 
     assert before.application_pct is None or after.application_pct < before.application_pct
     # the floor itself, loop 6 of both runs (before may still be learning there)
     assert after.rmvdpe_pct[-1] < 0.75 * before.rmvdpe_pct[-1]
+
+
+def test_a_run_can_start_from_learned_weights_and_replay_pools(runs) -> None:
+    """The load protocol's pieces (benchmarks.load_protocol): a run from another run's final
+    weights, and updates that also train on the previous pool, seen by the refine hook."""
+    _, after = runs
+    rig = proposed_rig(load_rig())
+    sizes: list[int] = []
+    again = run_replica(rig, "circle", loops=3, start_weights=after.final_weights,
+                        replay_pools=1, refine=lambda tr, tips, lengths: sizes.append(len(tips)))
+    assert again.rmvdpe_pct[0] < 0.5 * after.rmvdpe_pct[0]  # not the CC pretraining's start
+    assert sizes == [100, 200, 200]
+    assert again.final_weights is not None and again.final_weights.shape == \
+        after.final_weights.shape
