@@ -25,8 +25,9 @@ class BackgroundFileWriter:
     error_type: type[Exception] = RuntimeError
 
     def _open(self, path: str | Path, capacity: int, write_interval_s: float,
-              fsync_interval_s: float) -> None:
-        """Check the settings and create the file (refused when it exists)."""
+              fsync_interval_s: float, header: bytes = b"") -> None:
+        """Check the settings and create the file (refused when it exists); ``header`` is
+        written and fsynced at once, before anything else is set up."""
         err = self.error_type
         if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
             raise err(f"capacity = {capacity!r}: expected a whole number >= 1")
@@ -40,6 +41,9 @@ class BackgroundFileWriter:
             raise err(f"{self.what} {self.path} already exists") from None
         except OSError as exc:
             raise err(f"cannot create {self.what} {self.path}: {exc}") from None
+        if header:
+            self._write_all(header)
+            os.fsync(self._fd)
         self.capacity = capacity
         self.write_interval_s = float(write_interval_s)
         self.fsync_interval_s = float(fsync_interval_s)

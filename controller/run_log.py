@@ -33,7 +33,6 @@ Logs written before the correction columns existed are still read (those columns
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -109,15 +108,14 @@ class RunLog(BackgroundFileWriter):
 
     def __init__(self, path: str | Path, capacity: int = DEFAULT_CAPACITY, *,
                  write_interval_s: float = 0.25, fsync_interval_s: float = 0.5) -> None:
-        self._open(path, capacity, write_interval_s, fsync_interval_s)
+        self._open(path, capacity, write_interval_s, fsync_interval_s,
+                   header=(",".join(COLUMNS) + "\n").encode())
         self._ring = np.full((capacity, NCOLS), math.nan)
         self._slots = [self._ring[i] for i in range(capacity)]  # row views, made once
         self._head = 0  # rows put (written by the loop thread only)
         self._tail = 0  # rows drained (written by the writer thread only)
         self.dropped = 0  # rows refused because the ring was full
         self.written = 0  # rows in the file (os.write done)
-        self._write_all((",".join(COLUMNS) + "\n").encode())
-        os.fsync(self._fd)
         self._start("run-log-writer")
 
     # ------------------------------------------------------------------ loop thread side

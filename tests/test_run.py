@@ -53,7 +53,8 @@ def _wait_run_time(out: Path, proc: subprocess.Popen, t_s: float, timeout_s: flo
     log_path = out / "run_log.csv"
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()[1][-3000:]
-        if log_path.exists():
+        # the file may be caught between its creation and its header line: wait for that
+        if log_path.exists() and b"\n" in log_path.read_bytes()[:4096]:
             data = read_run_log(log_path)
             if len(data["t_s"]) and data["t_s"][-1] >= t_s:
                 return
