@@ -9,7 +9,10 @@ trajectory and seed, de novo CCMINN learning in free space until below threshold
 the update, the mean LMVDPE (mm) over trajectories and seeds for each load, beside the paper's
 and the goal (<= 1.0 mm), and the median update time:
 
-* ``shipped``: the rig's learning settings;
+* ``shipped``: the rig's learning settings (FTRL, then ``refine_iterations`` L-BFGS
+  iterations on the pool's squared error);
+* ``ftrl``: FTRL alone (``refine_iterations = 0``), the paper's update;
+* ``refine=N``: N refinement iterations instead of the rig's;
 * ``epochs=N``: N FTRL passes per update instead of the rig's;
 * ``alpha=A``: FTRL alpha A;
 * ``replay``: each update also trains on the previous loop's pool;
@@ -45,7 +48,7 @@ TRAJECTORIES = ("circle", "rectangle", "triangle")
 LOADS = ("hanging", "pulley")
 MAX_LOOPS = 8
 ORACLE_ITERATIONS = 1000
-VARIANTS = ("shipped", "epochs=1500", "epochs=5000", "alpha=3e-3", "replay", "oracle")
+VARIANTS = ("shipped", "ftrl", "refine=300", "epochs=1500", "alpha=3e-3", "replay", "oracle")
 
 
 def lbfgs_refine(iterations: int) -> Callable[[Trainer, np.ndarray, np.ndarray], None]:
@@ -77,6 +80,11 @@ def _variant(rig: RigConfig, name: str) -> tuple[RigConfig, dict[str, Any]]:
     """The rig and ``run_replica`` keywords of one variant."""
     if name == "shipped":
         return rig, {}
+    if name == "ftrl":
+        return rig.replace(learning=replace(rig.learning, refine_iterations=0)), {}
+    if name.startswith("refine="):
+        return rig.replace(learning=replace(rig.learning,
+                                            refine_iterations=int(name.split("=")[1]))), {}
     if name.startswith("epochs="):
         return rig.replace(learning=replace(rig.learning,
                                             epochs_per_update=int(name.split("=")[1]))), {}
@@ -88,7 +96,7 @@ def _variant(rig: RigConfig, name: str) -> tuple[RigConfig, dict[str, Any]]:
     if name == "oracle":
         return rig, {"refine": lbfgs_refine(ORACLE_ITERATIONS)}
     raise ValueError(f"unknown variant {name!r}: one of {', '.join(VARIANTS)} "
-                     "(epochs=N and alpha=A take any value)")
+                     "(refine=N, epochs=N and alpha=A take any value)")
 
 
 def run_variant(base: RigConfig, name: str, seeds: int, say: Callable[[str], None] = print

@@ -56,8 +56,10 @@ PAPER_TABLE2 = {
 PROPOSED_LEARNING = {"ftrl_alpha": 1e-3, "ftrl_beta": 0.0, "ftrl_initial_accum": 1e-8,
                      "epochs_per_update": 500, "batch_size": 100}
 #: TrainerSpec fields that restore the update as it was before PROPOSED_LEARNING was measured
-#: (last FTRL iterate, raw minibatch gradients, one accumulator over the whole run)
-BEFORE_SPEC = {"average_share": 0.0, "momentum": 0.0, "fresh_accumulator": False}
+#: (last FTRL iterate, raw minibatch gradients, one accumulator over the whole run, no L-BFGS
+#: refinement)
+BEFORE_SPEC = {"average_share": 0.0, "momentum": 0.0, "fresh_accumulator": False,
+               "refine_iterations": 0}
 #: payload cases: (grams, mode); mode as rig.plant.payload_mode
 PAYLOADS = ((0.0, "hanging"), (50.0, "hanging"), (50.0, "pulley"))
 #: per-axis tracker noise of the replica's measured tip (mm): half the simulated tracker's

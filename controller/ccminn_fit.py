@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["ccminn_mape_grad", "fit_full_batch", "warm_up"]
+__all__ = ["ccminn_mape_grad", "ccminn_sq_grad", "fit_full_batch", "refine_lbfgs", "warm_up"]
 
 #: fast-math flags without "no NaN / no inf": a non-finite candidate must stay non-finite so
 #: that validation refuses it
@@ -49,12 +49,10 @@ def _offsets(H: int) -> tuple[int, int, int, int, int, int, int, int, int, int, 
 
 
 @njit(cache=True, fastmath=_FAST)
-def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray,
-                     s: float, grad: np.ndarray) -> float:
-    """MAPE (%) of CCMINN weights ``w`` (flat, float64) on inputs X (n, 4) = [-x, -y, x, y] / s,
-    k (n, 1) = 2sD/L^2 and lengths y (n, 4) mm; its gradient is written into ``grad``.
-
-    The layers of ``CCMINNGrad.loss_and_grad``, as whole-pool array expressions."""
+def _loss_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray, s: float,
+               grad: np.ndarray, squared: bool) -> float:
+    """Forward of CCMINN weights ``w`` on the pool and backward of its loss into ``grad``:
+    MAPE (eq. 10, %) or, with ``squared``, the mean squared length error (mm^2)."""
     fe1w, fe1b, fe2w, fe2b, nlip, lip, o1w, o1b, o2w, o2b, _ = _offsets(H)
     n = X.shape[0]
     W1 = w[fe1w:fe1b].reshape((4, H))
@@ -76,10 +74,14 @@ def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.
     o = g @ Wo1 + bo1
     out = s * (o @ Wo2 + bo2)
     err = out - y
-    inv = 1.0 / np.abs(y)
-    scale = 100.0 / (n * 4)
-    loss = scale * np.sum(np.abs(err) * inv)
-    d_lin = (s * scale) * np.sign(err) * inv
+    if squared:
+        loss = np.sum(err * err) / (n * 4)
+        d_lin = (2.0 * s / (n * 4)) * err
+    else:
+        inv = 1.0 / np.abs(y)
+        scale = 100.0 / (n * 4)
+        loss = scale * np.sum(np.abs(err) * inv)
+        d_lin = (s * scale) * np.sign(err) * inv
     grad[o2w:o2b] = (o.T @ d_lin).ravel()
     grad[o2b:o2b + 4] = d_lin.sum(axis=0)
     d_o = d_lin @ Wo2.T
@@ -97,6 +99,24 @@ def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.
     grad[fe1w:fe1b] = (X.T @ d_1).ravel()
     grad[fe1b:fe2w] = d_1.sum(axis=0)
     return loss
+
+
+@njit(cache=True, fastmath=_FAST)
+def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray,
+                     s: float, grad: np.ndarray) -> float:
+    """MAPE (%) of CCMINN weights ``w`` (flat, float64) on inputs X (n, 4) = [-x, -y, x, y] / s,
+    k (n, 1) = 2sD/L^2 and lengths y (n, 4) mm; its gradient is written into ``grad``.
+
+    The layers of ``CCMINNGrad.loss_and_grad``, as whole-pool array expressions."""
+    return _loss_grad(w, H, X, k, y, s, grad, False)
+
+
+@njit(cache=True, fastmath=_FAST)
+def ccminn_sq_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray,
+                   s: float, grad: np.ndarray) -> float:
+    """Mean squared cable length error (mm^2) of CCMINN weights ``w`` on the pool (arguments as
+    :func:`ccminn_mape_grad`); its gradient is written into ``grad``."""
+    return _loss_grad(w, H, X, k, y, s, grad, True)
 
 
 @njit(cache=True, fastmath=_FAST)
@@ -147,8 +167,92 @@ def fit_full_batch(w: np.ndarray, accum: np.ndarray, linear: np.ndarray, H: int,
     return count
 
 
+@njit(cache=True, fastmath=_FAST)
+def refine_lbfgs(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray, s: float,
+                 iterations: int, history: int) -> int:
+    """Up to ``iterations`` L-BFGS iterations on the pool's mean squared length error, w in place.
+
+    Direction by the two-loop recursion over the last ``history`` pairs (s_j = step,
+    y_j = gradient change, rho_j = 1 / y_j.s_j; a pair with y.s <= 0 is not kept), initial
+    Hessian y.s / y.y; step length by backtracking from 1 until the Armijo condition
+    f(w + a d) <= f(w) + 1e-4 a g.d holds. Stops early when no step lowers the loss or the
+    gradient vanishes; returns the iterations taken. Deterministic: no clock, no randomness.
+    """
+    P = w.shape[0]
+    m = max(history, 1)
+    S = np.zeros((m, P))
+    Y = np.zeros((m, P))
+    rho = np.zeros(m)
+    a = np.zeros(m)
+    g = np.empty(P)
+    g_new = np.empty(P)
+    w_new = np.empty(P)
+    d = np.empty(P)
+    f = _loss_grad(w, H, X, k, y, s, g, True)
+    if not math.isfinite(f):
+        return 0
+    stored = 0
+    newest = -1
+    it = 0
+    while it < iterations:
+        gnorm2 = 0.0
+        for i in range(P):
+            d[i] = -g[i]
+            gnorm2 += g[i] * g[i]
+        if gnorm2 == 0.0:
+            break
+        for c in range(stored):  # newest to oldest
+            j = (newest - c) % m
+            a[j] = rho[j] * np.dot(S[j], d)
+            d -= a[j] * Y[j]
+        if stored:
+            gamma = np.dot(S[newest], Y[newest]) / np.dot(Y[newest], Y[newest])
+        else:
+            gamma = 1.0 / math.sqrt(gnorm2)  # first step: unit length along -g
+        d *= gamma
+        for c in range(stored - 1, -1, -1):  # oldest to newest
+            j = (newest - c) % m
+            b = rho[j] * np.dot(Y[j], d)
+            d += (a[j] - b) * S[j]
+        gd = np.dot(g, d)
+        if not gd < 0.0:  # not a descent direction: restart from the gradient
+            stored = 0
+            for i in range(P):
+                d[i] = -g[i] / math.sqrt(gnorm2)
+            gd = -math.sqrt(gnorm2)
+        step = 1.0
+        f_new = f
+        accepted = False
+        for _ in range(40):
+            for i in range(P):
+                w_new[i] = w[i] + step * d[i]
+            f_new = _loss_grad(w_new, H, X, k, y, s, g_new, True)
+            if math.isfinite(f_new) and f_new <= f + 1e-4 * step * gd:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            break
+        newest = (newest + 1) % m
+        sy = 0.0
+        for i in range(P):
+            S[newest, i] = w_new[i] - w[i]
+            Y[newest, i] = g_new[i] - g[i]
+            sy += S[newest, i] * Y[newest, i]
+        if sy > 0.0:
+            rho[newest] = 1.0 / sy
+            stored = min(stored + 1, m)
+        else:
+            newest = (newest - 1) % m
+        w[:] = w_new
+        g[:] = g_new
+        f = f_new
+        it += 1
+    return it
+
+
 def warm_up() -> None:
-    """Compile (or load from numba's cache) both kernels on a tiny problem."""
+    """Compile (or load from numba's cache) the kernels on a tiny problem."""
     H = 2
     P = _offsets(H)[-1]
     w = np.full(P, 0.1)
@@ -157,3 +261,4 @@ def warm_up() -> None:
     y = np.full((1, 4), 200.0)
     fit_full_batch(w, np.full(P, 0.1), np.zeros(P), H, X, k, y, 200.0, 1, 0.5, 0, 1e-3, 0.0,
                    0.0, 1e6, np.empty(P))
+    refine_lbfgs(w, H, X, k, y, 200.0, 2, 2)

@@ -11,7 +11,10 @@ steps are taken (docs/controller.md, "Precision at the switch"): with ``fresh_ac
 accumulator restarts at every update, so its AdaGrad decay is a step-size schedule within the
 update; FTRL is fed the gradients smoothed with ``momentum``; the candidate is the mean of the
 iterates of the last ``average_share`` of the steps (online-to-batch conversion). A full-batch
-update of a CCMINN runs compiled (``controller.ccminn_fit``). The candidate is then validated
+update of a CCMINN runs compiled (``controller.ccminn_fit``) and its candidate is refined by
+``refine_iterations`` L-BFGS iterations on the pool's squared length error (beyond the paper:
+FTRL alone leaves the fit of a pool, and so the tracking, at ~0.1 mm of cable, ~1.2 mm at the
+tip; docs/experiments.md). The candidate is then validated
 (:func:`validate_candidate`); a refused candidate is rolled back and FTRL is warm-started again
 from the kept weights.
 """
@@ -25,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from controller.ccminn_fit import fit_full_batch, warm_up
+from controller.ccminn_fit import fit_full_batch, refine_lbfgs, warm_up
 from controller.ccminn_grad import CCMINNGrad
 from controller.ftrl import FtrlParams, FtrlProximal
 from controller.models import CCMINN, make_inverse_model
@@ -64,6 +67,10 @@ DEFAULT_MOMENTUM = 0.9
 #: within an update, like a step-size schedule, rather than over the run). Rig field wanted:
 #: learning.fresh_accumulator
 DEFAULT_FRESH_ACCUMULATOR = True
+
+
+#: L-BFGS pairs kept by the refinement after the FTRL steps (``TrainerSpec.refine_iterations``)
+REFINE_HISTORY = 50
 
 
 #: what a released tendon's cable length in the pool is trained towards: "antagonist" (the
@@ -126,11 +133,14 @@ class TrainerSpec:
     average_share: float = DEFAULT_AVERAGE_SHARE
     momentum: float = DEFAULT_MOMENTUM
     fresh_accumulator: bool = DEFAULT_FRESH_ACCUMULATOR
+    refine_iterations: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.epochs_per_update < 1:
             raise ValueError(f"epochs_per_update = {self.epochs_per_update} must be >= 1")
+        if self.refine_iterations < 0:
+            raise ValueError(f"refine_iterations = {self.refine_iterations} must be >= 0")
         if self.batch_size < 1:
             raise ValueError(f"batch_size = {self.batch_size} must be >= 1")
         if not self.tendon_min_mm < self.tendon_max_mm:
@@ -170,6 +180,7 @@ class TrainerSpec:
             "average_share": float(lc.average_share),
             "momentum": float(lc.momentum),
             "fresh_accumulator": bool(lc.fresh_accumulator),
+            "refine_iterations": int(lc.refine_iterations),
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -261,7 +272,10 @@ class Trainer:
                k: np.ndarray | None) -> int:
         """The steps of one update; returns their number. Leaves the candidate in the flat
         buffer: the mean of the last ``average_share`` of the FTRL iterates, or the last one
-        when that share holds no step. Minibatch gradients are smoothed with ``momentum``."""
+        when that share holds no step. Minibatch gradients are smoothed with ``momentum``. On
+        the compiled path the candidate is then refined by ``refine_iterations`` L-BFGS
+        iterations on the pool's squared length error (``controller.ccminn_fit.refine_lbfgs``);
+        the minibatch and autograd paths (other step sizes, the FNN) take FTRL's candidate."""
         spec = self.spec
         n = x.shape[0]
         bs = spec.batch_size
@@ -279,7 +293,11 @@ class Trainer:
                                    spec.s_mm, total, mu, first_avg, prm.alpha, prm.l1,
                                    prm.l2_eff, prm.max_accum, avg)
             self.ftrl.steps += total
-            self._flat[:] = avg if count else w
+            cand = avg if count else w
+            if spec.refine_iterations:
+                refine_lbfgs(cand, self._fast.hidden, X, k, yn, spec.s_mm,  # type: ignore
+                             spec.refine_iterations, REFINE_HISTORY)
+            self._flat[:] = cand
             return total
         model = self.model
         fast = self._fast

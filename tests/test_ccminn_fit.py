@@ -1,5 +1,6 @@
-"""The compiled full-batch update (controller.ccminn_fit) against the numpy gradient and
-FtrlProximal, and what the update's momentum, averaging and fresh accumulator do in Trainer."""
+"""The compiled full-batch update (controller.ccminn_fit) against the numpy gradient, autograd
+and FtrlProximal, what the update's momentum, averaging and fresh accumulator do in Trainer,
+and the L-BFGS refinement of its candidate."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from benchmarks.learner import distorted_cc_pool, pretrained_weights
-from controller.ccminn_fit import ccminn_mape_grad, fit_full_batch
+from controller.ccminn_fit import ccminn_mape_grad, ccminn_sq_grad, fit_full_batch, refine_lbfgs
 from controller.ccminn_grad import CCMINNGrad
 from controller.ftrl import FtrlParams, FtrlProximal
 from controller.models import make_inverse_model
@@ -102,7 +104,9 @@ def test_momentum_and_the_iterate_average(pool) -> None:
 
 
 def _full_batch_spec(rig, **kw) -> TrainerSpec:
+    """FTRL alone unless ``refine_iterations`` is given (the numpy path has no refinement)."""
     ftrl = FtrlParams(alpha=1e-3, beta=0.0, initial_accumulator_value=1e-8)
+    kw.setdefault("refine_iterations", 0)
     return TrainerSpec.from_rig(rig, ftrl=ftrl, epochs_per_update=40, batch_size=100, **kw)
 
 
@@ -148,7 +152,55 @@ def test_averaged_candidate_is_the_mean_of_the_last_iterates(rig, pretrained) ->
     np.testing.assert_allclose(half.ftrl.weights, half.weights, atol=1e-6)
 
 
+def test_squared_error_gradient_matches_autograd(pool) -> None:
+    m, _, X, k, y = pool
+    md = make_inverse_model("ccminn", float(m.s_mm), float(m.D_mm), seed=5)
+    w = md.get_flat().astype(np.float64)
+    md = md.double()  # parameters in float64 (the flat buffer stays behind, so use the names)
+    g = np.empty_like(w)
+    loss = ccminn_sq_grad(w, m.hidden, X, k, y, float(m.s_mm), g)
+    tips = torch.from_numpy(X[:, 2:] * float(m.s_mm))  # X = [-x, -y, x, y] / s
+    ref = ((md(tips) - torch.from_numpy(y)) ** 2).mean()
+    ref.backward()
+    want = torch.cat([getattr(md, name).grad.reshape(-1) for name, _ in md.layout]).numpy()
+    assert loss == pytest.approx(ref.item(), rel=1e-6)  # k: the model's cubic, not numpy's
+    np.testing.assert_allclose(g, want, rtol=1e-5, atol=1e-7 * np.abs(want).max())
+
+
+def test_refinement_converges_far_past_ftrl_and_repeats_to_the_bit(pool) -> None:
+    m, w, X, k, y = pool
+    g = np.empty_like(w)
+    before = ccminn_sq_grad(w, m.hidden, X, k, y, float(m.s_mm), g)
+    runs = []
+    for _ in range(2):
+        wr = w.copy()
+        done = refine_lbfgs(wr, m.hidden, X, k, y, float(m.s_mm), 300, 20)
+        runs.append(wr)
+    assert done == 300
+    np.testing.assert_array_equal(runs[0], runs[1])  # no clock, no randomness
+    after = ccminn_sq_grad(runs[0], m.hidden, X, k, y, float(m.s_mm), g)
+    params = FtrlParams(alpha=1e-3, beta=0.0, initial_accumulator_value=1e-8)
+    wf, _, _, _, _ = _fit(pool, params, 300, 0.9, 300)  # as many FTRL steps, for comparison
+    ftrl = ccminn_sq_grad(wf, m.hidden, X, k, y, float(m.s_mm), g)
+    assert after < 0.1 * before
+    assert after < 0.2 * ftrl
+
+
+def test_trainer_refines_the_candidate(rig, pretrained) -> None:
+    tips, lengths = distorted_cc_pool(100)
+    plain = Trainer(_full_batch_spec(rig), pretrained)
+    refined = Trainer(_full_batch_spec(rig, refine_iterations=300), pretrained)
+    a, b = plain.update(tips, lengths), refined.update(tips, lengths)
+    assert a.accepted and b.accepted and a.steps == b.steps == 40
+    assert b.loss_after < 0.5 * a.loss_after  # MAPE on the pool, the paper's loss
+    # FTRL continues from the refined weights
+    np.testing.assert_allclose(refined.ftrl.weights, refined.weights, atol=1e-6)
+    assert TrainerSpec.from_rig(rig).refine_iterations == rig.learning.refine_iterations > 0
+
+
 def test_bad_update_settings_are_named(rig) -> None:
+    with pytest.raises(ValueError, match="refine_iterations"):
+        TrainerSpec.from_rig(rig, refine_iterations=-1)
     with pytest.raises(ValueError, match="momentum"):
         TrainerSpec.from_rig(rig, momentum=1.0)
     with pytest.raises(ValueError, match="average_share"):

@@ -16,7 +16,9 @@ SWITCH_PCT = 0.9  # the monitor's threshold - band on the default rig
 def runs():
     rig = load_rig()
     before = run_replica(rig, "circle", loops=6, freeze_below_pct=SWITCH_PCT, **BEFORE_SPEC)
-    after = run_replica(proposed_rig(rig), "circle", loops=6, freeze_below_pct=SWITCH_PCT)
+    # FTRL's settings against each other (the L-BFGS refinement: tests/test_ccminn_fit.py)
+    after = run_replica(proposed_rig(rig), "circle", loops=6, freeze_below_pct=SWITCH_PCT,
+                        refine_iterations=0)
     return before, after
 
 

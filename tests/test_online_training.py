@@ -21,7 +21,9 @@ def pretrained(rig) -> np.ndarray:
 
 @pytest.fixture
 def spec(rig) -> TrainerSpec:
-    return TrainerSpec.from_rig(rig, ftrl=FtrlParams.from_config(rig.learning, alpha=ALPHA))
+    """FTRL alone (the refinement after it is tested in test_ccminn_fit)."""
+    return TrainerSpec.from_rig(rig, ftrl=FtrlParams.from_config(rig.learning, alpha=ALPHA),
+                                refine_iterations=0)
 
 
 def test_numpy_gradient_matches_autograd(rig) -> None:
