@@ -35,23 +35,15 @@ import torch
 from benchmarks.load_protocol import lbfgs_refine
 from benchmarks.report import atomic_write_json, machine_info, parser
 from calibration.result import CalibrationResult
-from controller.online_training import ANTAGONIST_PAIRS, Trainer, TrainerSpec
+from controller.online_training import Trainer, TrainerSpec, pulled_errors_mm
 from controller.rig_config import RigConfig, load_rig
 from controller.run_log import read_run_log
 from controller.weights import read_weights
 
-__all__ = ["EXPERIMENTS", "main", "pulled_error_mm", "session_floor"]
+__all__ = ["EXPERIMENTS", "main", "session_floor"]
 
 #: the experiments whose sessions learn (the closed loop and transfer only apply a model)
 EXPERIMENTS = ("free-space", "constant-load", "variable-load")
-
-
-def pulled_error_mm(pred_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:
-    """Errors pred - target (mm) of the pulled (shorter) tendon of each antagonistic pair,
-    (2 n,): the released one is slack and does not move the tip."""
-    err = pred_mm - target_mm
-    return np.concatenate([np.where(target_mm[:, i] < target_mm[:, j], err[:, i], err[:, j])
-                           for i, j in ANTAGONIST_PAIRS])
 
 
 def _point_pairs(run: Path, loop: int, rig: RigConfig, zero_mm: np.ndarray,
@@ -72,7 +64,7 @@ def _point_pairs(run: Path, loop: int, rig: RigConfig, zero_mm: np.ndarray,
 def _fit(trainer: Trainer, tips: np.ndarray, targets: np.ndarray) -> float:
     with torch.no_grad():
         pred = trainer.model(torch.as_tensor(tips[:, :2], dtype=torch.float32)).numpy()
-    return float(np.mean(np.abs(pulled_error_mm(pred.astype(np.float64), targets))))
+    return float(np.mean(np.abs(pulled_errors_mm(pred.astype(np.float64), targets))))
 
 
 def session_floor(run: Path, zero_mm: np.ndarray, lbfgs_iterations: int) -> dict[str, Any] | None:
@@ -82,7 +74,7 @@ def session_floor(run: Path, zero_mm: np.ndarray, lbfgs_iterations: int) -> dict
     cross = next((k for k, lp in enumerate(loops) if lp["mode_before"] == "LEARNING"
                   and lp["mode_after"] == "APPLICATION"), None)
     weights = run / "weights_final.safetensors"
-    if cross is None or not weights.exists() or "ccminn" not in str(summary.get("model")):
+    if cross is None or not weights.exists() or "ccminn" not in str(summary.get("model")).lower():
         return None
     rig = load_rig(run / "rig.toml")
     wf = read_weights(weights)

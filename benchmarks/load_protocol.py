@@ -13,6 +13,7 @@ and the goal (<= 1.0 mm), and the median update time:
   iterations on the pool's squared error);
 * ``ftrl``: FTRL alone (``refine_iterations = 0``), the paper's update;
 * ``refine=N``: N refinement iterations instead of the rig's;
+* ``refine-below=G``: refine pools the weights miss by less than G mm (rig: refine_below_mm);
 * ``epochs=N``: N FTRL passes per update instead of the rig's;
 * ``alpha=A``: FTRL alpha A;
 * ``replay``: each update also trains on the previous loop's pool;
@@ -82,6 +83,9 @@ def _variant(rig: RigConfig, name: str) -> tuple[RigConfig, dict[str, Any]]:
         return rig, {}
     if name == "ftrl":
         return rig.replace(learning=replace(rig.learning, refine_iterations=0)), {}
+    if name.startswith("refine-below="):
+        return rig.replace(learning=replace(rig.learning,
+                                            refine_below_mm=float(name.split("=")[1]))), {}
     if name.startswith("refine="):
         return rig.replace(learning=replace(rig.learning,
                                             refine_iterations=int(name.split("=")[1]))), {}
@@ -96,7 +100,7 @@ def _variant(rig: RigConfig, name: str) -> tuple[RigConfig, dict[str, Any]]:
     if name == "oracle":
         return rig, {"refine": lbfgs_refine(ORACLE_ITERATIONS)}
     raise ValueError(f"unknown variant {name!r}: one of {', '.join(VARIANTS)} "
-                     "(refine=N, epochs=N and alpha=A take any value)")
+                     "(refine=N, refine-below=G, epochs=N and alpha=A take any value)")
 
 
 def run_variant(base: RigConfig, name: str, seeds: int, say: Callable[[str], None] = print

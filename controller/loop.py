@@ -64,8 +64,9 @@ LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply
 LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
 #: lockstep: an update's weights are adopted this much simulated time after its pool was
 #: handed over, never earlier or later, so that a run does not depend on how fast the machine
-#: trains (an update takes ~50-80 ms on the lab PC: benchmarks.loop's learner_update_ms)
-LOCKSTEP_LEARNER_S = 0.1
+#: trains (an update, FTRL and the L-BFGS refinement, takes ~110-160 ms median, 180 ms p90 on
+#: this machine kind: benchmarks.learner's learner_update_ms)
+LOCKSTEP_LEARNER_S = 0.2
 LOCKSTEP_LEARNER_WAIT_S = 20.0  # lockstep: longest wall wait for an update to finish
 PREROLL_S = 2.0  # longest hold at the start waiting for the first tracker frame (loop time)
 APPROACH_MAX_S = 5.0  # longest move to the first trajectory point before the clock starts

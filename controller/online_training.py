@@ -44,6 +44,7 @@ __all__ = [
     "UpdateResult",
     "antagonist_targets",
     "mape",
+    "pulled_errors_mm",
     "validate_candidate",
 ]
 
@@ -107,6 +108,14 @@ def antagonist_targets(lengths_mm: np.ndarray, s_mm: float) -> np.ndarray:
     return out
 
 
+def pulled_errors_mm(pred_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:
+    """Errors pred - target (mm) of the pulled (shorter) tendon of each antagonistic pair,
+    (2 n,): the released one is slack and does not move the tip."""
+    err = pred_mm - target_mm
+    return np.concatenate([np.where(target_mm[:, i] < target_mm[:, j], err[:, i], err[:, j])
+                           for i, j in ANTAGONIST_PAIRS])
+
+
 def mape(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
     """Eq. (10): 100/n sum |pred - true| / |true| over all entries (percent)."""
     return 100.0 * torch.mean(torch.abs(pred - true) / torch.abs(true))
@@ -134,6 +143,7 @@ class TrainerSpec:
     momentum: float = DEFAULT_MOMENTUM
     fresh_accumulator: bool = DEFAULT_FRESH_ACCUMULATOR
     refine_iterations: int = 0
+    refine_below_mm: float = math.inf
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -141,6 +151,8 @@ class TrainerSpec:
             raise ValueError(f"epochs_per_update = {self.epochs_per_update} must be >= 1")
         if self.refine_iterations < 0:
             raise ValueError(f"refine_iterations = {self.refine_iterations} must be >= 0")
+        if not self.refine_below_mm >= 0:
+            raise ValueError(f"refine_below_mm = {self.refine_below_mm} must be >= 0")
         if self.batch_size < 1:
             raise ValueError(f"batch_size = {self.batch_size} must be >= 1")
         if not self.tendon_min_mm < self.tendon_max_mm:
@@ -181,6 +193,7 @@ class TrainerSpec:
             "momentum": float(lc.momentum),
             "fresh_accumulator": bool(lc.fresh_accumulator),
             "refine_iterations": int(lc.refine_iterations),
+            "refine_below_mm": float(lc.refine_below_mm),
         }
         kw.update(overrides)
         return cls(**kw)  # type: ignore[arg-type]
@@ -196,6 +209,10 @@ class UpdateResult:
     loss_after: float
     elapsed_ms: float
     steps: int
+    #: L-BFGS iterations run after the FTRL steps (0: none, see TrainerSpec.refine_below_mm)
+    refined: int = 0
+    #: the pool's error before the update: mean |error| of the pulled tendons x s / 2D (mm)
+    pool_tip_error_mm: float = math.nan
 
 
 def validate_candidate(weights: np.ndarray, pred_mm: np.ndarray, loss_before: float,
@@ -269,7 +286,7 @@ class Trainer:
                 and self.spec.ftrl.lr_power == -0.5)
 
     def _train(self, x: torch.Tensor, y: torch.Tensor, X: np.ndarray | None,
-               k: np.ndarray | None) -> int:
+               k: np.ndarray | None, refine: int = 0) -> tuple[int, int]:
         """The steps of one update; returns their number. Leaves the candidate in the flat
         buffer: the mean of the last ``average_share`` of the FTRL iterates, or the last one
         when that share holds no step. Minibatch gradients are smoothed with ``momentum``. On
@@ -294,11 +311,10 @@ class Trainer:
                                    prm.l2_eff, prm.max_accum, avg)
             self.ftrl.steps += total
             cand = avg if count else w
-            if spec.refine_iterations:
-                refine_lbfgs(cand, self._fast.hidden, X, k, yn, spec.s_mm,  # type: ignore
-                             spec.refine_iterations, REFINE_HISTORY)
+            done = refine_lbfgs(cand, self._fast.hidden, X, k, yn, spec.s_mm,  # type: ignore
+                                refine, REFINE_HISTORY) if refine else 0
             self._flat[:] = cand
-            return total
+            return total, done
         model = self.model
         fast = self._fast
         yn = y.numpy().astype(np.float64)
@@ -328,7 +344,14 @@ class Trainer:
                 steps += 1
         if steps > first_avg:
             self._flat[:] = avg / (steps - first_avg)
-        return steps
+        return steps, 0
+
+    def pool_tip_error_mm(self, pred_mm: np.ndarray, targets_mm: np.ndarray) -> float:
+        """How far the current weights are from a pool, as a tip distance (mm): the mean
+        |error| of the pulled tendons (:func:`pulled_errors_mm`) times s / 2D (a cable length
+        error moves the tip about that many times as far)."""
+        err = np.mean(np.abs(pulled_errors_mm(pred_mm, targets_mm)))
+        return float(err) * self.spec.s_mm / (2.0 * self.spec.D_mm)
 
     def targets(self, lengths_mm: np.ndarray) -> np.ndarray:
         """The cable lengths (n, 4) mm an update trains towards (``spec.released_target``)."""
@@ -358,7 +381,9 @@ class Trainer:
                 self.fast_path_failures += 1
                 self._fast = None
         with np.errstate(all="ignore"):  # a non-finite candidate is refused below
-            steps = self._train(x, y, X, k)
+            tip_err = self.pool_tip_error_mm(pred0, y.numpy())
+            refine = self.spec.refine_iterations if tip_err < self.spec.refine_below_mm else 0
+            steps, refined = self._train(x, y, X, k, refine)
         cand = self._flat.copy()
         loss1, pred = self.loss(x, y)
         reason = validate_candidate(cand, pred, loss0, loss1, self.spec)
@@ -375,4 +400,4 @@ class Trainer:
         self.updates += 1
         return UpdateResult(accepted=not reason, reason=reason, loss_before=loss0,
                             loss_after=loss1, elapsed_ms=(time.perf_counter() - t0) * 1e3,
-                            steps=steps)
+                            steps=steps, refined=refined, pool_tip_error_mm=tip_err)

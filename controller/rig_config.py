@@ -193,9 +193,13 @@ class LearningConfig:
                          "MAPE loss keeps raw gradients large near the optimum)")
     fresh_accumulator: bool = _f(True, doc="each update restarts the FTRL accumulator at "
                                  "ftrl_initial_accum (a step-size schedule within the update)")
-    refine_iterations: int = _f(1000, 0, 100_000, "L-BFGS iterations on the pool's squared "
+    refine_iterations: int = _f(400, 0, 100_000, "L-BFGS iterations on the pool's squared "
                                 "length error after the FTRL steps, CCMINN's compiled "
                                 "full-batch update only (0: FTRL alone, the paper's update)")
+    refine_below_mm: float = _f(5.0, 0.0, 1000.0, "refine only a pool the current weights "
+                                "miss by less than this at the tip (mean pulled-tendon error "
+                                "x s / 2D, mm): a pool far off the path is left to FTRL, whose "
+                                "smaller step extrapolates better")
     released_target: str = _f("antagonist", doc="what a released (slack) tendon's cable length "
                               "is trained towards: antagonist (2 s - its pulled partner's "
                               "length) | encoder (as measured)",

@@ -4,6 +4,7 @@ and the L-BFGS refinement of its candidate."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -104,9 +105,11 @@ def test_momentum_and_the_iterate_average(pool) -> None:
 
 
 def _full_batch_spec(rig, **kw) -> TrainerSpec:
-    """FTRL alone unless ``refine_iterations`` is given (the numpy path has no refinement)."""
+    """FTRL alone unless ``refine_iterations`` is given (the numpy path has no refinement);
+    then every pool is refined unless ``refine_below_mm`` is given."""
     ftrl = FtrlParams(alpha=1e-3, beta=0.0, initial_accumulator_value=1e-8)
     kw.setdefault("refine_iterations", 0)
+    kw.setdefault("refine_below_mm", math.inf)
     return TrainerSpec.from_rig(rig, ftrl=ftrl, epochs_per_update=40, batch_size=100, **kw)
 
 
@@ -198,9 +201,24 @@ def test_trainer_refines_the_candidate(rig, pretrained) -> None:
     assert TrainerSpec.from_rig(rig).refine_iterations == rig.learning.refine_iterations > 0
 
 
+def test_a_pool_far_off_is_left_to_ftrl(rig, pretrained) -> None:
+    tips, lengths = distorted_cc_pool(100)
+    probe = Trainer(_full_batch_spec(rig, refine_iterations=50), pretrained).update(tips, lengths)
+    far = probe.pool_tip_error_mm
+    assert far > 0 and probe.refined == 50
+    for below, refined in ((0.5 * far, 0), (2.0 * far, 50)):
+        tr = Trainer(_full_batch_spec(rig, refine_iterations=50, refine_below_mm=below),
+                     pretrained)
+        res = tr.update(tips, lengths)
+        assert res.accepted and res.refined == refined
+        assert res.pool_tip_error_mm == pytest.approx(far)
+
+
 def test_bad_update_settings_are_named(rig) -> None:
     with pytest.raises(ValueError, match="refine_iterations"):
         TrainerSpec.from_rig(rig, refine_iterations=-1)
+    with pytest.raises(ValueError, match="refine_below_mm"):
+        TrainerSpec.from_rig(rig, refine_below_mm=float("nan"))
     with pytest.raises(ValueError, match="momentum"):
         TrainerSpec.from_rig(rig, momentum=1.0)
     with pytest.raises(ValueError, match="average_share"):

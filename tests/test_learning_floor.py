@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.learning_floor import pulled_error_mm, session_floor
+from benchmarks.learning_floor import session_floor
 from controller.models import make_inverse_model
 from controller.models.ccminn import set_cc_identity
-from controller.online_training import antagonist_targets
+from controller.online_training import antagonist_targets, pulled_errors_mm
 from controller.run_log import COLUMNS
 from controller.weights import save_weights
 
@@ -26,7 +26,7 @@ ZERO_MM = np.array([0.2, 0.21, 0.22, 0.23])
 def test_only_the_pulled_tendon_of_a_pair_counts() -> None:
     target = np.array([[199.0, 200.5, 201.0, 199.5]])  # pulled: tendons 1 and 4
     pred = target + np.array([[0.1, 5.0, 7.0, -0.2]])
-    np.testing.assert_allclose(pulled_error_mm(pred, target), [0.1, -0.2])
+    np.testing.assert_allclose(pulled_errors_mm(pred, target), [0.1, -0.2])
 
 
 def _run_folder(tmp_path, rig, offset_mm: float, cc_shift_mm: float = 0.0):
