@@ -11,10 +11,11 @@ steps are taken (docs/controller.md, "Precision at the switch"): with ``fresh_ac
 accumulator restarts at every update, so its AdaGrad decay is a step-size schedule within the
 update; FTRL is fed the gradients smoothed with ``momentum``; the candidate is the mean of the
 iterates of the last ``average_share`` of the steps (online-to-batch conversion). A full-batch
-update of a CCMINN runs compiled (``controller.ccminn_fit``) and its candidate is refined by
-``refine_iterations`` L-BFGS iterations on the pool's squared length error (beyond the paper:
-FTRL alone leaves the fit of a pool, and so the tracking, at ~0.1 mm of cable, ~1.2 mm at the
-tip; docs/experiments.md). The candidate is then validated
+update of a CCMINN runs compiled (``controller.ccminn_fit``) and, when the pool lies within
+``refine_below_mm`` of the current weights, its candidate is refined by ``refine_iterations``
+L-BFGS iterations on the pool's squared length error (beyond the paper: FTRL alone leaves the
+fit of a pool, and so the tracking, at ~0.1 mm of cable, ~1.2 mm at the tip; docs/controller.md,
+"The refinement after FTRL"). The candidate is then validated
 (:func:`validate_candidate`); a refused candidate is rolled back and FTRL is warm-started again
 from the kept weights.
 """
