@@ -77,24 +77,22 @@ def lbfgs_refine(iterations: int) -> Callable[[Trainer, np.ndarray, np.ndarray],
     return refine
 
 
+#: ``NAME=VALUE`` variants: the rig's learning field each one sets, and the value's type
+SETTING_VARIANTS: dict[str, tuple[str, type]] = {
+    "refine": ("refine_iterations", int), "refine-below": ("refine_below_mm", float),
+    "epochs": ("epochs_per_update", int), "alpha": ("ftrl_alpha", float)}
+
+
 def _variant(rig: RigConfig, name: str) -> tuple[RigConfig, dict[str, Any]]:
     """The rig and ``run_replica`` keywords of one variant."""
     if name == "shipped":
         return rig, {}
     if name == "ftrl":
         return rig.replace(learning=replace(rig.learning, refine_iterations=0)), {}
-    if name.startswith("refine-below="):
-        return rig.replace(learning=replace(rig.learning,
-                                            refine_below_mm=float(name.split("=")[1]))), {}
-    if name.startswith("refine="):
-        return rig.replace(learning=replace(rig.learning,
-                                            refine_iterations=int(name.split("=")[1]))), {}
-    if name.startswith("epochs="):
-        return rig.replace(learning=replace(rig.learning,
-                                            epochs_per_update=int(name.split("=")[1]))), {}
-    if name.startswith("alpha="):
-        return rig.replace(learning=replace(rig.learning,
-                                            ftrl_alpha=float(name.split("=")[1]))), {}
+    if "=" in name and name.split("=")[0] in SETTING_VARIANTS:
+        key, value = name.split("=", 1)
+        field, cast = SETTING_VARIANTS[key]
+        return rig.replace(learning=replace(rig.learning, **{field: cast(value)})), {}
     if name == "replay":
         return rig, {"replay_pools": 1}
     if name == "oracle":
