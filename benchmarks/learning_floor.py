@@ -35,7 +35,7 @@ import torch
 from benchmarks.load_protocol import lbfgs_refine
 from benchmarks.report import atomic_write_json, machine_info, parser
 from calibration.result import CalibrationResult
-from controller.online_training import Trainer, TrainerSpec, pulled_errors_mm
+from controller.online_training import Trainer, TrainerSpec
 from controller.rig_config import RigConfig, load_rig
 from controller.run_log import read_run_log
 from controller.weights import read_weights
@@ -61,10 +61,11 @@ def _point_pairs(run: Path, loop: int, rig: RigConfig, zero_mm: np.ndarray,
     return tips, rig.robot.length_mm - (pos - zero_mm)
 
 
-def _fit(trainer: Trainer, tips: np.ndarray, targets: np.ndarray) -> float:
+def _fit_tip_mm(trainer: Trainer, tips: np.ndarray, targets: np.ndarray) -> float:
+    """The trainer's weights' distance from the pairs, at the tip (``pool_tip_error_mm``)."""
     with torch.no_grad():
         pred = trainer.model(torch.as_tensor(tips[:, :2], dtype=torch.float32)).numpy()
-    return float(np.mean(np.abs(pulled_errors_mm(pred.astype(np.float64), targets))))
+    return trainer.pool_tip_error_mm(pred.astype(np.float64), targets)
 
 
 def session_floor(run: Path, zero_mm: np.ndarray, lbfgs_iterations: int) -> dict[str, Any] | None:
@@ -81,7 +82,8 @@ def session_floor(run: Path, zero_mm: np.ndarray, lbfgs_iterations: int) -> dict
     trainer = Trainer(TrainerSpec.from_rig(rig), wf.flat.copy())
     tips, lengths = _point_pairs(run, cross, rig, zero_mm, summary)
     targets = trainer.targets(lengths)
-    gain = rig.robot.length_mm / (2.0 * rig.robot.tendon_radius_mm)
+    gain = trainer.spec.s_mm / (2.0 * trainer.spec.D_mm)  # tip mm per cable mm
+    fit_tip = _fit_tip_mm(trainer, tips, targets)
     row: dict[str, Any] = {
         "loops_mvdpe_mm": [lp["mvdpe_mm"] for lp in loops],
         "crossing_loop": cross + 1,
@@ -89,15 +91,15 @@ def session_floor(run: Path, zero_mm: np.ndarray, lbfgs_iterations: int) -> dict
         "open_loop_mvdpe_mm": (loops[-1]["mvdpe_mm"] if loops[-1]["mode_before"]
                                == "APPLICATION" else None),
         "tip_per_cable": gain,
-        "fit_mm": _fit(trainer, tips, targets),
+        "fit_mm": fit_tip / gain,
+        "fit_tip_mm": fit_tip,
     }
-    row["fit_tip_mm"] = row["fit_mm"] * gain
     if lbfgs_iterations > 0:
         t0 = time.perf_counter()
         lbfgs_refine(lbfgs_iterations)(trainer, tips, lengths)
         row["lbfgs_s"] = time.perf_counter() - t0
-        row["converged_fit_mm"] = _fit(trainer, tips, targets)
-        row["converged_fit_tip_mm"] = row["converged_fit_mm"] * gain
+        row["converged_fit_tip_mm"] = _fit_tip_mm(trainer, tips, targets)
+        row["converged_fit_mm"] = row["converged_fit_tip_mm"] / gain
     return row
 
 

@@ -288,12 +288,13 @@ class Trainer:
 
     def _train(self, x: torch.Tensor, y: torch.Tensor, X: np.ndarray | None,
                k: np.ndarray | None, refine: int = 0) -> tuple[int, int]:
-        """The steps of one update; returns their number. Leaves the candidate in the flat
-        buffer: the mean of the last ``average_share`` of the FTRL iterates, or the last one
-        when that share holds no step. Minibatch gradients are smoothed with ``momentum``. On
-        the compiled path the candidate is then refined by ``refine_iterations`` L-BFGS
-        iterations on the pool's squared length error (``controller.ccminn_fit.refine_lbfgs``);
-        the minibatch and autograd paths (other step sizes, the FNN) take FTRL's candidate."""
+        """The steps of one update; returns (FTRL steps, refinement iterations run). Leaves
+        the candidate in the flat buffer: the mean of the last ``average_share`` of the FTRL
+        iterates, or the last one when that share holds no step. Minibatch gradients are
+        smoothed with ``momentum``. On the compiled path the candidate is then refined by up
+        to ``refine`` L-BFGS iterations on the pool's squared length error
+        (``controller.ccminn_fit.refine_lbfgs``); the minibatch and autograd paths (other step
+        sizes, the FNN) take FTRL's candidate."""
         spec = self.spec
         n = x.shape[0]
         bs = spec.batch_size
