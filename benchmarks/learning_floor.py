@@ -7,8 +7,9 @@ Reads the run folders an experiments run left (``tdcr experiment ... --out DIR``
 * LMVDPE (the loop whose end switched to application mode) and the MVDPE of the open-loop loop
   after it (the final model, frozen), mm;
 * the final model's fit of the pairs that trained it: the crossing loop's pairs (filtered tip
-  and encoder cable lengths at each point's time, from ``run_log.csv``; the pool itself is not
-  saved), targets as the learner makes them (``Trainer.targets``), mean absolute error of the
+  and cable lengths at each point's time, from ``run_log.csv``: the setpoints or the encoders,
+  as the rig's ``learning.pair_lengths``; the pool itself is not saved), targets as the
+  learner makes them (``Trainer.targets``), mean absolute error of the
   pulled tendons in mm of cable, and times s / 2D, the tip displacement that error makes
   (a cable error moves the tip about that many times as far);
 * the same after ``--lbfgs-iterations`` L-BFGS iterations on the pairs' squared error in float64
@@ -53,11 +54,13 @@ def _point_pairs(run: Path, loop: int, rig: RigConfig, zero_mm: np.ndarray,
     n = int(summary["points_per_loop"])
     period = float(summary["loop_period_s"])
     times = loop * period + np.arange(n) * period / n
-    rows = np.searchsorted(log["t_s"], times - 1e-9)
-    if rows[-1] >= len(log["t_s"]):
+    # the trajectory's clock; a held loop start repeats its time, the last held row is taken
+    rows = np.searchsorted(log["traj_t_s"], times + 1e-9) - 1
+    if rows[-1] >= len(log["traj_t_s"]) - 1:
         raise ValueError(f"{run}: the run log ends before loop {loop + 1}'s last point")
     tips = np.stack([log[f"filtered_{a}_mm"][rows] for a in "xyz"], axis=1)
-    pos = np.stack([log[f"act_p{i}_mm"][rows] for i in range(1, 5)], axis=1)
+    src = "cmd" if rig.learning.pair_lengths == "command" else "act"  # what the pool took
+    pos = np.stack([log[f"{src}_p{i}_mm"][rows] for i in range(1, 5)], axis=1)
     return tips, rig.robot.length_mm - (pos - zero_mm)
 
 

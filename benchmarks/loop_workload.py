@@ -2,7 +2,7 @@
 
 What :class:`controller.loop.ControlLoop` does per tick between the bus and serial reads and
 writes, in its order and with its own objects: a tracker frame every 60 Hz (registration T -> B,
-``TipFilter.fuse``), ``TipFilter.predict``, ``CachePool.push_encoders``,
+``TipFilter.fuse``), ``TipFilter.predict``, ``CachePool.push_positions``,
 ``Trajectory.position_at``, ``SafetyFilter.check_desired``, the scripted CCMINN (1, 2) -> (1, 4),
 module positions p = zero + s - l, ``SafetyFilter.apply``, the run-log row filled and put into a
 :class:`~controller.run_log.RunLog` whose writer thread writes a CSV in a temporary folder.
@@ -115,7 +115,7 @@ class LoopWorkload:
             self.filter.fuse(self._frame, self._p_B, t)
         self.filter.predict(t)
         t1 = clock()
-        self.pool.push_encoders(t, self._actual)
+        self.pool.push_positions(t, self._actual)
         t2 = clock()
         self.traj.position_at(t, out=self._xy)
         t3 = clock()

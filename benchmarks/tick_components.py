@@ -102,7 +102,7 @@ def measure(calls: int) -> dict[str, Any]:
     def pool_tick() -> None:
         i = n[0] = n[0] + 1
         t = i * 0.004
-        pool.push_encoders(t, p4)
+        pool.push_positions(t, p4)
         pool.record(t - 0.0191, tip3, Mode.LEARNING)
 
     res["pool_push_record"] = _stats(per_call_us(pool_tick, calls))

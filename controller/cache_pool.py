@@ -1,16 +1,24 @@
 """Data cache pool of the online-learning framework (Duan et al. 2025, sec. 2.3, Fig. 5).
 
 The pool holds input-output pairs of the inverse model: the filtered measured tip (x, y, z) in
-mm, frame B, and the actual cable lengths l_i in mm from the encoders,
-l_i = s - (p_i - zero_i), with p_i the module position (mm, + = pulled in) and zero_i its value
-at the straight pose. Both halves of a pair refer to the same instant: the tip estimate refers to
-the tracker frame's time (``TipFilter.fused_time_s``), so the encoder positions are taken at that
-time by linear interpolation in a short ring of timestamped samples (:meth:`CachePool.push_encoders`
-on every tick).
+mm, frame B, and the cable lengths l_i in mm, l_i = s - (p_i - zero_i), with p_i a module
+position (mm, + = pulled in) and zero_i its value at the straight pose. The positions are the
+ones the loop pushes every tick (:meth:`CachePool.push_positions`), per
+``learning.pair_lengths``: the setpoints it sent (``command``, the paper's "tendon
+displacements d (output of the CCMINN module)") or the drives' encoders (``encoder``). Both
+halves of a pair refer to the same instant: the tip estimate refers to the tracker frame's time
+(``TipFilter.fused_time_s``), so the positions are taken at that time by linear interpolation
+in a short ring of timestamped samples.
+
+Why commands by default: the tip follows a setpoint a few ticks late (the drives' lag). Paired
+with the encoders, the model learns the static map, and the tip then trails the path by that
+lag (measured in the suite: 0.2-0.5 mm along the path, most of the open-loop error). Paired
+with the setpoints that were sent, a pair says which command puts the tip there at that
+instant, lag included, and the fixed point of the learning is the tip on the path.
 
 A pair is recorded only in LEARNING mode, and only while the pool is not full; when it is full
 the learner takes :meth:`CachePool.snapshot` (copies) and the loop calls :meth:`CachePool.clear`.
-Pairs that cannot be aligned (the time lies before the oldest encoder sample kept, or more than
+Pairs that cannot be aligned (the time lies before the oldest position sample kept, or more than
 ``MAX_HOLD_NEWEST_S`` after the newest) are refused and counted. Preallocated arrays; recording
 and pushing do not allocate.
 """
@@ -24,10 +32,15 @@ import numpy as np
 from controller.modes import Mode
 from controller.rig_config import RigConfig
 
-__all__ = ["ENCODER_RING_SIZE", "MAX_HOLD_NEWEST_S", "CachePool", "CachePoolError",
-           "EncoderRing"]
+__all__ = [
+    "MAX_HOLD_NEWEST_S",
+    "POSITION_RING_SIZE",
+    "CachePool",
+    "CachePoolError",
+    "PositionRing",
+]
 
-ENCODER_RING_SIZE = 256  # samples: 0.5 s at 500 Hz, ten times the tracker latency plus a frame
+POSITION_RING_SIZE = 256  # samples: 0.5 s at 500 Hz, ten times the tracker latency plus a frame
 MAX_HOLD_NEWEST_S = 0.01  # a time this little past the newest sample takes the newest sample
 
 
@@ -35,10 +48,10 @@ class CachePoolError(ValueError):
     """A bad argument to the cache pool or the encoder ring."""
 
 
-class EncoderRing:
+class PositionRing:
     """Timestamped module positions (4,) mm, newest last, fixed size."""
 
-    def __init__(self, size: int = ENCODER_RING_SIZE) -> None:
+    def __init__(self, size: int = POSITION_RING_SIZE) -> None:
         if isinstance(size, bool) or not isinstance(size, int) or size < 2:
             raise CachePoolError(f"ring size = {size!r}: expected a whole number >= 2")
         self.size = size
@@ -116,7 +129,7 @@ class CachePool:
     """
 
     def __init__(self, capacity: int, length_mm: float, zero_mm: np.ndarray | None = None,
-                 ring_size: int = ENCODER_RING_SIZE) -> None:
+                 ring_size: int = POSITION_RING_SIZE) -> None:
         if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
             raise CachePoolError(f"capacity = {capacity!r}: expected a whole number >= 1")
         if not (isinstance(length_mm, (int, float)) and math.isfinite(length_mm)
@@ -128,7 +141,7 @@ class CachePool:
         self.capacity = capacity
         self.length_mm = float(length_mm)
         self.zero_mm = zero
-        self.encoders = EncoderRing(ring_size)
+        self.positions = PositionRing(ring_size)
         self._tips = np.zeros((capacity, 3))
         self._lengths = np.zeros((capacity, 4))
         self._times = np.zeros(capacity)
@@ -155,9 +168,10 @@ class CachePool:
         """True when the pool holds ``capacity`` pairs."""
         return self._n >= self.capacity
 
-    def push_encoders(self, t_s: float, p_mm: np.ndarray) -> bool:
-        """Give the actual module positions (4,) mm sampled at ``t_s`` (s); every tick."""
-        return self.encoders.push(t_s, p_mm)
+    def push_positions(self, t_s: float, p_mm: np.ndarray) -> bool:
+        """Give the module positions (4,) mm of time ``t_s`` (s), encoders or setpoints sent
+        (``learning.pair_lengths``); every tick."""
+        return self.positions.push(t_s, p_mm)
 
     def record(self, t_s: float, tip_B: np.ndarray, mode: Mode) -> bool:
         """Record the tip (3,) mm in B that refers to time ``t_s`` with the cable lengths at
@@ -173,7 +187,7 @@ class CachePool:
             self.non_finite += 1
             return False
         pos = self._pos
-        if not self.encoders.at(t_s, pos):
+        if not self.positions.at(t_s, pos):
             self.unaligned += 1
             return False
         n = self._n

@@ -33,6 +33,7 @@ import torch
 
 from controller.cache_pool import CachePool
 from controller.clock import LockstepClock, RealClock
+from controller.excitation import Excitation
 from controller.loop_timing import CyclicTimer, GcPause
 from controller.modes import Mode
 from controller.monitor import LoopRecord, QualityMonitor
@@ -72,6 +73,9 @@ PREROLL_S = 2.0  # longest hold at the start waiting for the first tracker frame
 APPROACH_MAX_S = 5.0  # longest move to the first trajectory point before the clock starts
 APPROACH_SETTLE_S = 0.5  # time held at the first point before the trajectory starts
 APPROACH_TOLERANCE_MM = 0.01  # the setpoint has arrived when within this of the command
+#: learning.hold_for_update: longest hold of a loop's start for an update (then the loop goes on
+#: with the weights it has; a learner that died or refused is not waited for beyond this)
+HOLD_MAX_S = 5.0
 
 
 @dataclass
@@ -106,6 +110,8 @@ class RunResult:
     filter_counts: dict[str, int] = field(default_factory=dict)
     tracker_counts: dict[str, int] = field(default_factory=dict)
     feedback_counts: dict[str, int] = field(default_factory=dict)  # closed-loop mode only
+    #: loop starts held for an update, the time held (s), trajectory points measured excited
+    learning_counts: dict[str, float] = field(default_factory=dict)
 
 
 class ControlLoop:
@@ -141,6 +147,7 @@ class ControlLoop:
         self.loops = int(loops)
         self.learner = learner
         self._learner_goal = 0  # lockstep: the learner's finished count the next update makes
+        self._submitted_goal = 0  # the learner's finished count once it has the last pool
         self._learner_due_s = 0.0  # lockstep: when (simulated s) its weights are adopted
         self.learning = bool(learning and learner is not None)
         self.lockstep = lockstep
@@ -169,6 +176,12 @@ class ControlLoop:
         n = trajectory.n_points
         self.monitor = QualityMonitor.from_rig(rig, n, learning_enabled=self.learning)
         self.pool = CachePool.from_rig(rig, self.zero_mm)
+        self._pair_commands = rig.learning.pair_lengths == "command"
+        self.excitation = Excitation.from_rig(rig, trajectory)
+        self._hold = rig.learning.hold_for_update and self.learning
+        self._hold_settle_ticks = round(rig.learning.hold_settle_s * self.rate_hz)
+        self._held_ticks = 0  # ticks the trajectory clock stood still (learning holds)
+        self._holds = 0  # loop starts held for an update
         self.ticks_per_point = trajectory.sample_period_s * self.rate_hz
         self.total_points = self.loops * n
         self.desired_z = _desired_z(trajectory, self.s)
@@ -216,16 +229,38 @@ class ControlLoop:
         k = self._preroll_ticks
         t_start = self.clock.now_s() + (self.cycle_s if self.lockstep else 0.0)
         next_point_tick = float(k)
+        settle = -1  # a held loop start: ticks left to hold after the weights came in
+        hold_limit = round(HOLD_MAX_S * self.rate_hz)
+        hold_start = 0
         while stop is None:
             lateness = self._wait(k)
             now = self.clock.now_s()
-            t = now - t_start
             stop = self._read_inputs(now)
             if stop is not None:
                 self._done()
                 break
+            due = k - self._held_ticks >= next_point_tick
+            if due and self._hold and points and points % self.traj.n_points == 0:
+                # a loop starts on the model the last pool made (a learning loop, or the first
+                # loop after the switch to application): hold the start point until the
+                # update is in, then let the tip settle there
+                if settle < 0 and self._update_pending():
+                    hold_start = k
+                    settle = self._hold_settle_ticks
+                    self._holds += 1
+                if settle >= 0:
+                    if self._update_pending() and k - hold_start < hold_limit:
+                        due = False
+                    elif settle > 0:
+                        settle -= 1
+                        due = False
+                if not due:
+                    self._held_ticks += 1
+            t_tick = now - t_start
+            t = t_tick - self._held_ticks * self.cycle_s
             # trajectory point boundary: monitor, pool, mode
-            if k >= next_point_tick:
+            if due:
+                settle = -1
                 if points >= self.total_points:
                     stop = Stop.of(StopReason.RUN_COMPLETE, f"{self.loops} loops done")
                     self._done()
@@ -235,10 +270,12 @@ class ControlLoop:
                 points += 1
                 next_point_tick = self._preroll_ticks + points * self.ticks_per_point
             self.traj.position_at(t, out=self._xy)
+            if self.mode is Mode.LEARNING:
+                self.excitation.apply(t, self._xy)
             self._traj_t_s = t
             self._command(now)
-            self.drives.tick(self.safety.setpoint)
-            self._log(t, lateness)
+            self._send(now)
+            self._log(t_tick, lateness, t)
             self._adopt_weights(t)
             if self.learner is not None and now - last_learner_check > LEARNER_CHECK_EVERY_S:
                 last_learner_check = now
@@ -266,9 +303,10 @@ class ControlLoop:
         k = 0
         while k < limit:
             self._wait(k)
-            stop = self._read_inputs(self.clock.now_s(), quiet=True)
+            now = self.clock.now_s()
+            stop = self._read_inputs(now, quiet=True)
             if stop is None:
-                self.drives.tick(self.safety.setpoint)
+                self._send(now)
             self._done()
             k += 1
             if stop is not None:
@@ -300,7 +338,7 @@ class ControlLoop:
             stop = self._read_inputs(now)
             if stop is None:
                 self._command(now)
-                self.drives.tick(self.safety.setpoint)
+                self._send(now)
                 if arrived < 0 and float(np.max(np.abs(self.safety.setpoint - self._cmd))) \
                         < APPROACH_TOLERANCE_MM:
                     arrived = k
@@ -356,7 +394,8 @@ class ControlLoop:
             # whatever the machine's speed (and a loaded machine cannot starve the filter)
             self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
         self.filter.predict(now)
-        self.pool.push_encoders(now, d.position_mm)
+        if not self._pair_commands:
+            self.pool.push_positions(now, d.position_mm)
         lost = self.filter.lost
         if quiet:
             return None
@@ -401,6 +440,22 @@ class ControlLoop:
                           self._lengths_now, t_s=self._traj_t_s)
         np.subtract(self._cmd, corr, out=self._cmd)
 
+    def _send(self, now: float) -> None:
+        """Send this tick's setpoint (and SYNC); with ``pair_lengths = "command"`` it is also
+        what the pool's pairs take their cable lengths from."""
+        self.drives.tick(self.safety.setpoint)
+        if self._pair_commands:
+            self.pool.push_positions(now, self.safety.setpoint)
+
+    def _update_pending(self) -> bool:
+        """True while the learner works on the last pool (lockstep: until its weights' due
+        time)."""
+        if self.learner is None:
+            return False
+        if self.lockstep:
+            return bool(self._learner_goal)
+        return self.learner.finished() < self._submitted_goal
+
     def _point_done(self, index: int, now: float) -> None:
         """Trajectory point ``index`` (over the run) is due now: measure and record it (the
         tip estimate at the point's due time, when the setpoint passes through the point)."""
@@ -408,8 +463,13 @@ class ControlLoop:
         j = index % n
         pt = self.traj.points[j]
         if self._tracker_lost_since is None:
-            complete = self.monitor.add_point(float(pt[0]), float(pt[1]), self.filter.position,
+            fp = self.filter.position
+            complete = self.monitor.add_point(float(pt[0]), float(pt[1]), fp,
                                               float(self.desired_z[j]))
+            if self.mode is Mode.LEARNING and self.excitation.enabled:
+                # the model's own miss: the tip against the setpoint it was given
+                self.excitation.record_miss(float(fp[0]), float(fp[1]), float(self._xy[0]),
+                                            float(self._xy[1]))
         else:
             complete = self.monitor.loop_complete
         if self.mode is Mode.LEARNING and self._tracker_lost_since is None:
@@ -417,6 +477,7 @@ class ControlLoop:
             if self.pool.full:
                 tips, lengths = self.pool.snapshot()
                 self.learner.submit(tips, lengths)
+                self._submitted_goal = self.learner.finished() + 1
                 self.pool.clear()
                 if self.lockstep:
                     self._learner_due_s = now + LOCKSTEP_LEARNER_S
@@ -432,6 +493,7 @@ class ControlLoop:
                      rec.mode_after.name)
             if rec.switched and self.mode is Mode.APPLICATION:
                 self.pool.clear()
+                self.excitation.reset()
             if rec.mode_before is Mode.APPLICATION:
                 self._application_loops += 1
                 n_app = self.stop_after_application_loops
@@ -453,6 +515,7 @@ class ControlLoop:
             self._learner_goal = 0
         v = self.learner.poll_new_weights(self.weights)
         if v is not None:
+            self.excitation.reset()  # the old model's miss says nothing about the new one
             self._versions.append((v, t))
             self.status.weights_version = v
             log.info("adopted weights version %d at t = %.3f s", v, t)
@@ -468,7 +531,7 @@ class ControlLoop:
             except Exception as exc:  # the loop goes on with its weights
                 log.error("learner restart failed: %s", exc)
 
-    def _log(self, t: float, lateness_us: float) -> None:
+    def _log(self, t: float, lateness_us: float, traj_t: float) -> None:
         if self.run_log is None:
             return
         rec = self._rec
@@ -480,7 +543,8 @@ class ControlLoop:
         rec.actual[:] = self.drives.position_mm
         if self.corrector is not None:
             rec.correction[:] = self.corrector.correction_mm
-        rec.set_scalars(t, int(self.mode.value), self.status.weights_version, lateness_us)
+        rec.set_scalars(t, int(self.mode.value), self.status.weights_version, lateness_us,
+                        traj_t)
         self.run_log.put(rec)
 
     # ------------------------------------------------------------------ stopping
@@ -509,7 +573,10 @@ class ControlLoop:
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
                            "stale": self.filter.stale, "missing": self.filter.missing},
             tracker_counts=dataclasses.asdict(self.tracker.stats),
-            feedback_counts=dict(self.corrector.counts) if self.corrector is not None else {})
+            feedback_counts=dict(self.corrector.counts) if self.corrector is not None else {},
+            learning_counts={"holds": self._holds,
+                             "held_s": round(self._held_ticks * self.cycle_s, 6),
+                             "excited_points": self.excitation.excited_points})
 
     def _ramp_to_straight(self) -> None:
         """Ramp the setpoint to the straight pose at the rate limit, ticking as usual."""

@@ -145,6 +145,9 @@ class TrainerSpec:
     fresh_accumulator: bool = DEFAULT_FRESH_ACCUMULATOR
     refine_iterations: int = 0
     refine_below_mm: float = math.inf
+    #: the desired path (m, 2) x, y mm the model is applied on (the run's trajectory points);
+    #: a refined candidate whose outputs there leave the modules' travel is not taken
+    path_xy: tuple[tuple[float, float], ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -214,6 +217,8 @@ class UpdateResult:
     refined: int = 0
     #: the pool's error before the update: mean |error| of the pulled tendons x s / 2D (mm)
     pool_tip_error_mm: float = math.nan
+    #: the refinement's result left the travel on the desired path: FTRL's candidate was taken
+    refine_refused: bool = False
 
 
 def validate_candidate(weights: np.ndarray, pred_mm: np.ndarray, loss_before: float,
@@ -257,7 +262,11 @@ class Trainer:
         self.fast_path_failures = 0
         self._avg = np.zeros(self._flat.shape[0], dtype=np.float64)  # iterate mean of an update
         self._mom = np.zeros(self._flat.shape[0], dtype=np.float64)  # smoothed gradient
+        self._unrefined = np.zeros(self._flat.shape[0], dtype=np.float64)  # FTRL's candidate
+        self._path = None  # the desired path's prepared inputs, for the refinement's check
         if self._fast is not None:
+            if spec.path_xy:
+                self._path = self._fast.inputs(np.asarray(spec.path_xy, dtype=np.float64))
             warm_up()  # compile (or load) the update kernel now, not in the first update
 
     @property
@@ -313,8 +322,11 @@ class Trainer:
                                    prm.l2_eff, prm.max_accum, avg)
             self.ftrl.steps += total
             cand = avg if count else w
-            done = refine_lbfgs(cand, self._fast.hidden, X, k, yn, spec.s_mm,  # type: ignore
-                                refine, REFINE_HISTORY) if refine else 0
+            done = 0
+            if refine:
+                self._unrefined[:] = cand
+                done = refine_lbfgs(cand, self._fast.hidden, X, k, yn,  # type: ignore[union-attr]
+                                    spec.s_mm, refine, REFINE_HISTORY)
             self._flat[:] = cand
             return total, done
         model = self.model
@@ -347,6 +359,16 @@ class Trainer:
         if steps > first_avg:
             self._flat[:] = avg / (steps - first_avg)
         return steps, 0
+
+    def _within_travel_on_path(self) -> bool:
+        """The current flat weights' outputs on ``spec.path_xy`` lie within the modules'
+        travel (+ ``limit_margin_mm``); True without a path."""
+        if self._path is None or self._fast is None:
+            return True
+        p = self.spec.s_mm - self._fast.forward(*self._path)
+        m = self.spec.limit_margin_mm
+        return bool(np.all(np.isfinite(p)) and p.min() >= self.spec.tendon_min_mm - m
+                    and p.max() <= self.spec.tendon_max_mm + m)
 
     def pool_tip_error_mm(self, pred_mm: np.ndarray, targets_mm: np.ndarray) -> float:
         """How far the current weights are from a pool, as a tip distance (mm): the mean
@@ -386,6 +408,10 @@ class Trainer:
             tip_err = self.pool_tip_error_mm(pred0, y.numpy())
             refine = self.spec.refine_iterations if tip_err < self.spec.refine_below_mm else 0
             steps, refined = self._train(x, y, X, k, refine)
+            refused = bool(refined) and not self._within_travel_on_path()
+            if refused:  # a close fit of a far pool can extrapolate out of the travel
+                self._flat[:] = self._unrefined
+                refined = 0
         cand = self._flat.copy()
         loss1, pred = self.loss(x, y)
         reason = validate_candidate(cand, pred, loss0, loss1, self.spec)
@@ -402,4 +428,5 @@ class Trainer:
         self.updates += 1
         return UpdateResult(accepted=not reason, reason=reason, loss_before=loss0,
                             loss_after=loss1, elapsed_ms=(time.perf_counter() - t0) * 1e3,
-                            steps=steps, refined=refined, pool_tip_error_mm=tip_err)
+                            steps=steps, refined=refined, pool_tip_error_mm=tip_err,
+                            refine_refused=refused)

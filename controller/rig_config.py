@@ -196,10 +196,33 @@ class LearningConfig:
     refine_iterations: int = _f(400, 0, 100_000, "L-BFGS iterations on the pool's squared "
                                 "length error after the FTRL steps, CCMINN's compiled "
                                 "full-batch update only (0: FTRL alone, the paper's update)")
-    refine_below_mm: float = _f(5.0, 0.0, 1000.0, "refine only a pool the current weights "
+    refine_below_mm: float = _f(40.0, 0.0, 1000.0, "refine only a pool the current weights "
                                 "miss by less than this at the tip (mean pulled-tendon error "
-                                "x s / 2D, mm): a pool far off the path is left to FTRL, whose "
-                                "smaller step extrapolates better")
+                                "x s / 2D, mm): a pool on one curve far off the path is better "
+                                "left to FTRL, whose smaller step extrapolates better; with "
+                                "the excitation a far pool spans a band, and is refined")
+    pair_lengths: str = _f("command", doc="the cable lengths of a pool pair: command (the "
+                           "setpoints sent, the model's outputs through the safety filter, as "
+                           "the paper records them: the model learns the drives' lag too) | "
+                           "encoder (the measured positions at the tip's time: the tip then "
+                           "lags the path by the drives' lag)",
+                           choices=("command", "encoder"))
+    excitation_gain: float = _f(1.0, 0.0, 5.0, "while the model misses by more than "
+                                "excitation_above_mm, the desired point is moved across the "
+                                "path by up to this times the miss, so that the pool spans a "
+                                "band (controller.excitation); 0: off")
+    excitation_above_mm: float = _f(4.0, 0.0, 1000.0, "the model's miss (mean of the last "
+                                    "points, filtered tip against the setpoint) above which a "
+                                    "learning loop is excited")
+    excitation_max_mm: float = _f(15.0, 0.0, 100.0, "largest excitation amplitude")
+    excitation_period_s: float = _f(1.0, 0.01, 100.0, "period of the excitation's sine")
+    hold_for_update: bool = _f(True, doc="a loop that follows a pool handed to the learner "
+                               "(a learning loop, or the first one after the switch to "
+                               "application) starts when the update's weights are in (holding "
+                               "its start point meanwhile, then hold_settle_s), so that every "
+                               "loop is measured on one model")
+    hold_settle_s: float = _f(0.3, 0.0, 10.0, "after the weights are in, the start point is "
+                              "held this long more (the tip settles on the new model)")
     released_target: str = _f("antagonist", doc="what a released (slack) tendon's cable length "
                               "is trained towards: antagonist (2 s - its pulled partner's "
                               "length) | encoder (as measured)",

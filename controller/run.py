@@ -165,7 +165,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
     log.info("model: %s", source)
     learner = None
     if opts.learning:
-        spec = TrainerSpec.from_rig(rig, model_name=type(model).__name__.lower())
+        spec = TrainerSpec.from_rig(rig, model_name=type(model).__name__.lower(),
+                                    path_xy=tuple((float(x), float(y)) for x, y in traj.points))
         learner = LearnerHandle(spec, weights.copy(),
                                 LearnerOptions(pool_capacity=rig.learning.pool_capacity))
         learner.start(wait=True)
@@ -342,7 +343,7 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "learner_restarts": result.learner_restarts, "ticks": result.ticks,
         "overruns": result.overruns, "lateness_us": result.lateness_us,
         "safety": result.safety_counts, "filter": result.filter_counts,
-        "tracker": result.tracker_counts,
+        "tracker": result.tracker_counts, "learning_counts": result.learning_counts,
     }
 
 

@@ -37,7 +37,7 @@ def tip_path_png(log: dict[str, np.ndarray], summary: dict[str, Any]) -> bytes:
     """PNG of the tip path: desired, measured and filtered x-y in mm (frame B)."""
     fig = new_figure()
     ax = fig.add_subplot(1, 1, 1)
-    t = log["t_s"]
+    t = log["traj_t_s"]  # the trajectory's clock: loops are whole periods of it
     period = summary.get("loop_period_s")
     n_loops = len(summary.get("loops", []))
     ax.plot(log["desired_x_mm"], log["desired_y_mm"], "k--", lw=1.0, label="desired")

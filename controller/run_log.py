@@ -25,9 +25,14 @@ CSV columns (header row first; units in the names; NaN written as ``nan``):
 ``lateness_us``                     tick start lateness, microseconds
 ``corr_l1_mm .. corr_l4_mm``        closed-loop mode: cable-length correction added to the
                                     model's output (NaN without it; ``controller.feedback``)
+``traj_t_s``                        trajectory clock, s: ``t_s`` less the time a learning
+                                    loop's start was held for its update
+                                    (``learning.hold_for_update``); trajectory point k is due
+                                    at traj_t_s = k * the point spacing
 ==================================  ==========================================================
 
-Logs written before the correction columns existed are still read (those columns are NaN).
+Logs written before the correction columns existed are still read (those columns are NaN), and
+logs without ``traj_t_s`` (no hold then) read it as ``t_s``.
 """
 
 from __future__ import annotations
@@ -59,12 +64,15 @@ COLUMNS: tuple[str, ...] = (
     "act_p1_mm", "act_p2_mm", "act_p3_mm", "act_p4_mm",
     "mode", "weights_version", "lateness_us",
     "corr_l1_mm", "corr_l2_mm", "corr_l3_mm", "corr_l4_mm",
+    "traj_t_s",
 )
 NCOLS = len(COLUMNS)
 _OLD_NCOLS = COLUMNS.index("corr_l1_mm")  # logs before the correction columns
+_NO_TRAJ_NCOLS = COLUMNS.index("traj_t_s")  # logs before the trajectory clock column
 _MODE_COL = COLUMNS.index("mode")
 DEFAULT_CAPACITY = 4096  # rows: 8 s at 500 Hz, far more than one write interval
-_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"] + ["%.4f"] * 4) + "\n"
+_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"] + ["%.4f"] * 4
+                    + ["%.6f"]) + "\n"
 _MODE_NAMES = {float(m.value): m.name.lower() for m in Mode}
 
 
@@ -87,10 +95,12 @@ class TickRecord:
         self.correction = r[23:27]
 
     def set_scalars(self, t_s: float, mode: int, weights_version: int,
-                    lateness_us: float) -> None:
-        """Set time (s), mode code, weights version and lateness (us)."""
+                    lateness_us: float, traj_t_s: float | None = None) -> None:
+        """Set time (s), mode code, weights version, lateness (us) and the trajectory clock
+        (s; ``t_s`` when not given)."""
         r = self.row
         r[0] = t_s
+        r[27] = t_s if traj_t_s is None else traj_t_s
         r[20] = mode
         r[21] = weights_version
         r[22] = lateness_us
@@ -169,6 +179,8 @@ def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
     lines = text.split("\n")
     if lines and lines[0] == ",".join(COLUMNS):
         ncols = NCOLS
+    elif lines and lines[0] == ",".join(COLUMNS[:_NO_TRAJ_NCOLS]):
+        ncols = _NO_TRAJ_NCOLS
     elif lines and lines[0] == ",".join(COLUMNS[:_OLD_NCOLS]):
         ncols = _OLD_NCOLS
     else:
@@ -180,7 +192,7 @@ def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for c, name in enumerate(COLUMNS):
         if c >= ncols:
-            out[name] = np.full(len(rows), math.nan)
+            out[name] = out["t_s"].copy() if name == "traj_t_s" else np.full(len(rows), math.nan)
             continue
         vals = [r[c] for r in rows]
         out[name] = np.array(vals, dtype=str if c == _MODE_COL else float)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.cache_pool import CachePool, CachePoolError, EncoderRing
+from controller.cache_pool import CachePool, CachePoolError, PositionRing
 from controller.monitor import Mode
 from controller.tip_filter import FuseResult, TipFilter
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
@@ -22,7 +22,7 @@ def ramp(t: float) -> np.ndarray:
 
 def filled_ring(pool: CachePool, t_end: float, f=ramp) -> None:
     for k in range(int(t_end / DT) + 1):
-        pool.push_encoders(k * DT, f(k * DT))
+        pool.push_positions(k * DT, f(k * DT))
 
 
 def test_records_only_in_learning_mode(rig):
@@ -50,7 +50,7 @@ def test_cable_lengths_from_encoders_time_aligned(rig):
 
 
 def test_interpolation_of_curved_motion():
-    ring = EncoderRing(64)
+    ring = PositionRing(64)
 
     def f(t):
         return np.array([5 * math.sin(3 * t), 5 * math.cos(3 * t), 0.0, 1.0])
@@ -77,7 +77,7 @@ def test_unaligned_times_refused_and_counted(rig):
 
 
 def test_out_of_order_encoder_sample_refused():
-    ring = EncoderRing(8)
+    ring = PositionRing(8)
     assert ring.push(1.0, np.zeros(4))
     assert not ring.push(1.0, np.ones(4))
     assert not ring.push(0.5, np.ones(4))
@@ -119,7 +119,7 @@ def test_pairs_from_tip_filter_match_encoders_at_frame_time(rig):
     k_frame = 0
     for tick in range(400):
         now = tick * DT
-        pool.push_encoders(now, ramp(now))
+        pool.push_positions(now, ramp(now))
         t_frame = k_frame / rig.tracker.frame_rate_hz
         if t_frame + lat <= now:  # the frame has arrived
             res = filt.fuse(1000 + k_frame, np.array([t_frame, 0.0, 200.0]), now)
@@ -142,7 +142,7 @@ def test_bad_arguments(rig):
     with pytest.raises(CachePoolError, match="zero_mm"):
         CachePool(10, 200.0, np.zeros(3))
     with pytest.raises(CachePoolError, match="ring size"):
-        EncoderRing(1)
+        PositionRing(1)
 
 
 def test_tick_allocates_nothing(rig):
@@ -153,7 +153,7 @@ def test_tick_allocates_nothing(rig):
 
     def tick() -> None:
         t = next(times)
-        pool.push_encoders(t, p)
+        pool.push_positions(t, p)
         pool.record(t - 0.0171, tip, Mode.LEARNING)
 
     growth, peak = tick_alloc_bytes(tick)

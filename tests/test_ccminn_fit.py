@@ -214,6 +214,29 @@ def test_a_pool_far_off_is_left_to_ftrl(rig, pretrained) -> None:
         assert res.pool_tip_error_mm == pytest.approx(far)
 
 
+def test_a_refinement_out_of_travel_on_the_path_is_not_taken(rig, pretrained,
+                                                            monkeypatch) -> None:
+    """A refined candidate whose outputs on the desired path leave the modules' travel is
+    replaced by FTRL's candidate (``TrainerSpec.path_xy``): a close fit of a far pool can
+    extrapolate out of range on the path it will be applied on."""
+    tips, lengths = distorted_cc_pool(100)
+    near = tuple((float(x), float(y)) for x, y in tips[:10, :2])
+    # far outside the workspace the outputs are beyond the travel
+    far = ((190.0, 0.0), (0.0, 190.0), (-190.0, 0.0), (0.0, -190.0))
+    assert Trainer(_full_batch_spec(rig, path_xy=near), pretrained)._within_travel_on_path()
+    assert not Trainer(_full_batch_spec(rig, path_xy=far), pretrained)._within_travel_on_path()
+    kept = Trainer(_full_batch_spec(rig, refine_iterations=50, path_xy=near), pretrained)
+    res_kept = kept.update(tips, lengths)
+    assert res_kept.refined == 50 and not res_kept.refine_refused
+    plain_tr = Trainer(_full_batch_spec(rig), pretrained)
+    plain = plain_tr.update(tips, lengths)
+    out = Trainer(_full_batch_spec(rig, refine_iterations=50, path_xy=far), pretrained)
+    monkeypatch.setattr(out, "_within_travel_on_path", lambda: False)  # the check's verdict
+    res = out.update(tips, lengths)
+    assert res.refine_refused and res.refined == 0 and res.accepted == plain.accepted
+    np.testing.assert_array_equal(out.weights, plain_tr.weights)  # FTRL's candidate
+
+
 def test_bad_update_settings_are_named(rig) -> None:
     with pytest.raises(ValueError, match="refine_iterations"):
         TrainerSpec.from_rig(rig, refine_iterations=-1)

@@ -23,6 +23,7 @@ from calibration.zeroing import zero_tendons
 from controller.learner import PROCESS_NAME
 from controller.rig_config import load_rig
 from controller.run_log import read_run_log
+from controller.trajectories import make_trajectory
 from simulator.sim_process import SimProcess, rig_on_sim
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,8 +100,28 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
     assert loops[-1]["rmvdpe_pct"] < 1.0  # and it stays there with the learned weights
     versions = [v["version"] for v in s["weights_versions"]]
     assert len(versions) >= switched["loop"] - 1 and versions == sorted(versions)
-    _log_intact(out)
+    log = _log_intact(out)
     assert (out / "weights_final.safetensors").exists()
+    # learning.hold_for_update: each loop after the first learning one starts on the weights
+    # its last pool made (the first application loop too), so a loop is measured on one model
+    counts = s["learning_counts"]
+    assert counts["holds"] == switched["loop"] and counts["held_s"] > 0  # and after the switch
+    assert log["t_s"][-1] - log["traj_t_s"][-1] == pytest.approx(counts["held_s"], abs=1e-3)
+    n, period = s["points_per_loop"], s["loop_period_s"]
+    times = np.arange(len(loops) * n) * period / n
+    rows = np.searchsorted(log["traj_t_s"], times + 1e-9) - 1
+    per_loop = log["weights_version"][rows].reshape(len(loops), n)
+    assert np.all(per_loop == per_loop[:, :1]), "a loop measured on two models"
+    # the de novo first loop misses by far more than excitation_above_mm: it is excited, and
+    # the loops near the threshold are not
+    assert counts["excited_points"] > 0
+    first = (log["traj_t_s"] >= 0) & (log["traj_t_s"] < period)
+    last = log["traj_t_s"] >= (len(loops) - 1) * period
+    traj = make_trajectory("circle", loop_period_s=period)
+    off = [np.max(np.hypot(*(np.column_stack([log["desired_x_mm"][m], log["desired_y_mm"][m]])
+                             - np.array([traj.position_at(t) for t in log["traj_t_s"][m]])).T))
+           for m in (first, last)]
+    assert off[0] > 2.0 and off[1] < 1e-3  # the log keeps 4 decimals
 
 
 def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):

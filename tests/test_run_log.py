@@ -23,6 +23,7 @@ def make_rows(n: int, seed: int = 0) -> np.ndarray:
     rows[:, 20] = np.where(np.arange(n) < n // 2, Mode.LEARNING, Mode.APPLICATION)
     rows[:, 21] = np.arange(n) // 100
     rows[:, 22] = np.round(np.abs(rows[:, 22]), 1)  # lateness is written to 0.1 us
+    rows[:, 27] = rows[:, 0] - np.minimum(np.arange(n), 50) * 0.004  # a 0.2 s hold
     return rows
 
 
@@ -32,7 +33,7 @@ def test_rows_round_trip(tmp_path):
     rec = TickRecord()
     with RunLog(path, write_interval_s=0.05, fsync_interval_s=0.1) as log:
         for r in rows:
-            rec.set_scalars(r[0], int(r[20]), int(r[21]), r[22])
+            rec.set_scalars(r[0], int(r[20]), int(r[21]), r[22], r[27])
             np.copyto(rec.desired, r[1:3])
             np.copyto(rec.measured, r[3:6])
             np.copyto(rec.filtered, r[6:9])
@@ -135,3 +136,14 @@ def test_put_allocates_nothing(tmp_path):
         log.close()
     assert log.dropped == 0 and log.written == 5000  # 3000 warm-up + 2000 measured puts
     assert growth <= 64 and peak <= TICK_ALLOC_SLACK_BYTES, (growth, peak)
+
+
+def test_log_without_the_trajectory_clock_reads_it_as_tick_time(tmp_path):
+    """A run log written before the traj_t_s column: the trajectory clock is the tick time."""
+    path = tmp_path / "old.csv"
+    rows = make_rows(5)[:, :27]
+    fmt = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"] + ["%.4f"] * 4)
+    lines = [",".join(COLUMNS[:27])] + [fmt % (*r[:20], "learning", *r[21:27]) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+    data = read_run_log(path)
+    np.testing.assert_allclose(data["traj_t_s"], rows[:, 0], atol=1e-6)

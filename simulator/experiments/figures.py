@@ -31,7 +31,7 @@ def _loop_path(res: SessionResult, index: int) -> tuple[np.ndarray, np.ndarray]:
     """(desired, filtered) x-y (N, 2) mm of loop ``index`` (0-based) of a session's run log."""
     log = read_run_log(res.out / "run_log.csv")
     period = float(res.summary["loop_period_s"])
-    t = log["t_s"]
+    t = log["traj_t_s"]  # the trajectory's clock (a learning loop's held start excluded)
     m = (t >= index * period) & (t < (index + 1) * period)
     return (np.column_stack([log["desired_x_mm"][m], log["desired_y_mm"][m]]),
             np.column_stack([log["filtered_x_mm"][m], log["filtered_y_mm"][m]]))

@@ -1,0 +1,108 @@
+"""Persistent excitation of a learning loop while the model is far off.
+
+A data cache pool recorded along one curve says how the inverse kinematics map behaves on that
+curve and nothing about the map across it. When the model misses the path by millimetres (a new
+payload, the de novo start), the pool lies on a curve that far from the path, and the update
+must extrapolate across to the path with the old model's gradient: under the 50 g loads that
+left 10-17 % of the miss after an update (docs/experiments.md, "What limits the loads'
+LMVDPE"). Here, while the model misses by more than ``above_mm``, the desired point is moved
+across the path (along the path's normal n) by
+
+    e(t) = a * sin(2 pi t / period) * n,   a = min(gain * miss, max_mm)
+
+so the tip sweeps a band about as wide as the miss and the pool covers the path's
+neighbourhood, not one curve. The miss is the model's own: the mean distance, over the last
+``WINDOW`` trajectory points, between the filtered tip and the setpoint the loop commanded
+(excitation included), so the excitation does not feed itself, and stops by itself once the
+model is within ``above_mm``: the loops near the threshold are never excited. The misses are
+forgotten when new weights are adopted (the old model's miss says nothing about the new one).
+The monitor keeps measuring against the trajectory's points.
+
+Units: mm, s, frame B. Nothing allocates per tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.rig_config import RigConfig
+from controller.trajectories import Trajectory
+
+__all__ = ["WINDOW", "Excitation", "path_normals"]
+
+WINDOW = 5  # trajectory points the miss is averaged over (0.5 s at 10 s per 100-point loop)
+
+
+def path_normals(points: np.ndarray) -> np.ndarray:
+    """Unit normals (N, 2) of a closed path at its points (the tangent from the two neighbours,
+    turned +90 degrees); a point whose neighbours coincide gets (0, 0)."""
+    p = np.asarray(points, dtype=float)
+    tangent = np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0)
+    length = np.hypot(tangent[:, 0], tangent[:, 1])
+    normals = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    ok = length > 1e-9
+    normals[ok] /= length[ok, None]
+    normals[~ok] = 0.0
+    return normals
+
+
+class Excitation:
+    """The excitation of one run's trajectory; ``gain`` 0 turns it off."""
+
+    def __init__(self, trajectory: Trajectory, gain: float, above_mm: float, max_mm: float,
+                 period_s: float) -> None:
+        if not (gain >= 0 and above_mm >= 0 and max_mm >= 0 and period_s > 0):
+            raise ValueError(f"excitation gain {gain}, above {above_mm} mm, max {max_mm} mm, "
+                             f"period {period_s} s: need gain, above, max >= 0 and period > 0")
+        self.gain = float(gain)
+        self.above_mm = float(above_mm)
+        self.max_mm = float(max_mm)
+        self.omega = 2.0 * math.pi / float(period_s)
+        self.sample_period_s = trajectory.sample_period_s
+        self.n_points = trajectory.n_points
+        normals = path_normals(trajectory.points)
+        self._nx = tuple(float(v) for v in normals[:, 0])
+        self._ny = tuple(float(v) for v in normals[:, 1])
+        self._misses = [0.0] * WINDOW
+        self._n = 0  # misses recorded (the window is full from WINDOW on)
+        self.amplitude_mm = 0.0  # what apply() adds now
+        self.excited_points = 0  # trajectory points measured while excited (for the summary)
+
+    @classmethod
+    def from_rig(cls, rig: RigConfig, trajectory: Trajectory) -> Excitation:
+        lc = rig.learning
+        return cls(trajectory, lc.excitation_gain, lc.excitation_above_mm,
+                   lc.excitation_max_mm, lc.excitation_period_s)
+
+    @property
+    def enabled(self) -> bool:
+        return self.gain > 0.0
+
+    def reset(self) -> None:
+        """Forget the misses (a new learning phase, or the tracker came back)."""
+        self._n = 0
+        self.amplitude_mm = 0.0
+
+    def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float) -> None:
+        """At a trajectory point: the filtered tip against the setpoint commanded (mm); sets
+        the amplitude for the ticks that follow."""
+        if self.amplitude_mm > 0.0:
+            self.excited_points += 1
+        self._misses[self._n % WINDOW] = math.hypot(tip_x - cmd_x, tip_y - cmd_y)
+        self._n += 1
+        held = min(self._n, WINDOW)
+        miss = sum(self._misses[:held]) / held
+        self.amplitude_mm = min(self.gain * miss, self.max_mm) if miss > self.above_mm else 0.0
+
+    def apply(self, t_s: float, xy: np.ndarray) -> None:
+        """Add the excitation at trajectory time ``t_s`` (s) to the desired point ``xy`` (2,)
+        in place (nothing when the amplitude is 0)."""
+        a = self.amplitude_mm
+        if a <= 0.0:
+            return
+        k = int(t_s / self.sample_period_s) % self.n_points
+        w = a * math.sin(self.omega * t_s)
+        xy[0] += w * self._nx[k]
+        xy[1] += w * self._ny[k]

@@ -1,0 +1,114 @@
+"""Persistent excitation (controller.excitation) and the pool's pair lengths in the loop.
+
+* The path normals of the trajectories are unit vectors across the path.
+* The amplitude follows the model's own miss: zero up to ``above_mm``, then gain x miss, capped;
+  ``apply`` moves the desired point along the normal by a sine of that amplitude.
+* ``ControlLoop._send`` gives the pool the setpoints it sent (``pair_lengths = "command"``) or
+  leaves the pool to the encoders (``"encoder"``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from controller.excitation import WINDOW, Excitation, path_normals
+from controller.loop import ControlLoop
+from controller.rig_config import load_rig
+from controller.tip_filter import Registration
+from controller.trajectories import make_trajectory
+
+
+@pytest.mark.parametrize("name", ["circle", "rectangle", "triangle"])
+def test_normals_are_unit_and_across_the_path(name):
+    traj = make_trajectory(name)
+    n = path_normals(traj.points)
+    assert np.allclose(np.hypot(n[:, 0], n[:, 1]), 1.0)
+    tangent = np.roll(traj.points, -1, axis=0) - np.roll(traj.points, 1, axis=0)
+    assert np.allclose(np.sum(n * tangent, axis=1), 0.0, atol=1e-9)
+    if name == "circle":  # across a circle is radial
+        radial = traj.points / np.hypot(traj.points[:, :1], traj.points[:, 1:])
+        assert np.allclose(np.abs(np.sum(n * radial, axis=1)), 1.0)
+
+
+def _excitation(**kw) -> Excitation:
+    cfg = {"gain": 1.0, "above_mm": 4.0, "max_mm": 15.0, "period_s": 1.0} | kw
+    return Excitation(make_trajectory("circle", loop_period_s=10.0), **cfg)
+
+
+def test_amplitude_follows_the_miss_above_the_threshold_and_is_capped():
+    ex = _excitation()
+    for _ in range(WINDOW):
+        ex.record_miss(0.0, 0.0, 3.0, 0.0)  # 3 mm: below 4 mm, nothing
+    assert ex.amplitude_mm == 0.0
+    for _ in range(WINDOW):
+        ex.record_miss(0.0, 0.0, 0.0, 8.0)  # 8 mm: gain x miss
+    assert ex.amplitude_mm == pytest.approx(8.0)
+    for _ in range(WINDOW):
+        ex.record_miss(0.0, 0.0, 30.0, 0.0)  # capped
+    assert ex.amplitude_mm == pytest.approx(15.0)
+    ex.reset()
+    assert ex.amplitude_mm == 0.0
+
+
+def test_apply_moves_the_point_along_the_normal_by_the_sine():
+    ex = _excitation(gain=0.5)
+    for _ in range(WINDOW):
+        ex.record_miss(0.0, 0.0, 20.0, 0.0)  # amplitude 10 mm
+    traj = make_trajectory("circle", loop_period_s=10.0)
+    t = 0.25  # a quarter period: the full amplitude; point 2 of the circle
+    xy = traj.position_at(t).copy()
+    before = xy.copy()
+    ex.apply(t, xy)
+    k = int(t / traj.sample_period_s)
+    assert np.allclose(xy - before, 10.0 * math.sin(2 * math.pi * t) * path_normals(
+        traj.points)[k])
+    off = _excitation(gain=0.0)
+    assert not off.enabled
+    xy2 = before.copy()
+    off.apply(t, xy2)
+    assert np.array_equal(xy2, before)
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(ValueError, match="period"):
+        _excitation(period_s=0.0)
+
+
+class _Drives:
+    def __init__(self, position_mm: np.ndarray) -> None:
+        self.position_mm = np.asarray(position_mm, dtype=float).copy()
+        self.sent: list[np.ndarray] = []
+
+    def tick(self, targets_mm) -> None:
+        self.sent.append(np.array(targets_mm, dtype=float))
+
+
+def _loop(pair_lengths: str) -> ControlLoop:
+    rig = load_rig()
+    rig = dataclasses.replace(rig, learning=dataclasses.replace(rig.learning,
+                                                                pair_lengths=pair_lengths))
+
+    def model(x: torch.Tensor) -> torch.Tensor:
+        return torch.full((1, 4), 200.0)
+
+    return ControlLoop(rig, _Drives(np.array([1.0, 2.0, 3.0, 4.0])), None, model, np.zeros(1),
+                       np.zeros(4), Registration.identity(), make_trajectory("circle"), 1)
+
+
+@pytest.mark.parametrize("pair_lengths", ["command", "encoder"])
+def test_the_pool_takes_the_setpoints_sent_or_the_encoders(pair_lengths):
+    loop = _loop(pair_lengths)
+    loop.safety.setpoint[:] = (0.5, -0.5, 0.25, -0.25)
+    loop._send(1.0)
+    assert np.array_equal(loop.drives.sent[-1], loop.safety.setpoint)
+    got = np.empty(4)
+    if pair_lengths == "command":
+        assert loop.pool.positions.at(1.0, got)
+        assert np.array_equal(got, loop.safety.setpoint)
+    else:  # the encoders come through _read_inputs, not the send
+        assert not loop.pool.positions.at(1.0, got)
