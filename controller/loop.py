@@ -531,7 +531,7 @@ class ControlLoop:
             except Exception as exc:  # the loop goes on with its weights
                 log.error("learner restart failed: %s", exc)
 
-    def _log(self, t: float, lateness_us: float, traj_t: float) -> None:
+    def _log(self, t: float, lateness_us: float, traj_t: float | None = None) -> None:
         if self.run_log is None:
             return
         rec = self._rec

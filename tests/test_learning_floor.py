@@ -52,11 +52,12 @@ def _run_folder(tmp_path, rig, offset_mm: float, cc_shift_mm: float = 0.0):
     lengths = antagonist_targets(lengths, s)  # the released tendons as the learner sees them
     pos = ZERO_MM + s - lengths
     cols = {c: np.zeros(len(t)) for c in COLUMNS}
-    cols["t_s"] = t
+    cols["t_s"] = cols["traj_t_s"] = t
     cols["filtered_x_mm"], cols["filtered_y_mm"] = tips[:, 0], tips[:, 1]
     cols["filtered_z_mm"] = np.full(len(t), 190.0)
-    for i in range(4):
-        cols[f"act_p{i + 1}_mm"] = pos[:, i]
+    for i in range(4):  # the pool takes the setpoints sent (learning.pair_lengths)
+        cols[f"cmd_p{i + 1}_mm"] = pos[:, i]
+        cols[f"act_p{i + 1}_mm"] = pos[:, i] + 0.5  # the encoders: not what the pool took
     lines = [",".join(COLUMNS)]
     for r in range(len(t)):
         lines.append(",".join("learning" if c == "mode" else f"{cols[c][r]:.6f}"
