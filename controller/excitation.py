@@ -33,6 +33,7 @@ from controller.trajectories import Trajectory
 __all__ = ["WINDOW", "Excitation", "path_normals"]
 
 WINDOW = 5  # trajectory points the miss is averaged over (0.5 s at 10 s per 100-point loop)
+_NO_MISSES = (0.0,) * WINDOW
 
 
 def path_normals(points: np.ndarray) -> np.ndarray:
@@ -65,7 +66,7 @@ class Excitation:
         normals = path_normals(trajectory.points)
         self._nx = tuple(float(v) for v in normals[:, 0])
         self._ny = tuple(float(v) for v in normals[:, 1])
-        self._misses = [0.0] * WINDOW
+        self._misses = list(_NO_MISSES)  # a ring; slots not yet written since reset hold 0
         self._n = 0  # misses recorded (the window is full from WINDOW on)
         self.amplitude_mm = 0.0  # what apply() adds now
         self.excited_points = 0  # trajectory points measured while excited (for the summary)
@@ -81,7 +82,8 @@ class Excitation:
         return self.gain > 0.0
 
     def reset(self) -> None:
-        """Forget the misses (a new learning phase, or the tracker came back)."""
+        """Forget the misses (new weights came in, or the switch to application)."""
+        self._misses[:] = _NO_MISSES
         self._n = 0
         self.amplitude_mm = 0.0
 
@@ -92,8 +94,9 @@ class Excitation:
             self.excited_points += 1
         self._misses[self._n % WINDOW] = math.hypot(tip_x - cmd_x, tip_y - cmd_y)
         self._n += 1
-        held = min(self._n, WINDOW)
-        miss = sum(self._misses[:held]) / held
+        # the slots not yet written hold 0.0, so the sum is that of the misses held (no slice:
+        # nothing allocated per point)
+        miss = sum(self._misses) / min(self._n, WINDOW)
         self.amplitude_mm = min(self.gain * miss, self.max_mm) if miss > self.above_mm else 0.0
 
     def apply(self, t_s: float, xy: np.ndarray) -> None:

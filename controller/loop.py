@@ -180,8 +180,11 @@ class ControlLoop:
         self.excitation = Excitation.from_rig(rig, trajectory)
         self._hold = rig.learning.hold_for_update and self.learning
         self._hold_settle_ticks = round(rig.learning.hold_settle_s * self.rate_hz)
+        self._hold_limit_ticks = round(HOLD_MAX_S * self.rate_hz)
         self._held_ticks = 0  # ticks the trajectory clock stood still (learning holds)
         self._holds = 0  # loop starts held for an update
+        self._hold_start = 0  # tick the current hold began
+        self._settle = -1  # in a hold: ticks left to hold once the weights are in; -1: none
         self.ticks_per_point = trajectory.sample_period_s * self.rate_hz
         self.total_points = self.loops * n
         self.desired_z = _desired_z(trajectory, self.s)
@@ -229,9 +232,6 @@ class ControlLoop:
         k = self._preroll_ticks
         t_start = self.clock.now_s() + (self.cycle_s if self.lockstep else 0.0)
         next_point_tick = float(k)
-        settle = -1  # a held loop start: ticks left to hold after the weights came in
-        hold_limit = round(HOLD_MAX_S * self.rate_hz)
-        hold_start = 0
         while stop is None:
             lateness = self._wait(k)
             now = self.clock.now_s()
@@ -240,27 +240,14 @@ class ControlLoop:
                 self._done()
                 break
             due = k - self._held_ticks >= next_point_tick
-            if due and self._hold and points and points % self.traj.n_points == 0:
-                # a loop starts on the model the last pool made (a learning loop, or the first
-                # loop after the switch to application): hold the start point until the
-                # update is in, then let the tip settle there
-                if settle < 0 and self._update_pending():
-                    hold_start = k
-                    settle = self._hold_settle_ticks
-                    self._holds += 1
-                if settle >= 0:
-                    if self._update_pending() and k - hold_start < hold_limit:
-                        due = False
-                    elif settle > 0:
-                        settle -= 1
-                        due = False
-                if not due:
-                    self._held_ticks += 1
+            if due and self._holding(k, points):
+                due = False
+                self._held_ticks += 1  # the trajectory clock stands still this tick
             t_tick = now - t_start
             t = t_tick - self._held_ticks * self.cycle_s
             # trajectory point boundary: monitor, pool, mode
             if due:
-                settle = -1
+                self._settle = -1
                 if points >= self.total_points:
                     stop = Stop.of(StopReason.RUN_COMPLETE, f"{self.loops} loops done")
                     self._done()
@@ -447,6 +434,26 @@ class ControlLoop:
         if self._pair_commands:
             self.pool.push_positions(now, self.safety.setpoint)
 
+    def _holding(self, k: int, points: int) -> bool:
+        """Point ``points`` (over the run) is due at tick ``k``: True while it must wait
+        (``learning.hold_for_update``). A loop starts on the model its last pool made (a
+        learning loop, or the first loop after the switch to application): its start point is
+        held until the update is in (at most ``HOLD_MAX_S``), then ``hold_settle_s`` more."""
+        if not (self._hold and points and points % self.traj.n_points == 0):
+            return False
+        if self._settle < 0 and self._update_pending():
+            self._hold_start = k
+            self._settle = self._hold_settle_ticks
+            self._holds += 1
+        if self._settle < 0:
+            return False
+        if self._update_pending() and k - self._hold_start < self._hold_limit_ticks:
+            return True
+        if self._settle > 0:
+            self._settle -= 1
+            return True
+        return False
+
     def _update_pending(self) -> bool:
         """True while the learner works on the last pool (lockstep: until its weights' due
         time)."""
@@ -481,7 +488,7 @@ class ControlLoop:
                 self.pool.clear()
                 if self.lockstep:
                     self._learner_due_s = now + LOCKSTEP_LEARNER_S
-                    self._learner_goal = self.learner.finished() + 1
+                    self._learner_goal = self._submitted_goal
         if j == n - 1 and complete:
             rec = self.monitor.end_loop()
             self.mode = rec.mode_after

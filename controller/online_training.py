@@ -46,6 +46,7 @@ __all__ = [
     "antagonist_targets",
     "mape",
     "pulled_errors_mm",
+    "travel_violation",
     "validate_candidate",
 ]
 
@@ -221,6 +222,18 @@ class UpdateResult:
     refine_refused: bool = False
 
 
+def travel_violation(pred_mm: np.ndarray, spec: TrainerSpec) -> str:
+    """Why cable lengths ``pred_mm`` (n, 4, finite) leave the modules' travel ("" if they do
+    not): a module position s - l beyond the tendon limits by more than ``limit_margin_mm``."""
+    p = spec.s_mm - pred_mm
+    lo, hi = float(p.min()), float(p.max())
+    m = spec.limit_margin_mm
+    if lo < spec.tendon_min_mm - m or hi > spec.tendon_max_mm + m:
+        return (f"outputs outside the tendon limits: module positions [{lo:.2f}, {hi:.2f}] mm, "
+                f"limits [{spec.tendon_min_mm:g}, {spec.tendon_max_mm:g}] mm")
+    return ""
+
+
 def validate_candidate(weights: np.ndarray, pred_mm: np.ndarray, loss_before: float,
                        loss_after: float, spec: TrainerSpec) -> str:
     """Why a candidate must be refused ("" if it is fine).
@@ -233,12 +246,9 @@ def validate_candidate(weights: np.ndarray, pred_mm: np.ndarray, loss_before: fl
         return "non-finite weights"
     if not np.all(np.isfinite(pred_mm)) or not math.isfinite(loss_after):
         return "non-finite outputs on the pool"
-    p = spec.s_mm - pred_mm
-    lo, hi = float(p.min()), float(p.max())
-    m = spec.limit_margin_mm
-    if lo < spec.tendon_min_mm - m or hi > spec.tendon_max_mm + m:
-        return (f"outputs outside the tendon limits: module positions [{lo:.2f}, {hi:.2f}] mm, "
-                f"limits [{spec.tendon_min_mm:g}, {spec.tendon_max_mm:g}] mm")
+    travel = travel_violation(pred_mm, spec)
+    if travel:
+        return travel
     if not loss_after <= loss_before:
         return f"pool loss rose from {loss_before:.4f} % to {loss_after:.4f} %"
     return ""
@@ -365,10 +375,8 @@ class Trainer:
         travel (+ ``limit_margin_mm``); True without a path."""
         if self._path is None or self._fast is None:
             return True
-        p = self.spec.s_mm - self._fast.forward(*self._path)
-        m = self.spec.limit_margin_mm
-        return bool(np.all(np.isfinite(p)) and p.min() >= self.spec.tendon_min_mm - m
-                    and p.max() <= self.spec.tendon_max_mm + m)
+        pred = self._fast.forward(*self._path)
+        return bool(np.all(np.isfinite(pred))) and not travel_violation(pred, self.spec)
 
     def pool_tip_error_mm(self, pred_mm: np.ndarray, targets_mm: np.ndarray) -> float:
         """How far the current weights are from a pool, as a tip distance (mm): the mean
