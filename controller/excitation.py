@@ -16,7 +16,10 @@ neighbourhood, not one curve. The miss is the model's own: the mean distance, ov
 (excitation included), so the excitation does not feed itself, and stops by itself once the
 model is within ``above_mm``: the loops near the threshold are never excited. The misses are
 forgotten when new weights are adopted (the old model's miss says nothing about the new one).
-The monitor keeps measuring against the trajectory's points.
+The monitor keeps measuring against the trajectory's points. The loop never lets the sweep
+take the desired point out of the workspace or the model's output beyond the modules' travel
+(the safety filter would hold that, and 25 holds stop the run): such a tick follows the path
+(``dropped_ticks``, ``ControlLoop._command``).
 
 Units: mm, s, frame B. Nothing allocates per tick.
 """
@@ -70,6 +73,9 @@ class Excitation:
         self._n = 0  # misses recorded (the window is full from WINDOW on)
         self.amplitude_mm = 0.0  # what apply() adds now
         self.excited_points = 0  # trajectory points measured while excited (for the summary)
+        #: ticks the loop followed the path instead, because the swept point was outside the
+        #: workspace or the model's output there beyond the travel (ControlLoop._command)
+        self.dropped_ticks = 0
 
     @classmethod
     def from_rig(cls, rig: RigConfig, trajectory: Trajectory) -> Excitation:

@@ -165,6 +165,8 @@ class ControlLoop:
         self.clock = LockstepClock() if lockstep else RealClock(spin_s=rig.loop.spin_us * 1e-6)
         # preallocated tick buffers
         self._xy = np.empty(2)
+        self._path_xy = np.empty(2)  # the desired point before the excitation
+        self._excited = False  # this tick's desired point carries the excitation
         self._infer = _one_tip_call(model)
         self._last_x = self._last_y = 0.0  # the model's last input (mm), for the pre-warm
         self.timer = CyclicTimer(self.rate_hz, self.clock, spin_s=rig.loop.spin_us * 1e-6,
@@ -257,7 +259,9 @@ class ControlLoop:
                 points += 1
                 next_point_tick = self._preroll_ticks + points * self.ticks_per_point
             self.traj.position_at(t, out=self._xy)
-            if self.mode is Mode.LEARNING:
+            self._excited = self.mode is Mode.LEARNING and self.excitation.amplitude_mm > 0.0
+            if self._excited:
+                np.copyto(self._path_xy, self._xy)
                 self.excitation.apply(t, self._xy)
             self._traj_t_s = t
             self._command(now)
@@ -402,12 +406,25 @@ class ControlLoop:
         if self._tracker_lost_since is not None:
             self.safety.hold(Verdict.HELD_TRACKER_LOST)
             return
+        computed = False
+        if self._excited:
+            # the sweep may take neither the desired point out of the workspace nor the model's
+            # output beyond the travel (a hold, and 25 of them stop the run): if it would, this
+            # tick follows the path
+            if self.safety.check_desired(x, y):
+                positions_from_lengths(self._zs, self._infer(x, y), self._cmd)
+                computed = self.safety.within_travel(self._cmd)
+            if not computed:
+                np.copyto(self._xy, self._path_xy)
+                x, y = float(self._xy[0]), float(self._xy[1])
+                self.excitation.dropped_ticks += 1
         if not self.safety.check_desired(x, y):
             self.safety.hold(Verdict.HELD_DESIRED_OUTSIDE)
             return
         self._last_x = x
         self._last_y = y
-        positions_from_lengths(self._zs, self._infer(x, y), self._cmd)
+        if not computed:
+            positions_from_lengths(self._zs, self._infer(x, y), self._cmd)
         if self.corrector is None:
             self.safety.apply(self._cmd)
             return
@@ -583,7 +600,8 @@ class ControlLoop:
             feedback_counts=dict(self.corrector.counts) if self.corrector is not None else {},
             learning_counts={"holds": self._holds,
                              "held_s": round(self._held_ticks * self.cycle_s, 6),
-                             "excited_points": self.excitation.excited_points})
+                             "excited_points": self.excitation.excited_points,
+                             "excitation_dropped_ticks": self.excitation.dropped_ticks})
 
     def _ramp_to_straight(self) -> None:
         """Ramp the setpoint to the straight pose at the rate limit, ticking as usual."""

@@ -222,6 +222,17 @@ class SafetyFilter:
         self.last_hold = verdict
         return verdict
 
+    def _in_travel(self, c0: float, c1: float, c2: float, c3: float) -> bool:
+        return self.travel_lo <= min(c0, c1, c2, c3) and max(c0, c1, c2, c3) <= self.travel_hi
+
+    def within_travel(self, commanded_mm: np.ndarray) -> bool:
+        """True when a command (4,) mm is finite and within the modules' travel, i.e. one that
+        :meth:`apply` would neither hold as non-finite nor as out of range; counts nothing."""
+        c0, c1 = commanded_mm.item(0), commanded_mm.item(1)
+        c2, c3 = commanded_mm.item(2), commanded_mm.item(3)
+        isf = math.isfinite
+        return isf(c0) and isf(c1) and isf(c2) and isf(c3) and self._in_travel(c0, c1, c2, c3)
+
     def apply(self, commanded_mm: np.ndarray) -> Verdict:
         """Filter the model's command (4,) mm into :attr:`setpoint`; returns what was done."""
         cmd = self._cmd
@@ -232,9 +243,7 @@ class SafetyFilter:
         isf = math.isfinite
         if not (isf(c0) and isf(c1) and isf(c2) and isf(c3)):
             return self.hold(Verdict.HELD_NON_FINITE)
-        lo, hi = self.travel_lo, self.travel_hi
-        if ((min(c0, c1, c2, c3) < lo) or (max(c0, c1, c2, c3) > hi)) \
-                and not self.clamp_out_of_travel:
+        if not self._in_travel(c0, c1, c2, c3) and not self.clamp_out_of_travel:
             return self.hold(Verdict.HELD_OUT_OF_RANGE)
         verdict = Verdict.OK
         (l0, l1, l2, l3), (h0, h1, h2, h3) = self._lo4, self._hi4

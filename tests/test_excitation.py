@@ -5,6 +5,9 @@
   ``apply`` moves the desired point along the normal by a sine of that amplitude.
 * ``ControlLoop._send`` gives the pool the setpoints it sent (``pair_lengths = "command"``) or
   leaves the pool to the encoders (``"encoder"``).
+* ``ControlLoop._command`` follows the path on a tick whose swept point would take the model
+  beyond the travel (a hold there, 25 in a row, stopped the demo's run), and calls the model
+  once on a tick whose swept point is fine.
 """
 
 from __future__ import annotations
@@ -112,3 +115,35 @@ def test_the_pool_takes_the_setpoints_sent_or_the_encoders(pair_lengths):
         assert np.array_equal(got, loop.safety.setpoint)
     else:  # the encoders come through _read_inputs, not the send
         assert not loop.pool.positions.at(1.0, got)
+
+
+def _travel_loop():
+    """A loop whose model pulls tendon 1 in by x / 2 (mm): beyond the 25 mm travel past
+    x = 50 mm."""
+    rig = load_rig()
+    calls = []
+
+    def model(x: torch.Tensor) -> torch.Tensor:
+        calls.append(float(x[0, 0]))
+        out = torch.full((1, 4), 200.0)
+        out[0, 0] -= 0.5 * x[0, 0]
+        return out
+
+    loop = ControlLoop(rig, _Drives(np.zeros(4)), None, model, np.zeros(1), np.zeros(4),
+                       Registration.identity(), make_trajectory("circle"), 1)
+    loop._tracker_lost_since = None
+    loop._excited = True
+    loop._path_xy[:] = (40.0, 0.0)
+    return loop, calls
+
+
+@pytest.mark.parametrize("swept_x, dropped", [(45.0, 0), (60.0, 1)])
+def test_a_swept_point_beyond_the_travel_is_not_commanded(swept_x, dropped):
+    loop, calls = _travel_loop()
+    loop._xy[:] = (swept_x, 0.0)
+    calls.clear()
+    loop._command(1.0)
+    assert loop.excitation.dropped_ticks == dropped
+    assert loop.safety.hold_streak == 0  # not held: the run goes on
+    assert loop._xy[0] == (40.0 if dropped else swept_x)  # what was commanded (and logged)
+    assert calls == ([60.0, 40.0] if dropped else [45.0])  # one model call when it fits
