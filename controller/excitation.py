@@ -6,17 +6,21 @@ payload, the de novo start), the pool lies on a curve that far from the path, an
 must extrapolate across to the path with the old model's gradient: under the 50 g loads that
 left 10-17 % of the miss after an update (docs/experiments.md, "What limits the loads'
 LMVDPE"). Here, while the model misses by more than ``above_mm``, the desired point is moved
-across the path (along the path's normal n) by
+by
 
-    e(t) = a * sin(2 pi t / period) * n,   a = min(gain * miss, max_mm)
+    e(t) = -aim * m + a * sin(2 pi t / period) * n,   a = min(gain * |m|, max_mm)
 
-so the tip sweeps a band about as wide as the miss and the pool covers the path's
-neighbourhood, not one curve. The miss is the model's own: the mean distance, over the last
-``WINDOW`` trajectory points, between the filtered tip and the setpoint the loop commanded
-(excitation included), so the excitation does not feed itself, and stops by itself once the
-model is within ``above_mm``: the loops near the threshold are never excited. The misses are
-forgotten when new weights are adopted (the old model's miss says nothing about the new one).
-The monitor keeps measuring against the trajectory's points. The loop never lets the sweep
+with m the model's mean signed miss (filtered tip minus the setpoint commanded, excitation
+included) over the last trajectory points, |m| its mean length (``WINDOW`` points), and n the
+path's normal. The first term (at most ``max_mm``) moves the setpoint to where the model's miss
+says the path is, so that the tip lands about the path and the pool holds pairs on it; the
+second sweeps a band across it, so that the pool also says how the map changes across the path.
+The miss is the model's own, measured against the setpoint it was given, so the excitation does
+not feed itself, and stops by itself once the model is within ``above_mm``: the loops near the
+threshold are never excited, and an excited loop never ends learning (its tip on the path is
+the excitation's doing, not the model's; ``QualityMonitor.end_loop``). The misses are forgotten
+when new weights are adopted (the old model's miss says nothing about the new one). The
+monitor keeps measuring against the trajectory's points. The loop never lets the excitation
 take the desired point out of the workspace or the model's output beyond the modules' travel
 (the safety filter would hold that, and 25 holds stop the run): such a tick follows the path
 (``dropped_ticks``, ``ControlLoop._command``).
@@ -56,11 +60,13 @@ class Excitation:
     """The excitation of one run's trajectory; ``gain`` 0 turns it off."""
 
     def __init__(self, trajectory: Trajectory, gain: float, above_mm: float, max_mm: float,
-                 period_s: float) -> None:
-        if not (gain >= 0 and above_mm >= 0 and max_mm >= 0 and period_s > 0):
+                 period_s: float, aim: float = 0.0) -> None:
+        if not (gain >= 0 and above_mm >= 0 and max_mm >= 0 and period_s > 0 and aim >= 0):
             raise ValueError(f"excitation gain {gain}, above {above_mm} mm, max {max_mm} mm, "
-                             f"period {period_s} s: need gain, above, max >= 0 and period > 0")
+                             f"period {period_s} s, aim {aim}: need gain, above, max, aim >= 0 "
+                             "and period > 0")
         self.gain = float(gain)
+        self.aim = float(aim)
         self.above_mm = float(above_mm)
         self.max_mm = float(max_mm)
         self.omega = 2.0 * math.pi / float(period_s)
@@ -70,8 +76,12 @@ class Excitation:
         self._nx = tuple(float(v) for v in normals[:, 0])
         self._ny = tuple(float(v) for v in normals[:, 1])
         self._misses = list(_NO_MISSES)  # a ring; slots not yet written since reset hold 0
+        self._miss_x = list(_NO_MISSES)  # the signed misses (tip - setpoint), same ring
+        self._miss_y = list(_NO_MISSES)
         self._n = 0  # misses recorded (the window is full from WINDOW on)
         self.amplitude_mm = 0.0  # what apply() adds now
+        self.aim_x_mm = 0.0  # the sweep's centre, off the path (mm)
+        self.aim_y_mm = 0.0
         self.excited_points = 0  # trajectory points measured while excited (for the summary)
         #: ticks the loop followed the path instead, because the swept point was outside the
         #: workspace or the model's output there beyond the travel (ControlLoop._command)
@@ -81,7 +91,7 @@ class Excitation:
     def from_rig(cls, rig: RigConfig, trajectory: Trajectory) -> Excitation:
         lc = rig.learning
         return cls(trajectory, lc.excitation_gain, lc.excitation_above_mm,
-                   lc.excitation_max_mm, lc.excitation_period_s)
+                   lc.excitation_max_mm, lc.excitation_period_s, lc.excitation_aim)
 
     @property
     def enabled(self) -> bool:
@@ -90,20 +100,36 @@ class Excitation:
     def reset(self) -> None:
         """Forget the misses (new weights came in, or the switch to application)."""
         self._misses[:] = _NO_MISSES
+        self._miss_x[:] = _NO_MISSES
+        self._miss_y[:] = _NO_MISSES
         self._n = 0
         self.amplitude_mm = 0.0
+        self.aim_x_mm = self.aim_y_mm = 0.0
 
     def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float) -> None:
         """At a trajectory point: the filtered tip against the setpoint commanded (mm); sets
-        the amplitude for the ticks that follow."""
+        the amplitude and the aim for the ticks that follow."""
         if self.amplitude_mm > 0.0:
             self.excited_points += 1
-        self._misses[self._n % WINDOW] = math.hypot(tip_x - cmd_x, tip_y - cmd_y)
+        slot = self._n % WINDOW
+        dx, dy = tip_x - cmd_x, tip_y - cmd_y
+        self._misses[slot] = math.hypot(dx, dy)
+        self._miss_x[slot] = dx
+        self._miss_y[slot] = dy
         self._n += 1
         # the slots not yet written hold 0.0, so the sum is that of the misses held (no slice:
         # nothing allocated per point)
-        miss = sum(self._misses) / min(self._n, WINDOW)
-        self.amplitude_mm = min(self.gain * miss, self.max_mm) if miss > self.above_mm else 0.0
+        held = min(self._n, WINDOW)
+        miss = sum(self._misses) / held
+        if miss <= self.above_mm:
+            self.amplitude_mm = self.aim_x_mm = self.aim_y_mm = 0.0
+            return
+        self.amplitude_mm = min(self.gain * miss, self.max_mm)
+        ax = -self.aim * sum(self._miss_x) / held
+        ay = -self.aim * sum(self._miss_y) / held
+        scale = min(1.0, self.max_mm / max(math.hypot(ax, ay), 1e-12))
+        self.aim_x_mm = ax * scale
+        self.aim_y_mm = ay * scale
 
     def apply(self, t_s: float, xy: np.ndarray) -> None:
         """Add the excitation at trajectory time ``t_s`` (s) to the desired point ``xy`` (2,)
@@ -113,5 +139,5 @@ class Excitation:
             return
         k = int(t_s / self.sample_period_s) % self.n_points
         w = a * math.sin(self.omega * t_s)
-        xy[0] += w * self._nx[k]
-        xy[1] += w * self._ny[k]
+        xy[0] += self.aim_x_mm + w * self._nx[k]
+        xy[1] += self.aim_y_mm + w * self._ny[k]

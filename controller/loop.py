@@ -167,6 +167,8 @@ class ControlLoop:
         self._xy = np.empty(2)
         self._path_xy = np.empty(2)  # the desired point before the excitation
         self._excited = False  # this tick's desired point carries the excitation
+        self._loop_excited = False  # a point of this loop was measured excited (it will not
+        # end learning)
         self._infer = _one_tip_call(model)
         self._last_x = self._last_y = 0.0  # the model's last input (mm), for the pre-warm
         self.timer = CyclicTimer(self.rate_hz, self.clock, spin_s=rig.loop.spin_us * 1e-6,
@@ -488,8 +490,12 @@ class ControlLoop:
         pt = self.traj.points[j]
         if self._tracker_lost_since is None:
             fp = self.filter.position
+            setpoint = None
+            if self._excited:  # the tick that brought the setpoint here
+                self._loop_excited = True
+                setpoint = (float(self._xy[0]), float(self._xy[1]))
             complete = self.monitor.add_point(float(pt[0]), float(pt[1]), fp,
-                                              float(self.desired_z[j]))
+                                              float(self.desired_z[j]), setpoint)
             if self.mode is Mode.LEARNING and self.excitation.enabled:
                 # the model's own miss: the tip against the setpoint it was given
                 self.excitation.record_miss(float(fp[0]), float(fp[1]), float(self._xy[0]),
@@ -507,7 +513,8 @@ class ControlLoop:
                     self._learner_due_s = now + LOCKSTEP_LEARNER_S
                     self._learner_goal = self._submitted_goal
         if j == n - 1 and complete:
-            rec = self.monitor.end_loop()
+            rec = self.monitor.end_loop(excited=self._loop_excited)
+            self._loop_excited = False
             self.mode = rec.mode_after
             self.status.mode = self.mode
             self.status.loop_index = rec.index + 1
@@ -526,6 +533,7 @@ class ControlLoop:
                                       f"{n_app} loop(s) in application mode done")
         elif j == n - 1:
             self.monitor.discard_loop()
+            self._loop_excited = False
 
     def _adopt_weights(self, t: float) -> None:
         if self.learner is None:

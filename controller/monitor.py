@@ -16,6 +16,12 @@ Hysteresis, with T = ``threshold_pct`` and b = ``band_pct``, R = the loop's RMVD
 With b = 0 this is exactly "learning while R >= T, application once R < T". The run starts in
 LEARNING (or stays in APPLICATION throughout when learning is disabled).
 
+A loop the excitation shaped (``end_loop(excited=True)``: some of its setpoints were moved off
+the path, :mod:`controller.excitation`) does not end learning: its RMVDPE is not the model's
+feed-forward tracking of the path. For such a loop the model's own miss, the tip against the
+setpoint it was given at each point (``model_mvdpe_mm``), is what says how far off the model
+was; in an unexcited loop the setpoint is the point, and the two are the same.
+
 Per tick, :meth:`QualityMonitor.add_point` stores one trajectory point into preallocated buffers
 (no allocation); :meth:`QualityMonitor.end_loop` runs once per loop and allocates (the metrics):
 about 0.1 ms when every point came with its desired z (``z_d``, e.g. ``kinematics.z_exact`` of
@@ -60,6 +66,9 @@ class LoopRecord:
     metrics: LoopMetrics
     mode_before: Mode
     mode_after: Mode
+    excited: bool = False  # some setpoints of the loop carried the excitation
+    model_mvdpe_mm: float = math.nan  # mean x-y distance, tip against the setpoint given
+    model_max_vdpe_mm: float = math.nan  # its largest
 
     @property
     def rmvdpe_pct(self) -> float:
@@ -99,6 +108,7 @@ class QualityMonitor:
         self.mode = Mode.LEARNING if learning_enabled else Mode.APPLICATION
         self.history: list[LoopRecord] = []
         self._desired = np.empty((points_per_loop, 2))
+        self._setpoint = np.empty((points_per_loop, 2))
         self._measured = np.empty((points_per_loop, 3))
         self._desired_z = np.empty(points_per_loop)
         self._n = 0
@@ -122,16 +132,24 @@ class QualityMonitor:
         return self._n >= self.points_per_loop
 
     def add_point(self, x_d: float, y_d: float, measured: np.ndarray,
-                  z_d: float = math.nan) -> bool:
+                  z_d: float = math.nan, setpoint: tuple[float, float] | None = None) -> bool:
         """Store desired (x_d, y_d) and the filtered measured tip (3,) in mm, frame B (NaN when
         the tracker is lost: the point counts as missing). ``z_d`` (mm), when given for every
         point of the loop, lifts the desired point for the 3-D error; otherwise z comes from the
-        constant-curvature model. Returns True when the loop is now complete."""
+        constant-curvature model. ``setpoint`` (x, y) mm: what the model was given there, when
+        not the point itself (an excited loop). Returns True when the loop is now complete."""
         n = self._n
         if n >= self.points_per_loop:
             raise MonitorError(f"loop already holds {n} points: call end_loop() first")
         self._desired[n, 0] = x_d
         self._desired[n, 1] = y_d
+        sp = self._setpoint
+        if setpoint is None:
+            sp[n, 0] = x_d
+            sp[n, 1] = y_d
+        else:
+            sp[n, 0] = setpoint[0]
+            sp[n, 1] = setpoint[1]
         m = self._measured
         m[n, 0] = measured.item(0)  # .item: no numpy scalar objects per tick
         m[n, 1] = measured.item(1)
@@ -142,9 +160,10 @@ class QualityMonitor:
         self._n = n + 1
         return self._n >= self.points_per_loop
 
-    def end_loop(self) -> LoopRecord:
+    def end_loop(self, *, excited: bool = False) -> LoopRecord:
         """Metrics of the stored points (a whole loop, or the part of the last one), the mode
-        decision, and a new entry in :attr:`history`. Allocates: call it once per loop."""
+        decision (an ``excited`` loop does not end learning), and a new entry in
+        :attr:`history`. Allocates: call it once per loop."""
         n = self._n
         if n == 0:
             raise MonitorError("end_loop() with no points stored")
@@ -152,10 +171,17 @@ class QualityMonitor:
         tm = trajectory_metrics(self._desired[:n].copy(), self._measured[:n].copy(), n,
                                 self.length_mm, desired_z=z)
         lm = tm.loops[0]
+        miss = np.hypot(*(self._measured[:n, :2] - self._setpoint[:n]).T)
+        miss = miss[np.isfinite(miss)]
+        model_mean = float(miss.mean()) if miss.size else math.nan
+        model_max = float(miss.max()) if miss.size else math.nan
         before = self.mode
         after = (next_mode(before, lm.rmvdpe_pct, self.threshold_pct, self.band_pct)
                  if self.learning_enabled else Mode.APPLICATION)
-        rec = LoopRecord(len(self.history), lm, before, after)
+        if excited and before is Mode.LEARNING:
+            after = Mode.LEARNING
+        rec = LoopRecord(len(self.history), lm, before, after, bool(excited), model_mean,
+                         model_max)
         self.history.append(rec)
         self.mode = after
         self._n = 0

@@ -157,10 +157,13 @@ def _rmax(loop: dict[str, Any]) -> float:
 
 
 def loop_table(summary: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per-loop rows: loop, MVDPE, RMVDPE, MaxVDPE, RMaxVDPE, MVDPE 3D, mode after."""
+    """Per-loop rows: loop, MVDPE, RMVDPE, MaxVDPE, RMaxVDPE, MVDPE 3D, model miss (the tip
+    against the setpoints given: the MVDPE unless the loop was excited), mode after."""
     return [{"loop": r["loop"], "MVDPE": r["mvdpe_mm"], "RMVDPE": r["rmvdpe_pct"],
              "MaxVDPE": r["max_vdpe_mm"], "RMaxVDPE": _rmax(r), "MVDPE 3D": r["mvdpe_3d_mm"],
-             "mode after": str(r.get("mode_after", "")).lower()} for r in summary["loops"]]
+             "model miss MVDPE": r.get("model_mvdpe_mm", r["mvdpe_mm"]),
+             "mode after": str(r.get("mode_after", "")).lower()
+             + (" (excited)" if r.get("excited") else "")} for r in summary["loops"]]
 
 
 def paper_row(summary: dict[str, Any]) -> dict[str, float]:
@@ -169,6 +172,10 @@ def paper_row(summary: dict[str, Any]) -> dict[str, float]:
     if not loops:
         return {}
     f, last = loops[0], loops[-1]
+    if f.get("excited"):  # its tip near the path was the excitation's: the model's miss
+        scale = f["rmvdpe_pct"] / f["mvdpe_mm"] if f["mvdpe_mm"] else math.nan  # % per mm
+        f = dict(f, mvdpe_mm=f["model_mvdpe_mm"], max_vdpe_mm=f["model_max_vdpe_mm"],
+                 rmvdpe_pct=f["model_mvdpe_mm"] * scale)
     red = (100.0 * (f["rmvdpe_pct"] - last["rmvdpe_pct"]) / f["rmvdpe_pct"]
            if f["rmvdpe_pct"] > 0 else math.nan)
     return {"FMVDPE": f["mvdpe_mm"], "FRMVDPE": f["rmvdpe_pct"], "FMaxVDPE": f["max_vdpe_mm"],

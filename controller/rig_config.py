@@ -207,15 +207,20 @@ class LearningConfig:
                            "encoder (the measured positions at the tip's time: the tip then "
                            "lags the path by the drives' lag)",
                            choices=("command", "encoder"))
-    excitation_gain: float = _f(1.0, 0.0, 5.0, "while the model misses by more than "
-                                "excitation_above_mm, the desired point is moved across the "
+    excitation_gain: float = _f(0.1, 0.0, 5.0, "while the model misses by more than "
+                                "excitation_above_mm, the desired point is swept across the "
                                 "path by up to this times the miss, so that the pool spans a "
-                                "band (controller.excitation); 0: off")
+                                "band (controller.excitation); 0: no excitation, aim included")
     excitation_above_mm: float = _f(4.0, 0.0, 1000.0, "the model's miss (mean of the last "
                                     "points, filtered tip against the setpoint) above which a "
-                                    "learning loop is excited")
-    excitation_max_mm: float = _f(15.0, 0.0, 100.0, "largest excitation amplitude")
+                                    "learning loop is excited (an excited loop does not end "
+                                    "learning)")
+    excitation_max_mm: float = _f(40.0, 0.0, 100.0, "largest sweep amplitude and aim")
     excitation_period_s: float = _f(1.0, 0.01, 100.0, "period of the excitation's sine")
+    excitation_aim: float = _f(1.0, 0.0, 2.0, "the sweep's centre is moved this fraction of "
+                               "the model's mean signed miss (tip - setpoint) back, so that "
+                               "the tip lands about the path and the pool holds pairs on it; "
+                               "0: centred on the path")
     hold_for_update: bool = _f(True, doc="a loop that follows a pool handed to the learner "
                                "(a learning loop, or the first one after the switch to "
                                "application) starts when the update's weights are in (holding "

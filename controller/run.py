@@ -321,7 +321,9 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
     loops = [{"loop": r.index + 1, "mvdpe_mm": r.metrics.mvdpe_mm,
               "rmvdpe_pct": r.metrics.rmvdpe_pct, "max_vdpe_mm": r.metrics.max_vdpe_mm,
               "mvdpe_3d_mm": r.metrics.mvdpe_3d_mm, "mode_before": r.mode_before.name,
-              "mode_after": r.mode_after.name} for r in result.loops]
+              "mode_after": r.mode_after.name, "excited": r.excited,
+              "model_mvdpe_mm": r.model_mvdpe_mm, "model_max_vdpe_mm": r.model_max_vdpe_mm}
+             for r in result.loops]
     first = loops[0] if loops else None
     last = loops[-1] if loops else None
     reduction = (100.0 * (1.0 - last["rmvdpe_pct"] / first["rmvdpe_pct"])
@@ -352,13 +354,20 @@ def _print_summary(summary: dict[str, Any]) -> None:
     from rich.table import Table
 
     t = Table(title=f"{summary['trajectory']}: per loop (x-y, paper's terms)")
-    for col in ("loop", "MVDPE mm", "RMVDPE %", "MaxVDPE mm", "MVDPE 3-D mm", "mode after"):
+    for col in ("loop", "MVDPE mm", "RMVDPE %", "MaxVDPE mm", "MVDPE 3-D mm", "model miss mm",
+                "mode after"):
         t.add_column(col, justify="right")
     for r in summary["loops"]:
+        mode = r["mode_after"].lower() + (" (excited)" if r.get("excited") else "")
         t.add_row(str(r["loop"]), f"{r['mvdpe_mm']:.2f}", f"{r['rmvdpe_pct']:.3f}",
-                  f"{r['max_vdpe_mm']:.2f}", f"{r['mvdpe_3d_mm']:.2f}", r["mode_after"].lower())
+                  f"{r['max_vdpe_mm']:.2f}", f"{r['mvdpe_3d_mm']:.2f}",
+                  f"{r.get('model_mvdpe_mm', r['mvdpe_mm']):.2f}", mode)
     c = Console()
     c.print(t)
+    if any(r.get("excited") for r in summary["loops"]):
+        c.print("excited: the setpoints were moved off the path to collect pairs on it (the "
+                "model's miss, tip against the setpoints given, is the model miss column); "
+                "such a loop does not end learning")
     if summary["loops"]:
         c.print(f"first loop RMVDPE {summary['first_loop_rmvdpe_pct']:.3f} %, last "
                 f"{summary['last_loop_rmvdpe_pct']:.3f} %, reduction "

@@ -2,7 +2,9 @@
 
 * The path normals of the trajectories are unit vectors across the path.
 * The amplitude follows the model's own miss: zero up to ``above_mm``, then gain x miss, capped;
-  ``apply`` moves the desired point along the normal by a sine of that amplitude.
+  ``apply`` moves the desired point along the normal by a sine of that amplitude, about a
+  centre ``aim`` x the mean signed miss back from the path (capped), so that the tip's band is
+  centred on the path.
 * ``ControlLoop._send`` gives the pool the setpoints it sent (``pair_lengths = "command"``) or
   leaves the pool to the encoders (``"encoder"``).
 * ``ControlLoop._command`` follows the path on a tick whose swept point would take the model
@@ -77,9 +79,35 @@ def test_apply_moves_the_point_along_the_normal_by_the_sine():
     assert np.array_equal(xy2, before)
 
 
+def test_aim_centres_the_sweep_back_by_the_mean_signed_miss():
+    traj = make_trajectory("circle", loop_period_s=10.0)
+    ex = _excitation(gain=0.5, aim=1.0)
+    for _ in range(WINDOW):  # the tip lands 12 mm short in x, 5 mm over in y of the setpoint
+        ex.record_miss(-12.0, 5.0, 0.0, 0.0)
+    assert (ex.aim_x_mm, ex.aim_y_mm) == pytest.approx((12.0, -5.0))
+    t = 0.5  # the sine's zero: the point moves by the aim alone
+    xy = traj.position_at(t).copy()
+    before = xy.copy()
+    ex.apply(t, xy)
+    assert np.allclose(xy - before, (12.0, -5.0))
+    big = _excitation(aim=1.0, max_mm=10.0)
+    for _ in range(WINDOW):
+        big.record_miss(0.0, -30.0, 0.0, 0.0)
+    assert (big.aim_x_mm, big.aim_y_mm) == pytest.approx((0.0, 10.0))  # capped at max_mm
+    for _ in range(WINDOW):
+        big.record_miss(0.0, -2.0, 0.0, 0.0)  # within above_mm: neither sweep nor aim
+    assert (big.amplitude_mm, big.aim_x_mm, big.aim_y_mm) == (0.0, 0.0, 0.0)
+    none = _excitation(aim=0.0)
+    for _ in range(WINDOW):
+        none.record_miss(-12.0, 5.0, 0.0, 0.0)
+    assert (none.aim_x_mm, none.aim_y_mm) == (0.0, 0.0)
+
+
 def test_bad_settings_are_named():
     with pytest.raises(ValueError, match="period"):
         _excitation(period_s=0.0)
+    with pytest.raises(ValueError, match="aim"):
+        _excitation(aim=-1.0)
 
 
 class _Drives:

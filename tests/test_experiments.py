@@ -44,6 +44,20 @@ def test_session_row_has_the_papers_columns():
     assert row["loops_learning"] == 3
 
 
+def test_an_excited_first_loop_reports_the_models_miss_and_no_threshold():
+    """Loop 1 excited (its setpoints off the path): its F... columns are the model's miss, the
+    path figure is kept beside, and an excited loop below 1 % is not the threshold's loop."""
+    first = _loop(1, 1.5, "LEARNING", "LEARNING") | {
+        "excited": True, "model_mvdpe_mm": 14.0, "model_max_vdpe_mm": 20.0}
+    s = dict(SUMMARY, loops=[first, *SUMMARY["loops"][1:]])
+    row = session_row(s)
+    assert row["fmvdpe_mm"] == 14.0 and row["frmvdpe_pct"] == pytest.approx(7.0)
+    assert row["fmaxvdpe_mm"] == 20.0 and row["frmaxvdpe_pct"] == pytest.approx(10.0)
+    assert row["fmvdpe_path_mm"] == 1.5
+    assert row["reduction_pct"] == pytest.approx(100.0 * (1 - 0.8 / 7.0))
+    assert row["loops_to_threshold"] == 2  # loop 1 (0.75 %) was excited
+
+
 def test_session_row_without_open_loop_run_has_no_open_loop_figures():
     s = dict(SUMMARY, loops=SUMMARY["loops"][:2], application_mode_reached=False)
     row = session_row(s, threshold_pct=0.5)

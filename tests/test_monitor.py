@@ -124,3 +124,19 @@ def test_add_point_allocates_nothing(rig):
 
     growth, peak = tick_alloc_bytes(tick)
     assert growth <= 64 and peak <= TICK_ALLOC_SLACK_BYTES, (growth, peak)
+
+
+def test_an_excited_loop_does_not_end_learning_and_reports_the_models_miss(rig):
+    """A loop whose setpoints the excitation moved off the path keeps learning even when its
+    tip is on the path; its model miss is the tip against the setpoints it was given."""
+    mon = QualityMonitor.from_rig(rig, N)
+    for x, y in circle(120.0, N).points:  # the tip on the path; the setpoint 12 mm outside it
+        mon.add_point(float(x), float(y), np.array([x, y, 190.0]), setpoint=(x + 12.0, y))
+    rec = mon.end_loop(excited=True)
+    assert rec.metrics.mvdpe_mm == pytest.approx(0.0, abs=1e-9)
+    assert rec.excited and rec.mode_after is Mode.LEARNING
+    assert rec.model_mvdpe_mm == pytest.approx(12.0) and rec.model_max_vdpe_mm == pytest.approx(
+        12.0)
+    plain = feed_loop(mon, 0.5)  # not excited: the same loop would switch
+    assert plain.mode_after is Mode.APPLICATION and not plain.excited
+    assert plain.model_mvdpe_mm == pytest.approx(plain.metrics.mvdpe_mm)

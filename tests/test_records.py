@@ -18,6 +18,7 @@ from controller.records import (
     RUN_DIR_RE,
     RecordsError,
     list_runs,
+    loop_table,
     paper_row,
     read_summary,
     report_main,
@@ -162,3 +163,20 @@ def test_bad_summaries_are_refused_with_the_file_named(tmp_path, capsys):
         resolve_run("missing", tmp_path)
     assert math.isnan(paper_row({"loops": [{"mvdpe_mm": 0.0, "rmvdpe_pct": 0.0,
                                             "max_vdpe_mm": 0.0}] * 2})["RMVDPE Reduction"])
+
+
+def test_paper_row_of_an_excited_first_loop_takes_the_models_miss():
+    """An excited first loop's tip near the path was the excitation's doing: its F... columns
+    are the model's miss (the tip against the setpoints given), in mm and in % of s."""
+    first = {"loop": 1, "mvdpe_mm": 4.0, "rmvdpe_pct": 2.0, "max_vdpe_mm": 9.0,
+             "mvdpe_3d_mm": 4.5, "mode_after": "LEARNING", "excited": True,
+             "model_mvdpe_mm": 14.0, "model_max_vdpe_mm": 20.0}
+    last = {"loop": 2, "mvdpe_mm": 1.0, "rmvdpe_pct": 0.5, "max_vdpe_mm": 2.0,
+            "mvdpe_3d_mm": 1.2, "mode_after": "APPLICATION"}
+    row = paper_row({"loops": [first, last]})
+    assert row["FMVDPE"] == 14.0 and row["FRMVDPE"] == pytest.approx(7.0)
+    assert row["FMaxVDPE"] == 20.0 and row["FRMaxVDPE"] == pytest.approx(10.0)
+    assert row["RMVDPE Reduction"] == pytest.approx(100 * (7.0 - 0.5) / 7.0)
+    rows = loop_table({"loops": [first, last]})
+    assert rows[0]["model miss MVDPE"] == 14.0 and rows[0]["mode after"].endswith("(excited)")
+    assert rows[1]["model miss MVDPE"] == 1.0

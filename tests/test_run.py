@@ -122,6 +122,11 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
                              - np.array([traj.position_at(t) for t in log["traj_t_s"][m]])).T))
            for m in (first, last)]
     assert off[0] > 2.0 and off[1] < 1e-3  # the log keeps 4 decimals
+    # an excited loop never ends learning, and it reports the model's own miss beside the path's
+    assert loops[0]["excited"] and loops[0]["mode_after"] == "LEARNING"
+    assert not switched["excited"]
+    assert loops[0]["model_mvdpe_mm"] != loops[0]["mvdpe_mm"]
+    assert switched["model_mvdpe_mm"] == pytest.approx(switched["mvdpe_mm"])
 
 
 def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):

@@ -20,13 +20,15 @@ _HEAD = {"frmvdpe_pct": "FRMVDPE %", "lrmvdpe_pct": "LRMVDPE %", "reduction_pct"
          "rmaxvdpe_pct": "RMaxVDPE %", "fmvdpe_mm": "FMVDPE mm", "fmaxvdpe_mm": "FMaxVDPE mm",
          "frmaxvdpe_pct": "FRMaxVDPE %", "lmvdpe_mm": "LMVDPE mm", "lmaxvdpe_mm": "LMaxVDPE mm",
          "lrmaxvdpe_pct": "LRMaxVDPE %", "loops_to_threshold": "loops to 1 %",
+         "fmvdpe_path_mm": "loop 1 on the path mm",
          "feedforward_mvdpe_mm": "feed-forward MVDPE mm", "first_loop_mvdpe_mm":
          "closed loop, loop 1 MVDPE mm"}
 FREE = ("frmvdpe_pct", "lrmvdpe_pct", "reduction_pct", "mvdpe_mm", "rmvdpe_pct", "maxvdpe_mm",
         "rmaxvdpe_pct", "loops_to_threshold")
 TRANSFER = ("mvdpe_mm", "rmvdpe_pct", "maxvdpe_mm", "rmaxvdpe_pct")
 LOAD = ("fmvdpe_mm", "frmvdpe_pct", "fmaxvdpe_mm", "frmaxvdpe_pct", "lmvdpe_mm", "lrmvdpe_pct",
-        "lmaxvdpe_mm", "lrmaxvdpe_pct", "reduction_pct", "mvdpe_mm", "loops_to_threshold")
+        "lmaxvdpe_mm", "lrmaxvdpe_pct", "reduction_pct", "mvdpe_mm", "loops_to_threshold",
+        "fmvdpe_path_mm")
 CLOSED = ("feedforward_mvdpe_mm", "first_loop_mvdpe_mm", "mvdpe_mm", "maxvdpe_mm")
 
 
@@ -135,7 +137,10 @@ def render_report(results: Mapping[str, Any], figures: Sequence[str]) -> str:
         if key in results:
             rows = [([traj], cell, PAPER[key].get(traj)) for traj, cell in results[key].items()]
             rows.append((["mean"], means.get(key), None))
-            lines += [f"## {title}", "", "MVDPE mm: the open-loop run after learning.", "",
+            lines += [f"## {title}", "", "MVDPE mm: the open-loop run after learning. F...: the "
+                      "first loop's model miss, the tip against the setpoint the model was "
+                      "given (the excitation moves loop 1's setpoints off the path); loop 1 on "
+                      "the path: its tip against the path.", "",
                       *_table(["trajectory"], LOAD, rows), ""]
     if "closed_loop" in results:
         rows = [([traj, cond.replace("_", " ")], cell, None)

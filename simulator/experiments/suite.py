@@ -54,7 +54,8 @@ __all__ = ["calibrate_once", "collect_results", "run_suite"]
 
 FREE_COLUMNS = ("frmvdpe_pct", "lrmvdpe_pct", "reduction_pct", *OPEN_LOOP_COLUMNS,
                 "loops_to_threshold", "loops_learning")
-LOAD_ALL = (*LOAD_COLUMNS, *OPEN_LOOP_COLUMNS, "loops_to_threshold", "loops_learning")
+LOAD_ALL = (*LOAD_COLUMNS, *OPEN_LOOP_COLUMNS, "loops_to_threshold", "loops_learning",
+            "fmvdpe_path_mm")
 CLOSED_COLUMNS = (*OPEN_LOOP_COLUMNS, "first_loop_mvdpe_mm", "feedforward_mvdpe_mm",
                   "feedforward_maxvdpe_mm")
 

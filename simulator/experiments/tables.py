@@ -8,7 +8,13 @@ distance between each desired point and the Kalman-filtered measured tip at the 
 * the open-loop run: the loops run wholly in application mode after learning (the model
   frozen): ``mvdpe_mm``, ``rmvdpe_pct``, ``maxvdpe_mm``, ``rmaxvdpe_pct`` (their mean);
 * ``loops_to_threshold``: the 1-based learning loop whose RMVDPE first fell below the
-  threshold (None if none did); ``loops_learning``: how many loops ran in learning mode.
+  threshold, of the loops the excitation left alone (None if none did); ``loops_learning``: how
+  many loops ran in learning mode.
+
+An excited first loop (``controller.excitation``: its setpoints were moved off the path) is
+not the model's feed-forward tracking of the path, so its F... columns are the model's own
+miss there, the tip against the setpoint it was given (``model_mvdpe_mm``, the loop summary's);
+the tip against the path is kept as ``fmvdpe_path_mm``. In an unexcited loop the two are equal.
 
 A cell of the results is the mean over the repeats that produced a value, with every repeat's
 row kept under ``repeats`` and the count under ``n``.
@@ -43,18 +49,22 @@ def session_row(summary: Mapping[str, Any], threshold_pct: float = 1.0) -> dict[
     row: dict[str, Any] = dict.fromkeys(LOAD_COLUMNS + OPEN_LOOP_COLUMNS, nan)
     if learn:
         f, last = learn[0], learn[-1]
-        row.update(fmvdpe_mm=f["mvdpe_mm"], frmvdpe_pct=f["rmvdpe_pct"],
-                   fmaxvdpe_mm=f["max_vdpe_mm"], frmaxvdpe_pct=_rmax(f, s),
+        fm, fmax = f["mvdpe_mm"], f["max_vdpe_mm"]
+        if f.get("excited"):
+            fm, fmax = f["model_mvdpe_mm"], f["model_max_vdpe_mm"]
+        row.update(fmvdpe_mm=fm, frmvdpe_pct=100.0 * fm / s, fmaxvdpe_mm=fmax,
+                   frmaxvdpe_pct=100.0 * fmax / s, fmvdpe_path_mm=f["mvdpe_mm"],
                    lmvdpe_mm=last["mvdpe_mm"], lrmvdpe_pct=last["rmvdpe_pct"],
                    lmaxvdpe_mm=last["max_vdpe_mm"], lrmaxvdpe_pct=_rmax(last, s))
-        if f["rmvdpe_pct"] > 0:
-            row["reduction_pct"] = 100.0 * (1.0 - last["rmvdpe_pct"] / f["rmvdpe_pct"])
+        if row["frmvdpe_pct"] > 0:
+            row["reduction_pct"] = 100.0 * (1.0 - last["rmvdpe_pct"] / row["frmvdpe_pct"])
     if app:
         row.update(mvdpe_mm=float(np.mean([r["mvdpe_mm"] for r in app])),
                    rmvdpe_pct=float(np.mean([r["rmvdpe_pct"] for r in app])),
                    maxvdpe_mm=float(np.mean([r["max_vdpe_mm"] for r in app])),
                    rmaxvdpe_pct=float(np.mean([_rmax(r, s) for r in app])))
-    below = [i + 1 for i, r in enumerate(learn) if r["rmvdpe_pct"] < threshold_pct]
+    below = [i + 1 for i, r in enumerate(learn)
+             if r["rmvdpe_pct"] < threshold_pct and not r.get("excited")]
     row["loops_to_threshold"] = below[0] if below else None
     row["loops_learning"] = len(learn)
     row["application_reached"] = bool(summary.get("application_mode_reached"))
