@@ -490,12 +490,12 @@ class ControlLoop:
         pt = self.traj.points[j]
         if self._tracker_lost_since is None:
             fp = self.filter.position
-            setpoint = None
+            sx = sy = math.nan  # the setpoint given: the point itself unless excited
             if self._excited:  # the tick that brought the setpoint here
                 self._loop_excited = True
-                setpoint = (float(self._xy[0]), float(self._xy[1]))
+                sx, sy = float(self._xy[0]), float(self._xy[1])
             complete = self.monitor.add_point(float(pt[0]), float(pt[1]), fp,
-                                              float(self.desired_z[j]), setpoint)
+                                              float(self.desired_z[j]), sx, sy)
             if self.mode is Mode.LEARNING and self.excitation.enabled:
                 # the model's own miss: the tip against the setpoint it was given
                 self.excitation.record_miss(float(fp[0]), float(fp[1]), float(self._xy[0]),

@@ -132,24 +132,23 @@ class QualityMonitor:
         return self._n >= self.points_per_loop
 
     def add_point(self, x_d: float, y_d: float, measured: np.ndarray,
-                  z_d: float = math.nan, setpoint: tuple[float, float] | None = None) -> bool:
+                  z_d: float = math.nan, setpoint_x: float = math.nan,
+                  setpoint_y: float = math.nan) -> bool:
         """Store desired (x_d, y_d) and the filtered measured tip (3,) in mm, frame B (NaN when
         the tracker is lost: the point counts as missing). ``z_d`` (mm), when given for every
         point of the loop, lifts the desired point for the 3-D error; otherwise z comes from the
-        constant-curvature model. ``setpoint`` (x, y) mm: what the model was given there, when
-        not the point itself (an excited loop). Returns True when the loop is now complete."""
+        constant-curvature model. ``setpoint_x``, ``setpoint_y`` (mm): what the model was given
+        there, when not the point itself (an excited loop; NaN: the point). Returns True when
+        the loop is now complete."""
         n = self._n
         if n >= self.points_per_loop:
             raise MonitorError(f"loop already holds {n} points: call end_loop() first")
         self._desired[n, 0] = x_d
         self._desired[n, 1] = y_d
         sp = self._setpoint
-        if setpoint is None:
-            sp[n, 0] = x_d
-            sp[n, 1] = y_d
-        else:
-            sp[n, 0] = setpoint[0]
-            sp[n, 1] = setpoint[1]
+        excited = setpoint_x == setpoint_x  # not NaN
+        sp[n, 0] = setpoint_x if excited else x_d
+        sp[n, 1] = setpoint_y if excited else y_d
         m = self._measured
         m[n, 0] = measured.item(0)  # .item: no numpy scalar objects per tick
         m[n, 1] = measured.item(1)

@@ -121,6 +121,7 @@ def test_add_point_allocates_nothing(rig):
         if mon.loop_complete:
             mon.discard_loop()  # end_loop is once per loop, not per tick
         mon.add_point(1.0, 2.0, m)
+        mon.add_point(1.0, 2.0, m, 150.0, 3.0, 4.0)  # an excited point: its setpoint given
 
     growth, peak = tick_alloc_bytes(tick)
     assert growth <= 64 and peak <= TICK_ALLOC_SLACK_BYTES, (growth, peak)
@@ -131,7 +132,8 @@ def test_an_excited_loop_does_not_end_learning_and_reports_the_models_miss(rig):
     tip is on the path; its model miss is the tip against the setpoints it was given."""
     mon = QualityMonitor.from_rig(rig, N)
     for x, y in circle(120.0, N).points:  # the tip on the path; the setpoint 12 mm outside it
-        mon.add_point(float(x), float(y), np.array([x, y, 190.0]), setpoint=(x + 12.0, y))
+        mon.add_point(float(x), float(y), np.array([x, y, 190.0]), setpoint_x=x + 12.0,
+                      setpoint_y=float(y))
     rec = mon.end_loop(excited=True)
     assert rec.metrics.mvdpe_mm == pytest.approx(0.0, abs=1e-9)
     assert rec.excited and rec.mode_after is Mode.LEARNING
