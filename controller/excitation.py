@@ -37,10 +37,17 @@ import numpy as np
 from controller.rig_config import RigConfig
 from controller.trajectories import Trajectory
 
-__all__ = ["WINDOW", "Excitation", "path_normals"]
+__all__ = ["AIM_JUDGED_AFTER", "AIM_WORKS_BELOW", "WINDOW", "Excitation", "path_normals"]
 
 WINDOW = 5  # trajectory points the miss is averaged over (0.5 s at 10 s per 100-point loop)
 _NO_MISSES = (0.0,) * WINDOW
+#: the aim is stopped for a model once the tip's mean distance to the path exceeds this share of
+#: the model's mean miss (under the loads it is 0.15-0.25; where the model is wrong in shape,
+#: the aimed setpoint leaves the region the model knows and the tip went 110 mm off the path)
+AIM_WORKS_BELOW = 0.5
+#: ... judged once the aim has been on this many points (the window, and the tip's way to the
+#: moved setpoint: in transit the ratio is ~0.5 whatever the model)
+AIM_JUDGED_AFTER = 2 * WINDOW
 
 
 def path_normals(points: np.ndarray) -> np.ndarray:
@@ -78,11 +85,15 @@ class Excitation:
         self._misses = list(_NO_MISSES)  # a ring; slots not yet written since reset hold 0
         self._miss_x = list(_NO_MISSES)  # the signed misses (tip - setpoint), same ring
         self._miss_y = list(_NO_MISSES)
+        self._path_errors = list(_NO_MISSES)  # the tip against the path's point, same ring
         self._n = 0  # misses recorded (the window is full from WINDOW on)
+        self._aiming = True  # False once the aim took the tip farther off (until reset)
+        self._aimed_points = 0  # points recorded with the aim on since reset
         self.amplitude_mm = 0.0  # what apply() adds now
         self.aim_x_mm = 0.0  # the sweep's centre, off the path (mm)
         self.aim_y_mm = 0.0
         self.excited_points = 0  # trajectory points measured while excited (for the summary)
+        self.aim_stops = 0  # models whose aim was stopped for taking the tip farther off
         #: ticks the loop followed the path instead, because the swept point was outside the
         #: workspace or the model's output there beyond the travel (ControlLoop._command)
         self.dropped_ticks = 0
@@ -102,13 +113,24 @@ class Excitation:
         self._misses[:] = _NO_MISSES
         self._miss_x[:] = _NO_MISSES
         self._miss_y[:] = _NO_MISSES
+        self._path_errors[:] = _NO_MISSES
         self._n = 0
+        self._aiming = True
+        self._aimed_points = 0
         self.amplitude_mm = 0.0
         self.aim_x_mm = self.aim_y_mm = 0.0
 
-    def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float) -> None:
-        """At a trajectory point: the filtered tip against the setpoint commanded (mm); sets
-        the amplitude and the aim for the ticks that follow."""
+    def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float,
+                    path_x: float = math.nan, path_y: float = math.nan) -> None:
+        """At a trajectory point: the filtered tip against the setpoint commanded and against
+        the path's point (mm); sets the amplitude and the aim for the ticks that follow.
+
+        The aim assumes the model's miss changes little across the path. Where the model is far
+        off in shape, not only in place (the de novo model after its first update), moving the
+        setpoint back takes it where the model knows nothing, and the tip can go farther off:
+        once the tip's mean distance to the path exceeds ``AIM_WORKS_BELOW`` x the mean miss
+        over the window (judged after ``AIM_JUDGED_AFTER`` aimed points), the aim is stopped
+        for this model (``aim_stops``; the sweep goes on)."""
         if self.amplitude_mm > 0.0:
             self.excited_points += 1
         slot = self._n % WINDOW
@@ -116,15 +138,27 @@ class Excitation:
         self._misses[slot] = math.hypot(dx, dy)
         self._miss_x[slot] = dx
         self._miss_y[slot] = dy
+        # no path point given: the setpoint is taken for it (the aim is never judged)
+        self._path_errors[slot] = (math.hypot(tip_x - path_x, tip_y - path_y)
+                                   if path_x == path_x else self._misses[slot])
         self._n += 1
         # the slots not yet written hold 0.0, so the sum is that of the misses held (no slice:
         # nothing allocated per point)
         held = min(self._n, WINDOW)
         miss = sum(self._misses) / held
+        if self._aiming and (self.aim_x_mm or self.aim_y_mm):
+            self._aimed_points += 1
+            if (self._aimed_points > AIM_JUDGED_AFTER
+                    and sum(self._path_errors) / held > AIM_WORKS_BELOW * miss):
+                self._aiming = False
+                self.aim_stops += 1
         if miss <= self.above_mm:
             self.amplitude_mm = self.aim_x_mm = self.aim_y_mm = 0.0
             return
         self.amplitude_mm = min(self.gain * miss, self.max_mm)
+        if not self._aiming:
+            self.aim_x_mm = self.aim_y_mm = 0.0
+            return
         ax = -self.aim * sum(self._miss_x) / held
         ay = -self.aim * sum(self._miss_y) / held
         scale = min(1.0, self.max_mm / max(math.hypot(ax, ay), 1e-12))

@@ -499,7 +499,7 @@ class ControlLoop:
             if self.mode is Mode.LEARNING and self.excitation.enabled:
                 # the model's own miss: the tip against the setpoint it was given
                 self.excitation.record_miss(float(fp[0]), float(fp[1]), float(self._xy[0]),
-                                            float(self._xy[1]))
+                                            float(self._xy[1]), float(pt[0]), float(pt[1]))
         else:
             complete = self.monitor.loop_complete
         if self.mode is Mode.LEARNING and self._tracker_lost_since is None:
@@ -609,7 +609,8 @@ class ControlLoop:
             learning_counts={"holds": self._holds,
                              "held_s": round(self._held_ticks * self.cycle_s, 6),
                              "excited_points": self.excitation.excited_points,
-                             "excitation_dropped_ticks": self.excitation.dropped_ticks})
+                             "excitation_dropped_ticks": self.excitation.dropped_ticks,
+                             "aim_stops": self.excitation.aim_stops})
 
     def _ramp_to_straight(self) -> None:
         """Ramp the setpoint to the straight pose at the rate limit, ticking as usual."""

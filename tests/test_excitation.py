@@ -21,7 +21,13 @@ import numpy as np
 import pytest
 import torch
 
-from controller.excitation import WINDOW, Excitation, path_normals
+from controller.excitation import (
+    AIM_JUDGED_AFTER,
+    AIM_WORKS_BELOW,
+    WINDOW,
+    Excitation,
+    path_normals,
+)
 from controller.loop import ControlLoop
 from controller.rig_config import load_rig
 from controller.tip_filter import Registration
@@ -101,6 +107,28 @@ def test_aim_centres_the_sweep_back_by_the_mean_signed_miss():
     for _ in range(WINDOW):
         none.record_miss(-12.0, 5.0, 0.0, 0.0)
     assert (none.aim_x_mm, none.aim_y_mm) == (0.0, 0.0)
+
+
+def test_an_aim_that_takes_the_tip_farther_off_is_stopped_for_the_model():
+    """Aimed, the tip should land near the path: while it does the aim stays; once the tip's
+    distance to the path exceeds AIM_WORKS_BELOW x the model's miss (judged after
+    AIM_JUDGED_AFTER aimed points) the aim stops until new weights, and the sweep goes on."""
+    good = _excitation(gain=0.1, aim=1.0, max_mm=40.0)
+    for _ in range(3 * AIM_JUDGED_AFTER):  # miss 12 mm, tip 2 mm from the path: working
+        good.record_miss(0.0, 0.0, 12.0, 0.0, 2.0, 0.0)
+    assert good.aim_stops == 0 and good.aim_x_mm == pytest.approx(12.0)
+    bad = _excitation(gain=0.1, aim=1.0, max_mm=40.0)
+    far = 12.0 * AIM_WORKS_BELOW + 1.0  # the tip that far from the path
+    for k in range(3 * AIM_JUDGED_AFTER):
+        bad.record_miss(0.0, 0.0, 12.0, 0.0, far, 0.0)
+        if k < AIM_JUDGED_AFTER:  # not judged yet (the tip on its way to the moved setpoint)
+            assert bad.aim_x_mm == pytest.approx(12.0)
+    assert bad.aim_stops == 1 and (bad.aim_x_mm, bad.aim_y_mm) == (0.0, 0.0)
+    assert bad.amplitude_mm == pytest.approx(1.2)  # the sweep goes on
+    bad.reset()  # new weights: aimed again
+    for _ in range(WINDOW):
+        bad.record_miss(0.0, 0.0, 12.0, 0.0, 2.0, 0.0)
+    assert bad.aim_x_mm == pytest.approx(12.0)
 
 
 def test_bad_settings_are_named():
