@@ -42,7 +42,7 @@ __all__ = ["AIM_JUDGED_AFTER", "AIM_WORKS_BELOW", "WINDOW", "Excitation", "path_
 WINDOW = 5  # trajectory points the miss is averaged over (0.5 s at 10 s per 100-point loop)
 _NO_MISSES = (0.0,) * WINDOW
 #: the aim is stopped for a model once the tip's mean distance to the path exceeds this share of
-#: the model's mean miss (under the loads it is 0.15-0.25; where the model is wrong in shape,
+#: the model's mean miss (in the loads' first loops 0.15-0.27; where the model is wrong in shape,
 #: the aimed setpoint leaves the region the model knows and the tip went 110 mm off the path)
 AIM_WORKS_BELOW = 0.5
 #: ... judged once the aim has been on this many points (the window, and the tip's way to the
