@@ -121,7 +121,7 @@ class Excitation:
         self.aim_x_mm = self.aim_y_mm = 0.0
 
     def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float,
-                    path_x: float = math.nan, path_y: float = math.nan) -> None:
+                    path_x: float, path_y: float) -> None:
         """At a trajectory point: the filtered tip against the setpoint commanded and against
         the path's point (mm); sets the amplitude and the aim for the ticks that follow.
 
@@ -138,9 +138,7 @@ class Excitation:
         self._misses[slot] = math.hypot(dx, dy)
         self._miss_x[slot] = dx
         self._miss_y[slot] = dy
-        # no path point given: the setpoint is taken for it (the aim is never judged)
-        self._path_errors[slot] = (math.hypot(tip_x - path_x, tip_y - path_y)
-                                   if path_x == path_x else self._misses[slot])
+        self._path_errors[slot] = math.hypot(tip_x - path_x, tip_y - path_y)
         self._n += 1
         # the slots not yet written hold 0.0, so the sum is that of the misses held (no slice:
         # nothing allocated per point)

@@ -54,13 +54,13 @@ def _excitation(**kw) -> Excitation:
 def test_amplitude_follows_the_miss_above_the_threshold_and_is_capped():
     ex = _excitation()
     for _ in range(WINDOW):
-        ex.record_miss(0.0, 0.0, 3.0, 0.0)  # 3 mm: below 4 mm, nothing
+        ex.record_miss(0.0, 0.0, 3.0, 0.0, 3.0, 0.0)  # 3 mm: below 4 mm, nothing
     assert ex.amplitude_mm == 0.0
     for _ in range(WINDOW):
-        ex.record_miss(0.0, 0.0, 0.0, 8.0)  # 8 mm: gain x miss
+        ex.record_miss(0.0, 0.0, 0.0, 8.0, 0.0, 8.0)  # 8 mm: gain x miss
     assert ex.amplitude_mm == pytest.approx(8.0)
     for _ in range(WINDOW):
-        ex.record_miss(0.0, 0.0, 30.0, 0.0)  # capped
+        ex.record_miss(0.0, 0.0, 30.0, 0.0, 30.0, 0.0)  # capped
     assert ex.amplitude_mm == pytest.approx(15.0)
     ex.reset()
     assert ex.amplitude_mm == 0.0
@@ -69,7 +69,7 @@ def test_amplitude_follows_the_miss_above_the_threshold_and_is_capped():
 def test_apply_moves_the_point_along_the_normal_by_the_sine():
     ex = _excitation(gain=0.5)
     for _ in range(WINDOW):
-        ex.record_miss(0.0, 0.0, 20.0, 0.0)  # amplitude 10 mm
+        ex.record_miss(0.0, 0.0, 20.0, 0.0, 20.0, 0.0)  # amplitude 10 mm
     traj = make_trajectory("circle", loop_period_s=10.0)
     t = 0.25  # a quarter period: the full amplitude; point 2 of the circle
     xy = traj.position_at(t).copy()
@@ -89,7 +89,7 @@ def test_aim_centres_the_sweep_back_by_the_mean_signed_miss():
     traj = make_trajectory("circle", loop_period_s=10.0)
     ex = _excitation(gain=0.5, aim=1.0)
     for _ in range(WINDOW):  # the tip lands 12 mm short in x, 5 mm over in y of the setpoint
-        ex.record_miss(-12.0, 5.0, 0.0, 0.0)
+        ex.record_miss(-12.0, 5.0, 0.0, 0.0, 0.0, 0.0)
     assert (ex.aim_x_mm, ex.aim_y_mm) == pytest.approx((12.0, -5.0))
     t = 0.5  # the sine's zero: the point moves by the aim alone
     xy = traj.position_at(t).copy()
@@ -98,14 +98,14 @@ def test_aim_centres_the_sweep_back_by_the_mean_signed_miss():
     assert np.allclose(xy - before, (12.0, -5.0))
     big = _excitation(aim=1.0, max_mm=10.0)
     for _ in range(WINDOW):
-        big.record_miss(0.0, -30.0, 0.0, 0.0)
+        big.record_miss(0.0, -30.0, 0.0, 0.0, 0.0, 0.0)
     assert (big.aim_x_mm, big.aim_y_mm) == pytest.approx((0.0, 10.0))  # capped at max_mm
     for _ in range(WINDOW):
-        big.record_miss(0.0, -2.0, 0.0, 0.0)  # within above_mm: neither sweep nor aim
+        big.record_miss(0.0, -2.0, 0.0, 0.0, 0.0, 0.0)  # within above_mm: neither sweep nor aim
     assert (big.amplitude_mm, big.aim_x_mm, big.aim_y_mm) == (0.0, 0.0, 0.0)
     none = _excitation(aim=0.0)
     for _ in range(WINDOW):
-        none.record_miss(-12.0, 5.0, 0.0, 0.0)
+        none.record_miss(-12.0, 5.0, 0.0, 0.0, 0.0, 0.0)
     assert (none.aim_x_mm, none.aim_y_mm) == (0.0, 0.0)
 
 
