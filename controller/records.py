@@ -26,6 +26,7 @@ import math
 import re
 import sys
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,7 @@ __all__ = [
     "list_runs",
     "loop_table",
     "main",
+    "model_loop",
     "paper_row",
     "read_summary",
     "render_markdown",
@@ -166,16 +168,24 @@ def loop_table(summary: dict[str, Any]) -> list[dict[str, Any]]:
              + (" (excited)" if r.get("excited") else "")} for r in summary["loops"]]
 
 
+def model_loop(loop: Mapping[str, Any]) -> dict[str, Any]:
+    """A summary loop as the model's own figures: for an excited loop (its setpoints moved off
+    the path, ``controller.excitation``) MVDPE, MaxVDPE and RMVDPE are the tip against the
+    setpoints given (``model_mvdpe_mm``, ``model_max_vdpe_mm``); any other loop as it is."""
+    if not loop.get("excited"):
+        return dict(loop)
+    m = loop["mvdpe_mm"]
+    scale = loop["rmvdpe_pct"] / m if m else math.nan  # % of the length per mm
+    return dict(loop, mvdpe_mm=loop["model_mvdpe_mm"], max_vdpe_mm=loop["model_max_vdpe_mm"],
+                rmvdpe_pct=loop["model_mvdpe_mm"] * scale)
+
+
 def paper_row(summary: dict[str, Any]) -> dict[str, float]:
     """The paper's first/last-loop columns (Tables 2-5) and the RMVDPE reduction (%)."""
     loops = summary["loops"]
     if not loops:
         return {}
-    f, last = loops[0], loops[-1]
-    if f.get("excited"):  # its tip near the path was the excitation's: the model's miss
-        scale = f["rmvdpe_pct"] / f["mvdpe_mm"] if f["mvdpe_mm"] else math.nan  # % per mm
-        f = dict(f, mvdpe_mm=f["model_mvdpe_mm"], max_vdpe_mm=f["model_max_vdpe_mm"],
-                 rmvdpe_pct=f["model_mvdpe_mm"] * scale)
+    f, last = model_loop(loops[0]), loops[-1]  # an excited first loop: the model's miss
     red = (100.0 * (f["rmvdpe_pct"] - last["rmvdpe_pct"]) / f["rmvdpe_pct"]
            if f["rmvdpe_pct"] > 0 else math.nan)
     return {"FMVDPE": f["mvdpe_mm"], "FRMVDPE": f["rmvdpe_pct"], "FMaxVDPE": f["max_vdpe_mm"],

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from controller.records import model_loop
+
 __all__ = ["LOAD_COLUMNS", "OPEN_LOOP_COLUMNS", "mean_cell", "mean_over", "session_row"]
 
 OPEN_LOOP_COLUMNS = ("mvdpe_mm", "rmvdpe_pct", "maxvdpe_mm", "rmaxvdpe_pct")
@@ -48,16 +50,14 @@ def session_row(summary: Mapping[str, Any], threshold_pct: float = 1.0) -> dict[
     nan = math.nan
     row: dict[str, Any] = dict.fromkeys(LOAD_COLUMNS + OPEN_LOOP_COLUMNS, nan)
     if learn:
-        f, last = learn[0], learn[-1]
-        fm, fmax = f["mvdpe_mm"], f["max_vdpe_mm"]
-        if f.get("excited"):
-            fm, fmax = f["model_mvdpe_mm"], f["model_max_vdpe_mm"]
-        row.update(fmvdpe_mm=fm, frmvdpe_pct=100.0 * fm / s, fmaxvdpe_mm=fmax,
-                   frmaxvdpe_pct=100.0 * fmax / s, fmvdpe_path_mm=f["mvdpe_mm"],
+        f, last = model_loop(learn[0]), learn[-1]  # an excited first loop: the model's miss
+        row.update(fmvdpe_mm=f["mvdpe_mm"], frmvdpe_pct=f["rmvdpe_pct"],
+                   fmaxvdpe_mm=f["max_vdpe_mm"], frmaxvdpe_pct=_rmax(f, s),
+                   fmvdpe_path_mm=learn[0]["mvdpe_mm"],
                    lmvdpe_mm=last["mvdpe_mm"], lrmvdpe_pct=last["rmvdpe_pct"],
                    lmaxvdpe_mm=last["max_vdpe_mm"], lrmaxvdpe_pct=_rmax(last, s))
-        if row["frmvdpe_pct"] > 0:
-            row["reduction_pct"] = 100.0 * (1.0 - last["rmvdpe_pct"] / row["frmvdpe_pct"])
+        if f["rmvdpe_pct"] > 0:
+            row["reduction_pct"] = 100.0 * (1.0 - last["rmvdpe_pct"] / f["rmvdpe_pct"])
     if app:
         row.update(mvdpe_mm=float(np.mean([r["mvdpe_mm"] for r in app])),
                    rmvdpe_pct=float(np.mean([r["rmvdpe_pct"] for r in app])),
