@@ -8,6 +8,7 @@
     tdcr runs [--dir runs] | tdcr report RUN                   recorded runs, paper-style report
     tdcr experiment NAME|all [--repeats 3] [--out DIR]         the paper's experiments on the sim
     tdcr check-rig PATH                                        validate a rig file
+    tdcr --version                                             the installed package version
 
 Exit codes: 0 success, 1 a crash, 2 bad input (rig file, arguments), 3 a safety stop
 (`tdcr run`; its reason is printed); `tdcr experiment`: 1 when a session did not complete.
@@ -16,12 +17,44 @@ Exit codes: 0 success, 1 a crash, 2 bad input (rig file, arguments), 3 a safety 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from controller.rig_config import RigConfigError, load_rig
 
-__all__ = ["main"]
+__all__ = ["COMMANDS", "main", "version"]
+
+#: Commands with a parser of their own: name -> (one-line help, "module:function").
+#: ``tdcr NAME ARGS`` calls ``function(ARGS)``, so that ``tdcr NAME --help`` shows its options.
+_DELEGATED: dict[str, tuple[str, str]] = {
+    "run": ("track a path with the learning controller (the rig or tdcr sim)",
+            "controller.run:main"),
+    "calibrate": ("zeroing, tracker registration, training: a calibration bundle",
+                  "calibration.calibrate:main"),
+    "sim": ("the emulated rig: EPOS4 drives on a CAN bus, NDI tracker on a pty",
+            "simulator.sim_process:main"),
+    "doctor": ("is this PC ready for the rig? (bus, tracker, permissions, RT)",
+               "controller.doctor:main"),
+    "runs": ("list the recorded run folders", "controller.records:runs_main"),
+    "report": ("one recorded run in the paper's terms", "controller.records:report_main"),
+    "experiment": ("the paper's experiments on the emulated rig, with a report",
+                   "simulator.experiments.cli:main"),
+}
+#: Every command of ``tdcr`` in the order ``tdcr --help`` lists them.
+COMMANDS = ("demo", "run", "calibrate", "sim", "doctor", "runs", "report", "experiment",
+            "check-rig")
+
+
+def version() -> str:
+    """The installed ``tdcr-control`` version ("unknown" when run from a bare checkout)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("tdcr-control")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def _cmd_check_rig(args: argparse.Namespace) -> int:
@@ -50,34 +83,47 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_sim(args: argparse.Namespace) -> int:
-    from simulator.sim_process import main as sim_main
-
-    return sim_main(args.sim_args)
+def _delegated(target: str) -> Callable[[list[str]], int]:
+    """The ``main(argv)`` of a delegated command, imported only when it runs."""
+    module, _, function = target.partition(":")
+    return getattr(importlib.import_module(module), function)
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tdcr", description="tendon-driven continuum robot control")
-    sub = p.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="the learning controller on the emulated rig")
-    demo.add_argument("--rig", help="rig file (default: the shipped example rig)")
-    demo.add_argument("--trajectory", default="circle",
-                      help="circle | rectangle | triangle | figure-eight (default circle)")
-    demo.add_argument("--loops", type=int, help="loops to run (default 8; open loop 2)")
-    demo.add_argument("--open-loop", action="store_true",
-                      help="only the CC model open loop on the plant (no protocols, seconds)")
-    demo.set_defaults(func=_cmd_demo)
-    sim = sub.add_parser("sim", help="run the emulated rig (EPOS4 drives + NDI tracker)",
-                         add_help=False)
-    sim.add_argument("sim_args", nargs=argparse.REMAINDER)
-    sim.set_defaults(func=_cmd_sim)
-    chk = sub.add_parser("check-rig", help="validate a rig file and print its summary")
-    chk.add_argument("rig", help="rig file")
-    chk.set_defaults(func=_cmd_check_rig)
+    helps = {name: text for name, (text, _) in _DELEGATED.items()}
+    helps["demo"] = "the quick start's demo: calibrate tdcr sim, learn online on it"
+    helps["check-rig"] = "validate a rig file and print its summary"
+    table = "\n".join(f"  {name:<11} {helps[name]}" for name in COMMANDS)
+    p = argparse.ArgumentParser(
+        prog="tdcr", usage="tdcr [-h] [--version] COMMAND [ARGS ...]",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=f"tendon-driven continuum robot control\n\ncommands:\n{table}",
+        epilog="`tdcr COMMAND --help` shows a command's options.\n"
+               "Exit codes: 0 success, 1 a crash, 2 bad input, 3 a safety stop.")
+    p.add_argument("--version", action="version", version=f"tdcr-control {version()}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                           help=argparse.SUPPRESS)
+    for name in COMMANDS:
+        if name == "demo":
+            demo = sub.add_parser("demo", help=helps[name])
+            demo.add_argument("--rig", help="rig file (default: the shipped example rig)")
+            demo.add_argument("--trajectory", default="circle",
+                              help="circle | rectangle | triangle | figure-eight (default circle)")
+            demo.add_argument("--loops", type=int, help="loops to run (default 8; open loop 2)")
+            demo.add_argument("--open-loop", action="store_true",
+                              help="only the CC model open loop on the plant (no protocols, "
+                                   "seconds)")
+            demo.set_defaults(func=_cmd_demo)
+        elif name == "check-rig":
+            chk = sub.add_parser("check-rig", help=helps[name])
+            chk.add_argument("rig", help="rig file")
+            chk.set_defaults(func=_cmd_check_rig)
+        else:  # listed here; parsed by the command itself (see main)
+            sub.add_parser(name, help=helps[name], add_help=False)
     return p
 
 
-def _guarded(fn, argv: list[str]) -> int:
+def _guarded(fn: Callable[[list[str]], int], argv: list[str]) -> int:
     """Run a sub-command; a bad input ends with its message and exit code 2."""
     try:
         return fn(argv)
@@ -89,30 +135,8 @@ def _guarded(fn, argv: list[str]) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``tdcr``."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["sim"]:  # own parsers, so that ``tdcr sim --help`` shows their options
-        from simulator.sim_process import main as sim_main
-
-        return _guarded(sim_main, argv[1:])
-    if argv[:1] == ["experiment"]:
-        from simulator.experiments.cli import main as experiment_main
-
-        return _guarded(experiment_main, argv[1:])
-    if argv[:1] == ["run"]:
-        from controller.run import main as run_main
-
-        return _guarded(run_main, argv[1:])
-    if argv[:1] == ["doctor"]:
-        from controller.doctor import main as doctor_main
-
-        return _guarded(doctor_main, argv[1:])
-    if argv[:1] in (["runs"], ["report"]):
-        from controller.records import report_main, runs_main
-
-        return _guarded(runs_main if argv[0] == "runs" else report_main, argv[1:])
-    if argv[:1] == ["calibrate"]:
-        from calibration.calibrate import main as calibrate_main
-
-        return _guarded(calibrate_main, argv[1:])
+    if argv[:1] and argv[0] in _DELEGATED:  # own parsers: ``tdcr run --help`` shows theirs
+        return _guarded(_delegated(_DELEGATED[argv[0]][1]), argv[1:])
     args = _parser().parse_args(argv)
     try:
         return args.func(args)

@@ -1,0 +1,52 @@
+"""``tdcr`` itself: every command is listed, an unknown one is named with all of them, and
+``--version`` prints the installed version."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from importlib.metadata import version
+
+import pytest
+
+from controller.cli import COMMANDS, main
+
+NINE = ("demo", "run", "calibrate", "sim", "doctor", "runs", "report", "experiment",
+        "check-rig")
+
+
+def test_help_lists_every_command_with_one_line_each(capsys):
+    assert set(COMMANDS) == set(NINE)
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    lines = {line.split()[0]: line for line in out.splitlines()
+             if line.startswith("  ") and line.split() and line.split()[0] in NINE}
+    assert set(lines) == set(NINE), out
+    assert all(len(line.split()) > 2 for line in lines.values())  # each has its help text
+
+
+def test_an_unknown_command_names_all_of_them(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bogus"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "'bogus'" in err
+    for name in NINE:
+        assert f"'{name}'" in err, err
+
+
+def test_version_is_the_installed_package_version():
+    proc = subprocess.run([sys.executable, "-m", "controller.cli", "--version"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"tdcr-control {version('tdcr-control')}"
+
+
+@pytest.mark.parametrize("name", ["run", "calibrate", "doctor", "runs", "report", "experiment"])
+def test_a_delegated_command_shows_its_own_options(name, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([name, "--help"])
+    assert exc.value.code == 0
+    assert f"tdcr {name}" in capsys.readouterr().out
