@@ -221,7 +221,7 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
     ds = model = None
     pre_loss = math.nan
     try:
-        drives = Epos4Drives(bus, rig)
+        drives = Epos4Drives(bus, rig, lockstep=opts.lockstep)
         drives.bring_up()
         client, handle = connect_from_rig(rig, port=opts.tracker_port)
         io = _StoppableIO(drives, client, rig, lockstep=opts.lockstep, handle=handle, stop=stop)

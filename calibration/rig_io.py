@@ -37,7 +37,6 @@ __all__ = [
 ]
 
 DEFAULT_MOVE_SPEED_MM_S = 5.0  # ramp rate of calibration moves (want: calibration.move_speed_mm_s)
-LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 SETTLE_TICKS = 3  # ticks held after a ramp so the position loop has caught up
 TPDO_WAIT_S = 0.5  # lockstep: longest wait for the TPDOs of one SYNC
 # lockstep: the driver declares a drive lost after heartbeat_ms / cycle + timeout_cycles cycles
@@ -145,7 +144,7 @@ class RigIO:
         if self.lockstep:
             # simulated time only moves with our SYNCs: the reply comes before the next SYNC,
             # so its frame is of this tick's simulated time whatever the machine's speed
-            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
+            self.tracker.wait_reply()
         if sample is None:
             return
         hs = sample.reply.handles

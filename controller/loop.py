@@ -61,7 +61,6 @@ __all__ = ["ControlLoop", "LoopStatus", "RunResult", "positions_from_lengths"]
 log = logging.getLogger(__name__)
 
 LOCKSTEP_TPDO_TIMEOUT_S = 2.0  # a lockstep simulator that does not answer a SYNC is lost
-LOCKSTEP_TRACKER_WAIT_S = 0.05  # lockstep: longest wait for the tracker's reply (wall s)
 LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
 #: lockstep: an update's weights are adopted this much simulated time after its pool was
 #: handed over, never earlier or later, so that a run does not depend on how fast the machine
@@ -385,7 +384,10 @@ class ControlLoop:
             # simulated time only moves with our SYNCs: the tracker answers this request
             # before the next SYNC goes out, so its frame is of this tick's simulated time
             # whatever the machine's speed (and a loaded machine cannot starve the filter)
-            self.tracker.wait_reply(LOCKSTEP_TRACKER_WAIT_S)
+            if not self.tracker.wait_reply() and \
+                    self.tracker.outstanding:
+                log.warning("lockstep: the tracker's reply did not come before the next SYNC "
+                            "(this run is not repeatable)")
         self.filter.predict(now)
         if not self._pair_commands:
             self.pool.push_positions(now, d.position_mm)

@@ -177,7 +177,7 @@ def run(opts: RunOptions) -> dict[str, Any]:
     try:
         can_log = _open_can_log(out, opts)
         bus = LoggedBus(bus, can_log)  # every frame of the drives' bus into can.log
-        drives = Epos4Drives(bus, rig)
+        drives = Epos4Drives(bus, rig, lockstep=opts.lockstep)
         drives.bring_up()
         client, _ = connect_from_rig(rig, port=opts.tracker_port)
         if calib is None:

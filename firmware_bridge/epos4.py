@@ -61,6 +61,7 @@ log = logging.getLogger(__name__)
 MASTER_NODE_ID = 0x7F  #: node id of this master in its heartbeat (COB-ID 0x77F)
 BOOTUP_TIMEOUT_S = 3.0
 SDO_TIMEOUT_S = 0.5
+LOCKSTEP_TPDO_WAIT_S = 2.0  #: lockstep: longest wall wait for a SYNC's TPDOs in enable/shutdown
 NMT_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 
 
@@ -98,7 +99,7 @@ class Epos4Drives:
 
     def __init__(self, bus: can.BusABC, rig: Any, *, eds_path: str | Path = eod.EDS_PATH,
                  master_node_id: int | None = None, sdo_timeout: float = SDO_TIMEOUT_S,
-                 bootup_timeout: float = BOOTUP_TIMEOUT_S) -> None:
+                 bootup_timeout: float = BOOTUP_TIMEOUT_S, lockstep: bool = False) -> None:
         d = rig.drives
         if master_node_id is None:
             master_node_id = d.master_node_id
@@ -118,6 +119,10 @@ class Epos4Drives:
         self.eds_path = str(eds_path)
         self.sdo_timeout = sdo_timeout
         self.bootup_timeout = bootup_timeout
+        #: the bus is a lockstep simulator (each SYNC is one simulated cycle): the driver's own
+        #: ticking (enable, shutdown) waits for each SYNC's TPDOs instead of the wall clock, so
+        #: that the number of SYNCs it takes, hence simulated time, does not depend on load
+        self.lockstep = lockstep
         n = len(self.node_ids)
         # limits in cycles: a heartbeat is expected once per heartbeat period, so it is lost
         # after that period plus heartbeat_timeout_cycles; TPDO1 comes every cycle.
@@ -337,6 +342,9 @@ class Epos4Drives:
                 raise Epos4Error(f"drives did not reach {what} within {timeout:g} s: " +
                                  "; ".join(self._describe(i) for i in range(len(self.node_ids))))
             self.tick(None)
+            if self.lockstep:
+                self.wait_for_tpdos(LOCKSTEP_TPDO_WAIT_S)
+                continue
             # no catch-up bursts after a stall: cycle counts must track time
             next_t = max(next_t + period, time.monotonic())
             time.sleep(max(0.0, next_t - time.monotonic()))

@@ -259,6 +259,7 @@ class SimProcess(ChildService):
         super().__init__("simulator.sim_process", args, "READY ", ready_timeout_s)
         self.bus = ""
         self.pty = ""
+        self.lockstep = "--lockstep" in args
 
     def __enter__(self) -> SimProcess:
         self.stdin_pipe = True
@@ -288,7 +289,7 @@ def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Ite
     client = None
     drives = None
     try:
-        drives = Epos4Drives(bus, rig)
+        drives = Epos4Drives(bus, rig, lockstep=sp.lockstep)
         drives.bring_up()
         client, handle = connect_from_rig(rig, port=sp.pty)
         yield drives, client, handle

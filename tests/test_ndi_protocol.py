@@ -196,6 +196,19 @@ def test_corrupted_body_byte_is_a_crc_error():
 # Reply stream
 
 
+def test_has_reply_says_when_a_reply_is_complete_and_consumes_nothing():
+    frame = _bx_sample()
+    stream = p.ReplyStream()
+    for b in frame[:-1]:
+        stream.feed(bytes([b]))
+        assert not stream.has_reply()
+    stream.feed(frame[-1:])
+    assert stream.has_reply() and stream.has_reply()  # peeking twice keeps it
+    items = stream.drain()
+    assert len(items) == 1 and isinstance(items[0], p.RawReply) and items[0].binary
+    assert not stream.has_reply()
+
+
 def test_stream_splits_mixed_replies_fed_byte_by_byte():
     wire = p.encode_text_reply("OKAY") + _bx_sample() + p.encode_error_reply(0x0C)
     stream = p.ReplyStream()

@@ -49,9 +49,14 @@ from firmware_bridge.ndi.protocol import (
 if TYPE_CHECKING:
     from controller.rig_config import RigConfig
 
-__all__ = ["ClientStats", "NdiClient", "TrackingSample", "connect_from_rig"]
+__all__ = ["LOCKSTEP_REPLY_WAIT_S", "ClientStats", "NdiClient", "TrackingSample",
+           "connect_from_rig"]
 
 TRACKING_OPTION = OPT_TRANSFORMS | OPT_ALL_HANDLES
+#: lockstep: longest wall-clock wait for a tracking reply before the next SYNC (s). Generous:
+#: on a loaded machine the emulator may be descheduled for tens of ms, and a reply taken a tick
+#: late makes a lockstep run differ from the last.
+LOCKSTEP_REPLY_WAIT_S = 1.0
 
 
 @dataclass
@@ -317,12 +322,22 @@ class NdiClient:
         """True while a tracking request waits for its reply."""
         return self._pending is not None
 
-    def wait_reply(self, timeout_s: float) -> bool:
-        """Block up to ``timeout_s`` until reply bytes are readable (lockstep simulation only:
-        a real-time loop never waits on the line). True when something arrived."""
+    def wait_reply(self, timeout_s: float = LOCKSTEP_REPLY_WAIT_S) -> bool:
+        """Block up to ``timeout_s`` until the outstanding request's reply is complete in the
+        buffer, or damaged bytes in its place are (lockstep simulation only: a real-time loop
+        never waits on the line). True when it is; :meth:`poll` then takes it.
+
+        Waiting for the whole reply, not its first bytes, keeps a loaded machine (a reply that
+        crosses the pty in two pieces, or late) from moving a frame to the next tick."""
         if self._pending is None:
             return False
-        return self._wait_readable(time.monotonic() + timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._read_now()
+            if self._stream.has_reply():
+                return True
+            if not self._wait_readable(deadline):
+                return False
 
     def request(self, mode: str = "BX", option: int = TRACKING_OPTION) -> bool:
         """Write a tracking request unless one is outstanding; return True if written.

@@ -683,6 +683,14 @@ class ReplyStream:
         del buf[:n]
         return NdiFramingError(f"skipped {n} stray byte(s) between replies")
 
+    def has_reply(self) -> bool:
+        """True when :meth:`next` would return a reply or an error now (nothing is consumed)."""
+        item = self.next()
+        if item is None:
+            return False
+        self._ready.appendleft(item)
+        return True
+
     def drain(self) -> list[RawReply | NdiProtocolError]:
         """All replies and errors available now."""
         out = []
