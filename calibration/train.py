@@ -92,8 +92,8 @@ def evaluate(model: torch.nn.Module, ds: Dataset | tuple[torch.Tensor, torch.Ten
         return float(mape(model(x), y))
 
 
-def _epoch(model: torch.nn.Module, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor,
-           batch_size: int, gen: torch.Generator, checkpoints: int = 1,
+def _epoch(model: torch.nn.Module, opt: torch.optim.Optimizer | PlainAdam, x: torch.Tensor,
+           y: torch.Tensor, batch_size: int, gen: torch.Generator, checkpoints: int = 1,
            at_checkpoint: Callable[[float], None] | None = None) -> None:
     """One pass over (x, y) in shuffled batches; ``at_checkpoint(fraction)`` is called after
     each of ``checkpoints`` equal parts of the epoch but the last (model in eval mode then)."""
@@ -117,6 +117,54 @@ def _epoch(model: torch.nn.Module, opt: torch.optim.Optimizer, x: torch.Tensor, 
 def _optimiser(model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
     # foreach=False: for ~700 parameters in ten tensors the plain loop is the faster one
     return torch.optim.Adam(model.parameters(), lr=lr, foreach=False)
+
+
+class PlainAdam:
+    """Adam (Kingma & Ba 2015) with torch's defaults, step for step the arithmetic of
+    ``torch.optim.Adam(params, lr, foreach=False)`` (its single-tensor path; the suite checks
+    the two give the same weights to the bit). For the de novo pretraining that every
+    ``tdcr run`` without weights does: torch.optim's first call imports ``torch._dynamo``
+    (measured 2.7 s of a 6.6 s start) only to switch it off.
+
+    Per parameter, with gradient g at step t:
+        m <- b1 m + (1 - b1) g            (lerp)
+        v <- b2 v + (1 - b2) g^2
+        p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)
+    """
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params = [p for p in params if p.requires_grad]
+        self.lr, (self.beta1, self.beta2), self.eps = lr, betas, eps
+        self.m = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.v = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
+        self.t = torch.tensor(0.0)  # float32, as torch keeps its step count
+
+    def zero_grad(self, set_to_none: bool = False) -> None:
+        """Zero the gradients in place (``set_to_none``: drop them instead)."""
+        for p in self.params:
+            if p.grad is not None:
+                if set_to_none:
+                    p.grad = None
+                else:
+                    p.grad.zero_()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step on every parameter that has a gradient."""
+        self.t += 1
+        t = self.t.item()
+        b1, b2 = self.beta1, self.beta2
+        step_size = self.lr / (1 - b1 ** t)
+        bias2_sqrt = (1 - b2 ** t) ** 0.5
+        for p, m, v in zip(self.params, self.m, self.v, strict=True):
+            g = p.grad
+            if g is None:
+                continue
+            m.lerp_(g, 1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            denom = (v.sqrt() / bias2_sqrt).add_(self.eps)
+            p.addcdiv_(m, denom, value=-step_size)
 
 
 def train(model: FlatModule, train_set: Dataset, test_set: Dataset | None = None,
@@ -211,7 +259,7 @@ def pretrain_cc(model: FlatModule, rig: RigConfig, config: TrainConfig = TrainCo
     cc = cc_pretraining_set(rig, n=n, seed=config.seed)
     x, y = to_tensors(cc)
     gen = torch.Generator().manual_seed(config.seed)
-    opt = _optimiser(model, config.lr)
+    opt = PlainAdam(model.parameters(), config.lr)
     _epoch(model, opt, x, y, config.batch_size, gen)
     return evaluate(model, (x, y))
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -20,20 +21,40 @@ def rig():
     return load_rig()
 
 
+def _shared_dir(tmp_path_factory) -> Path:
+    """A folder every pytest-xdist worker of this run sees (this run's own base folder when
+    the suite runs in one process)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def sim_bundle(tmp_path_factory) -> dict:
     """A lab folder after docs/deploy.md's ``tdcr calibrate --rig "$RIG"`` on the emulated rig:
     ``{"cwd", "rig_path", "root"}``; ``root`` is ``cwd/calibrations`` (bundles/ and current).
-    Zeroing, registration and the CC-pretrained weights; the data collection is skipped."""
+    Zeroing, registration and the CC-pretrained weights; the data collection is skipped.
+
+    One calibration per test run: the first worker to need it makes it (the others wait on a
+    file lock), and each worker gets its own copy of the lab folder to work in."""
     import shutil
 
     from _sim import calibrate_on_sim
+    from filelock import FileLock
 
     from controller.rig_config import default_rig_path
 
+    shared = _shared_dir(tmp_path_factory)
+    made = shared / "sim-bundle-lab"
+    with FileLock(str(shared / "sim-bundle.lock")):
+        if not (made / ".complete").exists():
+            shutil.rmtree(made, ignore_errors=True)
+            made.mkdir()
+            rig_path = made / "my_rig.toml"
+            shutil.copyfile(default_rig_path(), rig_path)
+            proc = calibrate_on_sim(made, rig_path, "--skip-collection", "--train", "pretrain")
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            (made / ".complete").write_text("ok\n")
     cwd = tmp_path_factory.mktemp("lab")
-    rig_path = cwd / "my_rig.toml"
-    shutil.copyfile(default_rig_path(), rig_path)
-    proc = calibrate_on_sim(cwd, rig_path, "--skip-collection", "--train", "pretrain")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return {"cwd": cwd, "rig_path": rig_path, "root": cwd / "calibrations"}
+    shutil.copytree(made, cwd, symlinks=True, dirs_exist_ok=True,
+                    ignore=shutil.ignore_patterns(".complete"))
+    return {"cwd": cwd, "rig_path": cwd / "my_rig.toml", "root": cwd / "calibrations"}

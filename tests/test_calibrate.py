@@ -26,6 +26,9 @@ from controller.kinematics import tip_from_cable_lengths
 from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
 
+# one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
+pytestmark = pytest.mark.xdist_group("calibrate")
+
 ROOT = Path(__file__).resolve().parents[1]
 HIDDEN = {
     "tendon_slack_mm = [0.0, 0.0, 0.0, 0.0]": "tendon_slack_mm = [0.6, 1.0, -0.4, 0.3]",

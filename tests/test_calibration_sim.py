@@ -20,6 +20,9 @@ from controller.rig_config import default_rig_path, load_rig
 from simulator.plant import Plant
 from simulator.sim_process import SimProcess, rig_on_sim
 
+# one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
+pytestmark = pytest.mark.xdist_group("calibration_sim")
+
 HIDDEN = {
     "tendon_slack_mm = [0.0, 0.0, 0.0, 0.0]": "tendon_slack_mm = [0.8, -0.3, 0.5, 1.2]",
     "base_in_tracker_mm = [35.0, -20.0, -1200.0]": "base_in_tracker_mm = [-60.0, 45.0, -1100.0]",

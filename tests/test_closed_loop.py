@@ -26,6 +26,9 @@ from controller.tip_filter import Registration
 from controller.trajectories import make_trajectory
 from tests.test_feedback import ConstantJacobian
 
+# one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
+pytestmark = pytest.mark.xdist_group("closed_loop")
+
 S = 200.0
 FF_LENGTHS = np.array([S - 2.0, S + 1.0, S + 2.0, S - 1.0])  # the model's output (mm)
 

@@ -14,6 +14,9 @@ from simulator.experiments.controller_host import ControllerHost, ControllerHost
 from simulator.experiments.protocol import SuiteOptions
 from simulator.experiments.sessions import Session, SessionResult, expected_loops, session_env
 
+# one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
+pytestmark = pytest.mark.xdist_group("experiment_controller_host")
+
 
 @pytest.fixture(scope="module")
 def host():

@@ -16,10 +16,7 @@ import numpy as np
 import pytest
 from _sim import start_run
 
-from calibration.pose_sweep import register
 from calibration.result import CalibrationResult
-from calibration.rig_io import RigIO
-from calibration.zeroing import zero_tendons
 from controller.learner import PROCESS_NAME
 from controller.rig_config import load_rig
 from controller.run_log import read_run_log
@@ -31,15 +28,10 @@ LOOP_S = 4.0  # short loops: the tests are about the framework, not accuracy
 
 
 @pytest.fixture(scope="module")
-def calibration_file(tmp_path_factory) -> Path:
-    rig = load_rig()
-    path = tmp_path_factory.mktemp("calib") / "calibration.json"
-    with SimProcess("--lockstep") as sp, rig_on_sim(sp, rig) as (drives, client, _):
-        io = RigIO(drives, client, rig, lockstep=True)
-        zero = zero_tendons(io)
-        reg = register(io, rig, zero.zero_mm)
-        CalibrationResult.of(rig, zero, reg).save(path)
-        drives.shutdown()
+def calibration_file(sim_bundle) -> Path:
+    """The zeroing and registration of the suite's one calibration of the default rig."""
+    path = sim_bundle["root"] / "current" / "calibration.json"
+    CalibrationResult.load(path, load_rig())  # the shipped rig's: tdcr run takes it as it is
     return path
 
 

@@ -25,6 +25,9 @@ from controller.weights import model_from_file
 from firmware_bridge.can_log import can_log_counts
 from simulator.sim_process import SimProcess
 
+# one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
+pytestmark = pytest.mark.xdist_group("run_bundle")
+
 LOOPS, LOOP_S = 2, 4.0
 
 
