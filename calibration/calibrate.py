@@ -270,6 +270,7 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
                 drives.shutdown()
             except Exception as exc:  # already in the safe state, or the bus is gone
                 log.debug("shutdown: %s", exc)
+            drives.stop_heartbeat()
         bus.shutdown()
     if stop.is_set():
         raise CalibrationInterrupted("calibration interrupted")

@@ -204,6 +204,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
                 drives.shutdown()
             except Exception as exc:  # already shut down by the loop, or the bus is gone
                 log.debug("shutdown: %s", exc)
+        if drives is not None:
+            drives.stop_heartbeat()  # shutdown() stopped it; a safe-state exit did not call it
         bus.shutdown()
         if can_log is not None:
             try:

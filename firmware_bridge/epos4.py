@@ -12,6 +12,26 @@ Two phases:
    drains received frames without blocking (TPDO, EMCY, heartbeat) into preallocated arrays and
    detects missing heartbeats / TPDOs by counting cycles.
 
+**Master heartbeat.** The drives' heartbeat consumer (0x1016, ``master_heartbeat_timeout_ms``)
+is armed in bring-up and switched off in :meth:`shutdown`; in between a drive faults (EMCY
+0x8130) whenever the master's heartbeat pauses that long. :meth:`tick` sends it every
+``heartbeat_ms`` of cycles, and a small producer thread of this object (``master-heartbeat``,
+started in :meth:`bring_up` before the consumers are armed, stopped in :meth:`shutdown` after
+they are switched off) sends it whenever none went out for :attr:`Epos4Drives.heartbeat_backup_s`
+of wall time (1.5 periods, at most half the consumer's timeout), whatever the caller's thread
+is doing: preparing a model, starting the learner, fitting a registration, locking memory.
+While the cycle runs the tick's heartbeats keep it silent, so the thread adds no frames and
+no contention to the cycle. The safety case: a CSP drive moves only on new targets, so a
+master that stops ticking leaves it holding its last target; the consumer is there to catch a
+dead master process or a broken link, and a thread of that process catches both as well (a
+dead process takes the thread with it; a broken link loses its frames). A drive is never left
+without the consumer while the controller owns it. Sending from two threads is safe on every
+transport we use (python-can-remote's websocket serialises ``sendall`` under its own lock, a
+SocketCAN raw socket writes one frame per ``send`` syscall, python-can's virtual bus puts
+copies on thread-safe queues; ``LoggedBus``'s ring takes a lock per producer), so no lock of
+ours is taken per tick. In lockstep the emulated drives' consumer runs on simulated time, which
+only advances with SYNCs, so the thread's extra wall-clock heartbeats change nothing there.
+
 A send that fails (ENOBUFS, full transmit queue: ``can.CanOperationError``; a broken
 connection: ``OSError``) is counted in ``tx_dropped`` and never retried in the tick; a failed
 receive raises :class:`Epos4Error` after latching the safe state. Any drive fault, EMCY or
@@ -125,6 +145,13 @@ class Epos4Drives:
             d.heartbeat_timeout_cycles
         self.tpdo_limit = int(d.tpdo_timeout_cycles)
         self._hb_every = max(1, round(d.heartbeat_ms / self.cycle_ms))
+        #: the producer thread sends a heartbeat when none went out for this long (wall s)
+        self.heartbeat_backup_s = min(1.5 * d.heartbeat_ms,
+                                      0.5 * d.master_heartbeat_timeout_ms) / 1000.0
+        self._hb_sent_at = 0.0  # monotonic s of the last master heartbeat sent (any thread)
+        self._hb_stop = threading.Event()
+        self._hb_thread: threading.Thread | None = None
+        self.heartbeats_from_thread = 0  # master heartbeats the producer thread sent
         # cyclic state (preallocated)
         self.position_counts = np.zeros(n, dtype=np.int64)
         self.position_mm = np.zeros(n, dtype=np.float64)
@@ -159,7 +186,12 @@ class Epos4Drives:
 
     # ================================================================== bring-up
     def bring_up(self, enable: bool = True, timeout: float = 5.0) -> None:
-        """Reset, configure, map PDOs, start the nodes and (``enable``) enable operation."""
+        """Reset, configure, map PDOs, start the nodes and (``enable``) enable operation.
+
+        Starts the master-heartbeat thread before the drives' consumers are armed; if bring-up
+        fails before the cyclic phase the thread is stopped again (the caller cannot tick)."""
+        self.start_heartbeat()
+        cyclic = False
         self._start_network()
         try:
             self._reset_and_wait_bootup()
@@ -169,8 +201,11 @@ class Epos4Drives:
                 self._map_pdos(self._nodes[node_id])
             for node_id in self.node_ids:
                 self.network.send_message(0, bytes([0x01, node_id]))  # NMT start
+            cyclic = True
         finally:
             self._stop_network()
+            if not cyclic:
+                self.stop_heartbeat()
         self._cyclic = True
         self.nmt_state = [0x05] * len(self.node_ids)
         self.tpdo_age = [0] * len(self.node_ids)
@@ -179,6 +214,47 @@ class Epos4Drives:
         self.hb_age = [0] * len(self.node_ids)
         if enable:
             self.enable(timeout)
+
+    # ================================================================== master heartbeat
+    def start_heartbeat(self) -> None:
+        """Start the master-heartbeat producer thread (idempotent; see the module docstring)."""
+        if self._hb_thread is not None and self._hb_thread.is_alive():
+            return
+        self._hb_stop.clear()
+        self._hb_thread = threading.Thread(target=self._heartbeat_main, name="master-heartbeat",
+                                           daemon=True)
+        self._hb_thread.start()
+
+    def stop_heartbeat(self, timeout: float = 1.0) -> None:
+        """Stop the producer thread and wait for it (``timeout`` s)."""
+        self._hb_stop.set()
+        th = self._hb_thread
+        if th is not None and th is not threading.current_thread():
+            th.join(timeout)
+        self._hb_thread = None
+
+    @property
+    def heartbeat_thread_alive(self) -> bool:
+        """True while the master-heartbeat producer thread runs."""
+        return self._hb_thread is not None and self._hb_thread.is_alive()
+
+    def _heartbeat_main(self) -> None:
+        """Body of the producer: a heartbeat whenever none went out for heartbeat_backup_s."""
+        gap = self.heartbeat_backup_s
+        frame = self.frames.heartbeat
+        stop = self._hb_stop
+        while not stop.is_set():
+            now = time.monotonic()
+            wait = self._hb_sent_at + gap - now
+            if wait > 0.0:
+                stop.wait(wait)
+                continue
+            try:
+                self.bus.send(frame)
+                self.heartbeats_from_thread += 1
+            except (can.CanError, OSError, ValueError):  # full queue, socket gone, bus closed
+                self.tx_dropped += 1
+            self._hb_sent_at = now
 
     def _start_network(self) -> None:
         if self.network is None:
@@ -404,6 +480,7 @@ class Epos4Drives:
         if self.cycle % self._hb_every == 0:
             try:
                 send(self.frames.heartbeat)
+                self._hb_sent_at = time.monotonic()  # the producer thread stays silent
             except (can.CanError, OSError):
                 self.tx_dropped += 1
         self.cycle += 1
@@ -556,8 +633,10 @@ class Epos4Drives:
         return not self.safe_state and all(s == State.OPERATION_ENABLED for s in self.state)
 
     def shutdown(self, timeout: float = 1.0) -> None:
-        """Quick stop, then disable voltage; switch the heartbeat consumers off; pre-op."""
+        """Quick stop, then disable voltage; switch the heartbeat consumers off; pre-op; then
+        stop the master-heartbeat thread."""
         if not self._cyclic:
+            self.stop_heartbeat()
             return
         self.goal = State.QUICK_STOP_ACTIVE
         try:
@@ -582,3 +661,4 @@ class Epos4Drives:
             self.network.send_message(0, bytes([0x80, 0]))  # NMT pre-operational
         finally:
             self._stop_network()
+            self.stop_heartbeat()  # the consumers are off: the drives no longer expect it

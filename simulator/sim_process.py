@@ -295,6 +295,8 @@ def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Ite
     finally:
         if shutdown and drives is not None:
             drives.shutdown()
+        if drives is not None:
+            drives.stop_heartbeat()
         if client is not None:
             client.close()
         bus.shutdown()
