@@ -41,6 +41,7 @@ from controller.online_training import TrainerSpec
 from controller.weight_share import SharedVector
 
 __all__ = [
+    "LEARNER_NICE",
     "POOL_COLUMNS",
     "PROCESS_NAME",
     "STATUS_FIELDS",
@@ -60,6 +61,9 @@ STATUS_FIELDS = (
 )
 _S = {name: i for i, name in enumerate(STATUS_FIELDS)}
 _C_STOP, _C_RESET = 0, 1
+#: niceness of the learner process: its updates (~150 ms of CPU each) yield to the control loop,
+#: the drives (or the emulated rig) and the bus server on a 2-core machine
+LEARNER_NICE = 10
 
 
 class LearnerError(RuntimeError):
@@ -94,12 +98,29 @@ def set_process_name(name: str) -> bool:
         return False
 
 
+def _lower_priority() -> None:
+    """Run the learner below everything real time: SCHED_OTHER (a learner forked from a thread
+    with SCHED_FIFO would inherit it) at niceness :data:`LEARNER_NICE`. Raising one's own
+    niceness needs no privilege."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:  # pragma: no cover - leaving real time is always allowed
+            pass
+    try:
+        os.nice(max(0, LEARNER_NICE - os.nice(0)))
+    except OSError:  # pragma: no cover - not Linux
+        pass
+
+
 def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inbox_name: str,
                   poll_s: float, status: Any, control: Any) -> None:
     """Body of the learner process."""
     # Ctrl-C reaches the whole process group; the controller stops the learner itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     set_process_name(PROCESS_NAME)
+    _lower_priority()
     parent = os.getppid()
     import torch
 

@@ -27,11 +27,15 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from typing import Any
 
-__all__ = ["GIL_SWITCH_INTERVAL_S", "MCL_CURRENT", "MCL_FUTURE", "GcPause", "RealtimeReport",
-           "realtime_setup"]
+__all__ = ["GIL_SWITCH_INTERVAL_S", "HELPER_RT_PRIORITY", "MCL_CURRENT", "MCL_FUTURE", "GcPause",
+           "RealtimeReport", "helper_priority", "prepare_process", "realtime_setup"]
 
 #: GIL switch interval of a process that runs a control loop (s); CPython's default is 5 ms
 GIL_SWITCH_INTERVAL_S = 1e-4
+
+#: SCHED_FIFO priority of the controller's other threads in real time (helper_priority): below
+#: a real-time tdcr sim (40) and the loop (loop.rt_priority, 50)
+HELPER_RT_PRIORITY = 30
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +189,44 @@ def realtime_setup(cpu: int | Iterable[int] | None = None, priority: int = 50, *
             log.warning(msg)
     return RealtimeReport(sched_fifo=fifo_ok, priority=prio if fifo_ok else None,
                           memory_locked=locked, cpus=applied_cpus, problems=tuple(problems))
+
+
+def helper_priority(priority: int = HELPER_RT_PRIORITY, warn: bool = True) -> bool:
+    """SCHED_FIFO at ``priority`` for the calling thread and the threads it starts from now on
+    (they inherit it): the run-log and CAN-log writers, the master heartbeat, the live view.
+
+    Why: the loop thread needs the GIL these threads hold now and then; a SCHED_OTHER thread
+    that holds it can be preempted by any other process for a scheduler slice, and the loop
+    waits that long (measured on a loaded 2-vCPU VM: lateness spikes of 1-2 ms every 0.25 s,
+    the writers' interval, and 9 overruns in 40 s). At a real-time priority below the loop's
+    and the emulated rig's, they run their short bursts without being preempted by the rest of
+    the machine. Returns True when applied; a refusal is a warning (when ``warn``), not an
+    error. A process that the caller forks or spawns later inherits it: the learner drops it.
+    """
+    msg = _set_fifo(_check_priority(priority))
+    if msg and warn:
+        log.warning("helper threads: %s", msg.replace("the loop runs", "they run"))
+    return msg is None
+
+
+def prepare_process(lock_memory: bool = True, warn: bool = True) -> bool:
+    """Do the process-wide slow parts of the real-time set-up now, before the drives are brought
+    up: a full garbage collection then ``gc.freeze`` (so that :class:`GcPause` later only scans
+    what is new), and ``mlockall`` (when ``lock_memory``). Returns True when memory is locked.
+
+    Why before: both hold the process for long (measured on this machine kind with the model
+    loaded: ``gc.collect`` 0.20 s with the GIL held, ``mlockall`` 0.15 s with the address space
+    locked), and after bring-up no thread of the process, the master heartbeat's included, may
+    pause that long (the drives' heartbeat consumer times out after 0.3 s).
+    """
+    gc.collect()
+    gc.freeze()
+    if not lock_memory:
+        return False
+    msg = _lock_memory()
+    if msg and warn:
+        log.warning(msg)
+    return msg is None
 
 
 class GcPause:

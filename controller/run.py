@@ -170,6 +170,12 @@ def run(opts: RunOptions) -> dict[str, Any]:
         learner = LearnerHandle(spec, weights.copy(),
                                 LearnerOptions(pool_capacity=rig.learning.pool_capacity))
         learner.start(wait=True)
+    memory_locked = False
+    if not opts.lockstep:  # threads started from here on inherit it (the loop raises its own)
+        from controller.realtime import helper_priority, prepare_process
+
+        helper_priority()
+        memory_locked = prepare_process()  # the slow, process-wide part, before bring-up
     bus = open_bus_from_url(opts.bus, rig.bus.bitrate) if opts.bus else open_bus_from_rig(rig.bus)
     client = None
     drives = None
@@ -195,7 +201,7 @@ def run(opts: RunOptions) -> dict[str, Any]:
                            run_log=run_log,
                            stop_after_application_loops=opts.stop_after_application_loops,
                            corrector=corrector)
-        result = _run_loop_thread(loop, opts)
+        result = _run_loop_thread(loop, opts, memory_locked)
     finally:
         if client is not None:
             client.close()
@@ -233,8 +239,9 @@ def _open_can_log(out: Path, opts: RunOptions):
     return CanLog(out / "can.log", channel_name(spec.interface, spec.channel))
 
 
-def _run_loop_thread(loop, opts: RunOptions):
-    """The loop in its own thread; the main thread watches signals and shows the view."""
+def _run_loop_thread(loop, opts: RunOptions, memory_locked: bool = False):
+    """The loop in its own thread; the main thread watches signals and shows the view.
+    ``memory_locked``: mlockall was done already (prepare_process), not again in the loop."""
     from controller.loop_timing import GcPause, realtime_setup
 
     box: dict[str, Any] = {}
@@ -242,7 +249,8 @@ def _run_loop_thread(loop, opts: RunOptions):
     def body() -> None:
         if not opts.lockstep:
             lc = opts.rig.loop
-            realtime_setup(cpu=None if lc.cpu < 0 else lc.cpu, priority=lc.rt_priority)
+            realtime_setup(cpu=None if lc.cpu < 0 else lc.cpu, priority=lc.rt_priority,
+                           lock_memory=not memory_locked)
         with GcPause(min_slack_s=opts.rig.loop.gc_min_slack_ms * 1e-3) as gc_pause:
             loop.gc = None if opts.lockstep else gc_pause
             try:

@@ -10,7 +10,12 @@ Clocks:
   a run is deterministic and as fast as the controller drives it. The tracker emulator answers
   with the frames available at the simulated time.
 * real time (default): a thread steps the rig at 1 kHz against the monotonic clock; SYNC only
-  exchanges targets and positions.
+  exchanges targets and positions. The emulated rig stands for hardware that no process of the
+  lab PC can starve, so in real time the simulator asks for SCHED_FIFO (``--rt-priority``,
+  default :data:`SIM_RT_PRIORITY`, below the control loop's ``loop.rt_priority``) for all its
+  threads (the plant clock, the drives, the tracker, the served bus); where the kernel refuses
+  it says so on stderr and runs at normal priority. Measured on a loaded 2-vCPU VM: without it
+  the simulator's TPDO replies stalled for up to 80 ms and ``tdcr run`` stopped on a lost TPDO.
 
 The drives follow their ``target_counts`` only while operation enabled; otherwise the module
 holds where it is. Prints ``READY bus=URL pty=PATH lockstep=0|1`` on stdout when both are up;
@@ -39,7 +44,10 @@ from simulator.ndi_emulator import NdiEmulator
 from simulator.rig_sim import SimulatedRig
 from simulator.tracker_model import TrackerFrame
 
-__all__ = ["FaultInjector", "SimBridge", "SimProcess", "main", "rig_on_sim"]
+__all__ = ["SIM_RT_PRIORITY", "FaultInjector", "SimBridge", "SimProcess", "main", "rig_on_sim"]
+
+#: SCHED_FIFO priority of a real-time ``tdcr sim`` (the control loop's default is 50)
+SIM_RT_PRIORITY = 40
 
 
 class _LockedFrames:
@@ -195,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="port of the served remote bus (default: any free port)")
     p.add_argument("--lockstep", action="store_true", help="advance time by one cycle per SYNC")
     p.add_argument("--pty-link", help="also make this symlink to the tracker's pty")
+    p.add_argument("--rt-priority", type=int, default=SIM_RT_PRIORITY, metavar="N",
+                   help="real time only: SCHED_FIFO priority of the simulator's threads "
+                        f"(default {SIM_RT_PRIORITY}; 0: normal scheduling)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a rig value for this simulator only, e.g. "
                         "plant.payload_g=50, plant.payload_mode=pulley, plant.tracker.seed=2 "
@@ -202,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rig = load_rig(args.rig, overrides=overrides_from_assignments(args.set))
     sys.setswitchinterval(0.0005)
+    if not args.lockstep and args.rt_priority > 0:
+        _realtime_priority(args.rt_priority)
 
     server = None
     url = args.bus
@@ -247,6 +260,17 @@ def main(argv: list[str] | None = None) -> int:
                 server.shutdown()
     print(f"STOPPED t={sim.t_s:.3f} syncs={bridge.syncs}", file=sys.stderr, flush=True)
     return 0
+
+
+def _realtime_priority(priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for this (main) thread, before any other thread starts: the
+    threads it starts inherit it. A refusal is printed to stderr; the simulator goes on."""
+    from controller.realtime import realtime_setup
+
+    rep = realtime_setup(priority=priority, lock_memory=False, warn=False,
+                         switch_interval_s=None)
+    for msg in rep.problems:
+        print(f"tdcr sim: {msg}", file=sys.stderr, flush=True)
 
 
 class SimProcess(ChildService):
