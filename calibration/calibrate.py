@@ -215,6 +215,11 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
     rig_text = opts.rig_path.read_bytes()
     st = _State()
     wall0 = time.monotonic()
+    if not opts.lockstep:  # as tdcr run does in real time (controller.realtime)
+        from controller.realtime import helper_priority, prepare_process
+
+        helper_priority()  # this thread ticks; it and the threads it starts: SCHED_FIFO 30
+        prepare_process()  # no full collection (GIL held 0.2 s) once the drives are enabled
     bus = (open_bus_from_url(opts.bus, rig.bus.bitrate) if opts.bus
            else open_bus_from_rig(rig.bus))
     drives = client = io = None
@@ -272,6 +277,10 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
                 log.debug("shutdown: %s", exc)
             drives.stop_heartbeat()
         bus.shutdown()
+        if not opts.lockstep:
+            from controller.realtime import normal_priority
+
+            normal_priority()  # the drives are off: training and the bundle need no priority
     if stop.is_set():
         raise CalibrationInterrupted("calibration interrupted")
     training: dict[str, Any] | None = None

@@ -222,6 +222,11 @@ class RigIO:
         box: dict[str, Any] = {}
 
         def work() -> None:
+            from controller.realtime import normal_priority
+
+            # a computation at the ticking thread's SCHED_FIFO priority (tdcr calibrate in real
+            # time) would hold a CPU that the ticks and the master heartbeat need
+            normal_priority()
             try:
                 box["result"] = fn()
             except BaseException as exc:  # handed to the caller's thread

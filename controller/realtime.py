@@ -28,7 +28,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 __all__ = ["GIL_SWITCH_INTERVAL_S", "HELPER_RT_PRIORITY", "MCL_CURRENT", "MCL_FUTURE", "GcPause",
-           "RealtimeReport", "helper_priority", "prepare_process", "realtime_setup"]
+           "RealtimeReport", "helper_priority", "normal_priority", "prepare_process",
+           "realtime_setup"]
 
 #: GIL switch interval of a process that runs a control loop (s); CPython's default is 5 ms
 GIL_SWITCH_INTERVAL_S = 1e-4
@@ -207,6 +208,13 @@ def helper_priority(priority: int = HELPER_RT_PRIORITY, warn: bool = True) -> bo
     if msg and warn:
         log.warning("helper threads: %s", msg.replace("the loop runs", "they run"))
     return msg is None
+
+
+def normal_priority() -> None:
+    """Back to SCHED_OTHER for the calling thread (after :func:`helper_priority`, once the
+    drives are shut down: e.g. before an offline training that would otherwise hold a CPU)."""
+    if hasattr(os, "sched_setscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def prepare_process(lock_memory: bool = True, warn: bool = True) -> bool:

@@ -48,6 +48,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import select
 import threading
 import time
@@ -69,6 +70,7 @@ from firmware_bridge.drive_units import DriveUnits
 from firmware_bridge.emcy import EmcyFrameError, EmcyMessage, parse_emcy
 
 __all__ = [
+    "HEARTBEAT_RT_PRIORITY",
     "MASTER_NODE_ID",
     "DriveStatus",
     "Epos4Drives",
@@ -79,6 +81,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F  #: node id of this master in its heartbeat (COB-ID 0x77F)
+#: SCHED_FIFO priority the master-heartbeat thread asks for (best effort): above the helper
+#: threads and a CPU-bound computation of the caller (which may run SCHED_FIFO as well and, at
+#: an equal priority, would never yield the CPU to it), below the control loop (50)
+HEARTBEAT_RT_PRIORITY = 45
 BOOTUP_TIMEOUT_S = 3.0
 SDO_TIMEOUT_S = 0.5
 NMT_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
@@ -243,6 +249,11 @@ class Epos4Drives:
         gap = self.heartbeat_backup_s
         frame = self.frames.heartbeat
         stop = self._hb_stop
+        if hasattr(os, "sched_setscheduler"):
+            try:  # this thread only; refused without the privilege: normal priority
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HEARTBEAT_RT_PRIORITY))
+            except OSError as exc:
+                log.debug("master heartbeat thread at normal priority: %s", exc)
         while not stop.is_set():
             now = time.monotonic()
             wait = self._hb_sent_at + gap - now

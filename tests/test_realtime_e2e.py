@@ -1,0 +1,92 @@
+"""End to end in real time: ``tdcr calibrate`` and a short learning ``tdcr run`` against a
+real-time ``tdcr sim`` (no ``--lockstep``: the emulated drives' heartbeat consumer and the
+plant run on the wall clock, as on the lab rig).
+
+Every process is started by the test on 127.0.0.1 and stopped at its end. The tests assert
+behaviour (it completes, no safety stop, learning happened, the summary is written), never
+timing figures: the machine is shared and noisy (``benchmarks.loop`` measures speed).
+
+To keep the wall time small the rig file is the shipped one with quicker calibration moves
+(``calibration.move_speed_mm_s`` 20, ``release_mm`` 1, ``registration_directions`` 4) and
+4 s trajectory loops; ``drives.tpdo_timeout_cycles`` 15 and ``drives.heartbeat_timeout_cycles``
+25, as the README recommends for the emulated rig (its replies come from a process of this
+machine's scheduler: TPDOs up to 38 ms late were measured on a loaded 2-vCPU VM, beyond the
+hardware defaults of 20 ms and 40 ms past the heartbeat period).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from _sim import child_env
+
+from controller.rig_config import default_rig_path
+from simulator.sim_process import SimProcess
+
+pytestmark = [pytest.mark.realtime, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK = {"move_speed_mm_s": "20.0", "release_mm": "1.0", "registration_directions": "4",
+         "tpdo_timeout_cycles": "15", "heartbeat_timeout_cycles": "25"}
+
+
+def _quick_rig(path: Path) -> Path:
+    text = default_rig_path().read_text()
+    for key, value in QUICK.items():
+        text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {value}", text)
+        assert n == 1, key
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def rt_bundle(tmp_path_factory) -> dict:
+    """``tdcr calibrate`` (zeroing and registration) against a real-time ``tdcr sim``."""
+    cwd = tmp_path_factory.mktemp("rt")
+    rig_path = _quick_rig(cwd / "rig.toml")
+    with SimProcess("--rig", str(rig_path)) as sp:
+        proc = subprocess.run(
+            [sys.executable, "-m", "controller.cli", "calibrate", "--rig", str(rig_path),
+             "--bus", sp.bus, "--tracker-port", sp.pty, "--no-progress", "--skip-collection",
+             "--train", "none", "--out", str(cwd / "calibrations")],
+            cwd=cwd, env=child_env(), capture_output=True, text=True, timeout=180)
+    return {"proc": proc, "cwd": cwd, "rig_path": rig_path}
+
+
+def test_calibrate_completes_in_real_time(rt_bundle):
+    proc = rt_bundle["proc"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "0x8130" not in proc.stderr and "safe state" not in proc.stderr
+    bundle = Path(json.loads(proc.stdout[proc.stdout.index("{"):])["bundle"])
+    summary = json.loads((bundle / "summary.json").read_text())
+    assert summary["lockstep"] is False
+    assert summary["registration_residual_rms_mm"] < 0.5
+    assert (bundle / "calibration.json").is_file()
+
+
+def test_learning_run_completes_in_real_time(rt_bundle, tmp_path):
+    assert rt_bundle["proc"].returncode == 0, "the calibration failed (see the test above)"
+    cwd, rig_path = rt_bundle["cwd"], rt_bundle["rig_path"]
+    calibration = cwd / "calibrations" / "current" / "calibration.json"
+    out = tmp_path / "run"
+    with SimProcess("--rig", str(rig_path)) as sp:
+        proc = subprocess.run(
+            [sys.executable, "-m", "controller.cli", "run", "--rig", str(rig_path),
+             "--calibration", str(calibration), "--trajectory", "circle", "--loops", "2",
+             "--loop-period-s", "4", "--bus", sp.bus, "--tracker-port", sp.pty, "--quiet",
+             "--out", str(out)],
+            cwd=cwd, env=child_env(), capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["lockstep"] is False
+    assert summary["stop"]["reason"] == "RUN_COMPLETE", summary["stop"]
+    assert len(summary["loops"]) == 2
+    # learning happened: the learner's update of the first loop's pool was adopted
+    assert summary["weights_versions"] and summary["weights_versions"][0]["version"] >= 1
+    assert summary["learner_restarts"] == 0
+    assert "0x8130" not in proc.stderr
