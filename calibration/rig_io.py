@@ -222,11 +222,11 @@ class RigIO:
         box: dict[str, Any] = {}
 
         def work() -> None:
-            from controller.realtime import normal_priority
+            from controller.realtime import compute_priority
 
-            # a computation at the ticking thread's SCHED_FIFO priority (tdcr calibrate in real
-            # time) would hold a CPU that the ticks and the master heartbeat need
-            normal_priority()
+            # below the ticking thread and the master heartbeat, never preempted by other
+            # processes while it holds the GIL they need (see compute_priority)
+            compute_priority()
             try:
                 box["result"] = fn()
             except BaseException as exc:  # handed to the caller's thread

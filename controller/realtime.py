@@ -28,12 +28,15 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 __all__ = ["GIL_SWITCH_INTERVAL_S", "HELPER_RT_PRIORITY", "MCL_CURRENT", "MCL_FUTURE", "GcPause",
-           "RealtimeReport", "helper_priority", "normal_priority", "prepare_process",
+           "RealtimeReport", "compute_priority", "helper_priority", "normal_priority",
+           "prepare_process",
            "realtime_setup"]
 
 #: GIL switch interval of a process that runs a control loop (s); CPython's default is 5 ms
 GIL_SWITCH_INTERVAL_S = 1e-4
 
+#: SCHED_FIFO priority of a computation beside the ticking thread (compute_priority)
+COMPUTE_RT_PRIORITY = 20
 #: SCHED_FIFO priority of the controller's other threads in real time (helper_priority): below
 #: a real-time tdcr sim (40) and the loop (loop.rt_priority, 50)
 HELPER_RT_PRIORITY = 30
@@ -210,6 +213,21 @@ def helper_priority(priority: int = HELPER_RT_PRIORITY, warn: bool = True) -> bo
     return msg is None
 
 
+def compute_priority() -> None:
+    """For a computation thread started by a SCHED_FIFO thread that keeps ticking beside it
+    (``RigIO.run_while_holding``): SCHED_FIFO at :data:`COMPUTE_RT_PRIORITY`, below the ticking
+    thread (30) and the master heartbeat (45). At normal priority it would be preempted by any
+    other process while holding the GIL, and the ticks and the heartbeat wait for the GIL as
+    long (measured: 331 ms without a master heartbeat during the registration fit on a loaded
+    2-vCPU VM, EMCY 0x8130). Nothing is changed when the caller is not SCHED_FIFO."""
+    if not hasattr(os, "sched_setscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(COMPUTE_RT_PRIORITY))
+    except OSError as exc:  # pragma: no cover - lowering a FIFO priority is allowed
+        log.debug("compute thread priority: %s", exc)
+
+
 def normal_priority() -> None:
     """Back to SCHED_OTHER for the calling thread (after :func:`helper_priority`, once the
     drives are shut down: e.g. before an offline training that would otherwise hold a CPU)."""
@@ -219,7 +237,8 @@ def normal_priority() -> None:
 
 def prepare_process(lock_memory: bool = True, warn: bool = True) -> bool:
     """Do the process-wide slow parts of the real-time set-up now, before the drives are brought
-    up: a full garbage collection then ``gc.freeze`` (so that :class:`GcPause` later only scans
+    up: the GIL switch interval (:data:`GIL_SWITCH_INTERVAL_S`), a full garbage collection then
+    ``gc.freeze`` (so that :class:`GcPause` later only scans
     what is new), and ``mlockall`` (when ``lock_memory``). Returns True when memory is locked.
 
     Why before: both hold the process for long (measured on this machine kind with the model
@@ -227,6 +246,7 @@ def prepare_process(lock_memory: bool = True, warn: bool = True) -> bool:
     locked), and after bring-up no thread of the process, the master heartbeat's included, may
     pause that long (the drives' heartbeat consumer times out after 0.3 s).
     """
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # a waiting thread gets the GIL in 0.1 ms
     gc.collect()
     gc.freeze()
     if not lock_memory:

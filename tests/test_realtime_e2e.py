@@ -7,7 +7,7 @@ behaviour (it completes, no safety stop, learning happened, the summary is writt
 timing figures: the machine is shared and noisy (``benchmarks.loop`` measures speed).
 
 To keep the wall time small the rig file is the shipped one with quicker calibration moves
-(``calibration.move_speed_mm_s`` 20, ``release_mm`` 1, ``registration_directions`` 4) and
+(``calibration.move_speed_mm_s`` 10, ``release_mm`` 1, ``registration_directions`` 4) and
 4 s trajectory loops; ``drives.tpdo_timeout_cycles`` 15 and ``drives.heartbeat_timeout_cycles``
 25, as the README recommends for the emulated rig (its replies come from a process of this
 machine's scheduler: TPDOs up to 38 ms late were measured on a loaded 2-vCPU VM, beyond the
@@ -20,6 +20,7 @@ import json
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -31,8 +32,35 @@ from simulator.sim_process import SimProcess
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
-QUICK = {"move_speed_mm_s": "20.0", "release_mm": "1.0", "registration_directions": "4",
+QUICK = {"move_speed_mm_s": "10.0", "release_mm": "1.0", "registration_directions": "4",
          "tpdo_timeout_cycles": "15", "heartbeat_timeout_cycles": "25"}
+#: above this share of hypervisor steal (the VM's vCPUs not running at all) real time cannot be
+#: tested here: the emulated rig's replies then stall for 90-130 ms (measured at 25-36 %)
+MAX_STEAL = 0.10
+
+
+def _steal_fraction(seconds: float = 1.0) -> float:
+    """Share of CPU time the hypervisor took from this VM over ``seconds`` (/proc/stat)."""
+    def read() -> list[int]:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+
+    a = read()
+    time.sleep(seconds)
+    b = read()
+    d = [y - x for x, y in zip(a, b, strict=True)]
+    total = sum(d[:8])
+    return d[7] / total if total > 0 and len(d) > 7 else 0.0
+
+
+def _skip_while_stolen() -> None:
+    """Skip, visibly, while the hypervisor steals more than MAX_STEAL of the CPU time."""
+    if not Path("/proc/stat").exists():
+        return
+    steal = _steal_fraction()
+    if steal > MAX_STEAL:
+        pytest.skip(f"hypervisor steal {100 * steal:.0f} % > {100 * MAX_STEAL:.0f} %: this VM's "
+                    "vCPUs are not running enough for a real-time test")
 
 
 def _quick_rig(path: Path) -> Path:
@@ -47,6 +75,7 @@ def _quick_rig(path: Path) -> Path:
 @pytest.fixture(scope="module")
 def rt_bundle(tmp_path_factory) -> dict:
     """``tdcr calibrate`` (zeroing and registration) against a real-time ``tdcr sim``."""
+    _skip_while_stolen()
     cwd = tmp_path_factory.mktemp("rt")
     rig_path = _quick_rig(cwd / "rig.toml")
     with SimProcess("--rig", str(rig_path)) as sp:
@@ -71,6 +100,7 @@ def test_calibrate_completes_in_real_time(rt_bundle):
 
 def test_learning_run_completes_in_real_time(rt_bundle, tmp_path):
     assert rt_bundle["proc"].returncode == 0, "the calibration failed (see the test above)"
+    _skip_while_stolen()
     cwd, rig_path = rt_bundle["cwd"], rt_bundle["rig_path"]
     calibration = cwd / "calibrations" / "current" / "calibration.json"
     out = tmp_path / "run"
