@@ -40,8 +40,9 @@ from controller.rig_config import RigConfig, load_rig
 from controller.trajectories import make_trajectory
 from simulator.plant import Plant
 
-__all__ = ["BEFORE_SPEC", "PAPER_TABLE2", "PAYLOADS", "PROPOSED_LEARNING", "ReplicaResult",
-           "loops_to", "main", "proposed_rig", "run_replica"]
+__all__ = ["BEFORE_SPEC", "LAST_LOOP_RATIO_REFERENCE", "PAPER_TABLE2", "PAYLOADS",
+           "PROPOSED_LEARNING", "ReplicaResult", "loops_to", "main", "proposed_rig",
+           "proposed_vs_before", "run_replica"]
 
 #: Duan et al. 2025, Table 2 (CCMINN, free space): first and last loop RMVDPE (%)
 PAPER_TABLE2 = {
@@ -60,6 +61,10 @@ PROPOSED_LEARNING = {"ftrl_alpha": 1e-3, "ftrl_beta": 0.0, "ftrl_initial_accum":
 #: refinement)
 BEFORE_SPEC = {"average_share": 0.0, "momentum": 0.0, "fresh_accumulator": False,
                "refine_iterations": 0}
+#: proposed / before RMVDPE of the last loop (loop 6) on the circle, free space, seed 0, where
+#: the comparison was first measured (and asserted by a test, until issue 16: the figure moves
+#: with the CPU's code paths, docs/models.md "Reproducibility across CPUs"): "25 % better"
+LAST_LOOP_RATIO_REFERENCE = 0.75
 #: payload cases: (grams, mode); mode as rig.plant.payload_mode
 PAYLOADS = ((0.0, "hanging"), (50.0, "hanging"), (50.0, "pulley"))
 #: per-axis tracker noise of the replica's measured tip (mm): half the simulated tracker's
@@ -192,6 +197,45 @@ def _case_row(r: ReplicaResult, learning: str, s_mm: float) -> str:
             + " ".join(f"{v:.2f}" for v in r.rmvdpe_pct))
 
 
+def proposed_vs_before(results: Sequence[tuple[str, ReplicaResult]]) -> list[dict[str, object]]:
+    """The proposed update beside the update as it was, case by case (same trajectory, payload
+    and seed): last loop's RMVDPE (%) of both and their ratio, switch loops, application RMVDPE;
+    only cases run with both settings."""
+    before = {(r.trajectory, r.payload_g, r.payload_mode, r.seed): r
+              for name, r in results if name == "before"}
+    rows: list[dict[str, object]] = []
+    for name, r in results:
+        b = before.get((r.trajectory, r.payload_g, r.payload_mode, r.seed))
+        if name != "proposed" or b is None:
+            continue
+        rows.append({"trajectory": r.trajectory, "payload_g": r.payload_g,
+                     "payload_mode": r.payload_mode, "seed": r.seed,
+                     "last_loop": len(r.rmvdpe_pct),
+                     "before_last_pct": b.rmvdpe_pct[-1], "proposed_last_pct": r.rmvdpe_pct[-1],
+                     "last_ratio": r.rmvdpe_pct[-1] / b.rmvdpe_pct[-1],
+                     "before_switch_loop": b.switch_loop, "proposed_switch_loop": r.switch_loop,
+                     "before_application_pct": b.application_pct,
+                     "proposed_application_pct": r.application_pct})
+    return rows
+
+
+def _print_comparison(rows: Sequence[dict[str, object]]) -> None:
+    print(f"proposed vs before (same case and seed); reference: last loop proposed / before "
+          f"<= {LAST_LOOP_RATIO_REFERENCE:g} (circle, free, seed 0, 6 loops, where it was "
+          "first measured)")
+    print(f"{'trajectory':10} {'load':>5} {'mode':>7} {'seed':>4} {'loop':>4} {'before':>7} "
+          f"{'propsd':>7} {'ratio':>6} {'ref':>5} {'switch b/p':>10} {'app b/p':>11}")
+    for c in rows:
+        switch = "/".join("-" if v is None else str(v)
+                          for v in (c["before_switch_loop"], c["proposed_switch_loop"]))
+        app = "/".join(_fmt(v) for v in (c["before_application_pct"],  # type: ignore[arg-type]
+                                         c["proposed_application_pct"]))
+        print(f"{c['trajectory']:10} {c['payload_g']:4.0f}g {c['payload_mode']:>7} "
+              f"{c['seed']:4d} {c['last_loop']:4d} {c['before_last_pct']:7.3f} "
+              f"{c['proposed_last_pct']:7.3f} {c['last_ratio']:6.3f} "
+              f"{LAST_LOOP_RATIO_REFERENCE:5.2f} {switch:>10} {app:>11}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the cases, print a table beside the paper's Table 2, write JSON."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks.online_replica", description=__doc__,
@@ -253,6 +297,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{sm['worst_switch_loop']}, mean application RMVDPE {_fmt(app)} % = "
                   f"{_fmt(app, base.robot.length_mm / 100.0)} mm (goal <= 0.5 % = 1.0 mm, "
                   "switch <= 5)")
+    comparison = proposed_vs_before(results)
+    if comparison:
+        _print_comparison(comparison)
     out = {
         "benchmark": "online_replica",
         "loops": args.loops,
@@ -265,6 +312,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "before_spec": BEFORE_SPEC,
         "paper_table2": PAPER_TABLE2,
         "summary": summary,
+        "last_loop_ratio_reference": LAST_LOOP_RATIO_REFERENCE,
+        "proposed_vs_before": comparison,
         "cases": [{"learning": name, "trajectory": r.trajectory, "payload_g": r.payload_g,
                    "payload_mode": r.payload_mode, "released_target": r.released_target,
                    "seed": r.seed, "rmvdpe_pct": r.rmvdpe_pct, "accepted": r.accepted,
