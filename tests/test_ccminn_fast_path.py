@@ -39,6 +39,7 @@ def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.double() - b.double()).abs().max() / b.double().abs().max())
 
 
+@pytest.mark.learned
 @pytest.mark.parametrize("seed,scale", [(0, 1.0), (1, 3.0), (2, 0.3)])
 def test_fast_path_equals_general_path(seed, scale):
     m = _model(seed, scale)

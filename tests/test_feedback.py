@@ -62,6 +62,7 @@ def _run(c: FeedbackCorrector, desired: np.ndarray, tip0: np.ndarray, ticks: int
     return out
 
 
+@pytest.mark.learned
 def test_error_decays_at_the_gain_and_pairs_stay_antagonistic():
     c, fkm = _corrector(gain_per_s=8.0, max_correction_mm=5.0, max_rate_mm_s=50.0,
                         damping=0.5, jacobian_every_n_ticks=10)

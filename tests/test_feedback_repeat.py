@@ -140,6 +140,7 @@ def _closed_loop(loops: int, repeat: bool, monkeypatch, error_gain: float = 0.3,
     return [float(np.mean(e)) for e in corner_err], dls, c
 
 
+@pytest.mark.learned
 def test_the_memory_removes_the_repeating_error_feedback_leaves(monkeypatch):
     cfg = {"gain_per_s": 8.0, "max_correction_mm": 2.0, "max_rate_mm_s": 3.0}
     fb_only, _, c0 = _closed_loop(4, False, monkeypatch, **cfg)

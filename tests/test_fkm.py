@@ -14,6 +14,8 @@ from controller.models.fkm import (
     mean_errors,
 )
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 S, D = 200.0, 8.0
 
 

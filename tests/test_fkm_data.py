@@ -44,6 +44,7 @@ def test_pairs_recover_cable_lengths_and_tips(tmp_path):
                                atol=1e-3)
 
 
+@pytest.mark.learned
 def test_fit_from_run_log_learns_the_map(tmp_path):
     _write_log(tmp_path / "run_log.csv", 600, seed=1)
     m = fit_fkm_from_run_log(tmp_path / "run_log.csv", S, ZERO, hidden=16, epochs=40, every=1)

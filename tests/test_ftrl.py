@@ -7,6 +7,8 @@ import pytest
 
 from controller.ftrl import FtrlParams, FtrlProximal
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 
 def tf_apply_ftrl(var, accum, linear, grad, lr, l1, l2, lr_power):
     """Direct transcription of TF's ApplyFtrl<CPUDevice> (training_ops.cc), one step."""

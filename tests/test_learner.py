@@ -52,6 +52,7 @@ def submit_and_adopt(handle: LearnerHandle, live, *pool) -> int | None:
     return handle.poll_new_weights(into)
 
 
+@pytest.mark.learned
 def test_pools_reduce_the_loss_and_versions_arrive(setup) -> None:
     handle, live = setup
     tips, lengths = distorted_cc_pool(100)

@@ -17,6 +17,8 @@ from controller.online_training import antagonist_targets, pulled_errors_mm
 from controller.run_log import COLUMNS
 from controller.weights import save_weights
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 N_POINTS = 10
 PERIOD_S = 1.0
 TICK_S = 0.01

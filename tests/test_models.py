@@ -105,6 +105,7 @@ def test_cc_inspiration_layer_is_eq7_on_cc_data():
     np.testing.assert_allclose((gamma3 - 1).numpy(), 2 * (gamma - 1).numpy(), rtol=0.02)
 
 
+@pytest.mark.learned
 def test_ccminn_with_cc_identity_weights_reproduces_eq7():
     tip, lengths = _cc_data()
     m = CCMINN(S, D)
@@ -190,6 +191,7 @@ def test_mape_is_eq10():
     assert float(mape(pred, true)) == pytest.approx(100.0 * (1 / 100 + 2 / 200) / 2)
 
 
+@pytest.mark.learned
 def test_training_reduces_mape_and_is_seeded(rig):
     data = cc_pretraining_set(rig, n=100, seed=1)
     cfg = TrainConfig(epochs=3, batch_size=10, lr=3e-3, seed=0)
@@ -203,6 +205,7 @@ def test_training_reduces_mape_and_is_seeded(rig):
     assert runs[0].train_loss == runs[1].train_loss  # fixed seeds: identical runs
 
 
+@pytest.mark.learned
 def test_cc_pretraining_brings_fnn_near_cc(rig):
     m = FNN(S, D, seed=0)
     data = cc_pretraining_set(rig, n=100, seed=0)

@@ -19,6 +19,8 @@ from benchmarks.online_replica import (
 )
 from controller.rig_config import load_rig
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 SWITCH_PCT = 0.9  # the monitor's threshold - band on the default rig
 GOAL_PCT = 0.5  # the application RMVDPE goal (the benchmark's summary: 0.5 % = 1.0 mm)
 

@@ -12,6 +12,8 @@ from controller.ftrl import FtrlParams
 from controller.models import make_inverse_model
 from controller.online_training import Trainer, TrainerSpec, mape, validate_candidate
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 
 @pytest.fixture(scope="module")
 def pretrained(rig) -> np.ndarray:

@@ -14,6 +14,8 @@ from controller.models import make_inverse_model
 from controller.online_training import Trainer, TrainerSpec, antagonist_targets, mape
 from controller.rig_config import RigConfigError, load_rig
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 S = 200.0
 
 

@@ -78,6 +78,7 @@ def test_exact_data_recovers_the_transform_offset_and_lag():
     assert np.allclose(reg.tip_in_base(pos[0], quat[0]), tip, atol=0.05)
 
 
+@pytest.mark.learned
 def test_noise_with_averaging_meets_the_goals():
     for seed in (1, 2):
         reg = fit_registration(_poses(noise=0.25, seed=seed), S, marker_axial_mm=OFFSET[2])

@@ -89,6 +89,7 @@ def test_same_as_filterpy_six_state(rig, plain):
     assert (f.manoeuvres, f.jumps, f.gated) == (0, 0, 0)
 
 
+@pytest.mark.learned
 def test_noise_reduced(rig):
     _, err, raw = run_circle(rig)
     rms_f = float(np.sqrt((err**2).mean()))
@@ -96,6 +97,7 @@ def test_noise_reduced(rig):
     assert rms_f < 0.85 * rms_raw, (rms_f, rms_raw)
 
 
+@pytest.mark.learned
 def test_lag_bounded_and_smaller_than_last_raw_frame(rig):
     """A ramp at 20 mm/s: the estimate at now has no lag; the newest raw frame is one
     latency-plus-age behind."""

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from benchmarks import tip_filter
+
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
 
 
 def test_benchmark_writes_json_and_adaptive_beats_current_at_corners(tmp_path, capsys):

@@ -15,6 +15,8 @@ from controller.tip_filter import (
 )
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 
+pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
+
 RATE = 60.0
 N0 = 4_000_000
 SIDE_MM, SPEED_MM_S = 100.0, 48.0  # the rectangle's tip speed in 10 s loops

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 import torch
 
 from calibration.datasets import CCPlant, record_trajectories
@@ -13,6 +14,7 @@ from controller.models import CCMINN
 from controller.weights import load_weights
 
 
+@pytest.mark.learned
 def test_cli_trains_and_writes_loadable_weights(tmp_path, rig, capsys):
     s, D = rig.robot.length_mm, rig.robot.tendon_radius_mm
     ang = np.linspace(0, 2 * np.pi, 80, endpoint=False)
@@ -40,6 +42,7 @@ def test_schedule_is_warm_then_cosine():
     assert abs(cfg.lr_at(99) - 1e-4) < 1e-12
 
 
+@pytest.mark.learned
 def test_fine_sampling_resolves_early_epochs_without_changing_training(rig):
     from calibration.datasets import cc_pretraining_set
     from calibration.train import train

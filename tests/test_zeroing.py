@@ -27,6 +27,7 @@ def _sweep(taut: float, *, slope: float = 20.5, no_load: float = 20.0, noise: fl
     return q, np.round(i)
 
 
+@pytest.mark.learned
 @pytest.mark.parametrize("taut", [-0.3, 0.0, 0.8, 1.2])
 def test_quantised_current_gives_the_taut_point_to_a_hundredth_of_a_mm(taut):
     q, i = _sweep(taut)
@@ -37,6 +38,7 @@ def test_quantised_current_gives_the_taut_point_to_a_hundredth_of_a_mm(taut):
     assert fit.points >= 10
 
 
+@pytest.mark.learned
 def test_noisy_current_still_within_the_goal():
     # the drives report an averaged current; a third of a mA of noise on top of the quantum
     errs = [fit_taut_point(*_sweep(0.5, noise=0.3, seed=s)).taut_mm - 0.5 for s in range(10)]
