@@ -27,9 +27,10 @@ from numba import njit
 
 __all__ = ["ccminn_mape_grad", "ccminn_sq_grad", "fit_full_batch", "refine_lbfgs", "warm_up"]
 
-#: fast-math flags without "no NaN / no inf": a non-finite candidate must stay non-finite so
-#: that validation refuses it
-_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+# No fast-math: with it (nsz, arcp, contract, afn, reassoc) LLVM vectorises and fuses by the
+# CPU the kernels are compiled for, so the same update gave different weights on another CPU
+# (NUMBA_CPU_NAME=generic); without it the kernels' own arithmetic is the same on every x86-64,
+# and one update costs the same CPU time (docs/models.md, "Reproducibility across CPUs").
 
 
 @njit(cache=True)
@@ -48,7 +49,7 @@ def _offsets(H: int) -> tuple[int, int, int, int, int, int, int, int, int, int, 
             o_o2b + 4)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def _loss_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray, s: float,
                grad: np.ndarray, squared: bool) -> float:
     """Forward of CCMINN weights ``w`` on the pool and backward of its loss into ``grad``:
@@ -101,7 +102,7 @@ def _loss_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarra
     return loss
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray,
                      s: float, grad: np.ndarray) -> float:
     """MAPE (%) of CCMINN weights ``w`` (flat, float64) on inputs X (n, 4) = [-x, -y, x, y] / s,
@@ -111,7 +112,7 @@ def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.
     return _loss_grad(w, H, X, k, y, s, grad, False)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def ccminn_sq_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray,
                    s: float, grad: np.ndarray) -> float:
     """Mean squared cable length error (mm^2) of CCMINN weights ``w`` on the pool (arguments as
@@ -119,7 +120,7 @@ def ccminn_sq_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.nd
     return _loss_grad(w, H, X, k, y, s, grad, True)
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def fit_full_batch(w: np.ndarray, accum: np.ndarray, linear: np.ndarray, H: int,
                    X: np.ndarray, k: np.ndarray, y: np.ndarray, s: float, steps: int,
                    momentum: float, avg_start: int, alpha: float, l1: float, l2_eff: float,
@@ -167,7 +168,7 @@ def fit_full_batch(w: np.ndarray, accum: np.ndarray, linear: np.ndarray, H: int,
     return count
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def refine_lbfgs(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray, s: float,
                  iterations: int, history: int) -> int:
     """Up to ``iterations`` L-BFGS iterations on the pool's mean squared length error, w in place.

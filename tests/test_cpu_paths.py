@@ -7,8 +7,8 @@ Each switch moved figures of the learned tests on this machine kind (AMD EPYC, A
 - ``MKL_CBWR=COMPATIBLE``: torch's MKL in its reproducible mode (the online replica's RMVDPE);
 - ``ATEN_CPU_CAPABILITY=default``: torch's own kernels without AVX2/AVX-512 (the replica, the
   offline training's losses);
-- ``NUMBA_CPU_NAME=generic``: the learner's compiled kernels (controller.ccminn_fit) for a
-  generic x86-64 (the L-BFGS refinement's loss: 0.00181 -> 0.00201);
+- ``NUMBA_CPU_NAME=generic``: numba's kernels for a generic x86-64 (with fast-math, which the
+  learner's kernels no longer use, the L-BFGS refinement's loss: 0.00181 -> 0.00201);
 - ``OPENBLAS_CORETYPE=Prescott``: numpy's and scipy's OpenBLAS (which the kernels' matrix
   products call) on its SSE3 kernels (the same loss: 0.00181 -> 0.00139).
 
@@ -34,7 +34,8 @@ GENERIC_CPU_ENV = {
     "ATEN_CPU_CAPABILITY": "default",
     "NUMBA_CPU_NAME": "generic",
     "OPENBLAS_CORETYPE": "Prescott",
-    # one thread each: no spinning worker threads beside the suite (these moved no figure)
+    # one thread each, as on a one-core machine: no spinning worker threads beside the suite;
+    # OpenBLAS's thread count moved the released-tendon replica's figures (encoder targets)
     "OMP_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",

@@ -91,7 +91,9 @@ def test_update_trains_towards_the_chosen_targets(rig, target) -> None:
 def test_antagonist_targets_make_online_learning_reach_one_percent() -> None:
     """Replica of tdcr run's learning on the plant (circle, rig defaults): with the released
     tendons trained towards their partners' mirror the RMVDPE falls below 1 % within six loops;
-    with their encoder readings it does not (it stalls near 3 %)."""
+    with their encoder readings it does not (it stays above 7 %). Measured on the CPU paths of
+    tests/test_cpu_paths.py: below 1 % from loop 4 or 5, loops 5-6 at 0.18-0.43 %; the
+    encoder targets' loops at 7-20 %."""
     rig = load_rig()
     mirror = run_replica(rig, "circle", loops=6, released_target="antagonist")
     encoder = run_replica(rig, "circle", loops=6, released_target="encoder")
