@@ -18,7 +18,11 @@ loops are the open-loop application run. ``--learning proposed`` runs the learni
 measured in docs/controller.md (:data:`PROPOSED_LEARNING`) instead of the rig file's.
 
     python -m benchmarks.online_replica --json PATH [--loops 8] [--seeds 3] [--quick]
-        [--learning rig|proposed|both]
+        [--learning rig|proposed|both] [--refine-iterations N]
+
+With both settings it prints "proposed vs before" case by case (last loop, ratio, switch loops,
+application RMVDPE) beside :data:`LAST_LOOP_RATIO_REFERENCE`; the reference's case is
+``--quick --loops 6 --refine-iterations 0``.
 """
 
 from __future__ import annotations
@@ -61,9 +65,10 @@ PROPOSED_LEARNING = {"ftrl_alpha": 1e-3, "ftrl_beta": 0.0, "ftrl_initial_accum":
 #: refinement)
 BEFORE_SPEC = {"average_share": 0.0, "momentum": 0.0, "fresh_accumulator": False,
                "refine_iterations": 0}
-#: proposed / before RMVDPE of the last loop (loop 6) on the circle, free space, seed 0, where
-#: the comparison was first measured (and asserted by a test, until issue 16: the figure moves
-#: with the CPU's code paths, docs/models.md "Reproducibility across CPUs"): "25 % better"
+#: proposed / before RMVDPE of the last loop (loop 6) on the circle, free space, seed 0, FTRL
+#: alone (``--refine-iterations 0``), where the comparison was first measured (and asserted by a
+#: test, until issue 16: the figure moves with the CPU's code paths, docs/models.md
+#: "Reproducibility across CPUs"): "25 % better"
 LAST_LOOP_RATIO_REFERENCE = 0.75
 #: payload cases: (grams, mode); mode as rig.plant.payload_mode
 PAYLOADS = ((0.0, "hanging"), (50.0, "hanging"), (50.0, "pulley"))
@@ -219,10 +224,11 @@ def proposed_vs_before(results: Sequence[tuple[str, ReplicaResult]]) -> list[dic
     return rows
 
 
-def _print_comparison(rows: Sequence[dict[str, object]]) -> None:
-    print(f"proposed vs before (same case and seed); reference: last loop proposed / before "
-          f"<= {LAST_LOOP_RATIO_REFERENCE:g} (circle, free, seed 0, 6 loops, where it was "
-          "first measured)")
+def _print_comparison(rows: Sequence[dict[str, object]], refine: int | None) -> None:
+    how = "the rig file's" if refine is None else str(refine)
+    print(f"proposed vs before (same case and seed; proposed with {how} L-BFGS iterations); "
+          f"reference: last loop proposed / before <= {LAST_LOOP_RATIO_REFERENCE:g} (circle, "
+          "free, seed 0, 6 loops, FTRL alone, where it was first measured)")
     print(f"{'trajectory':10} {'load':>5} {'mode':>7} {'seed':>4} {'loop':>4} {'before':>7} "
           f"{'propsd':>7} {'ratio':>6} {'ref':>5} {'switch b/p':>10} {'app b/p':>11}")
     for c in rows:
@@ -248,6 +254,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="before: the rig file's learning values with BEFORE_SPEC; rig: the rig "
                          "file's values with TrainerSpec's defaults; proposed: "
                          "PROPOSED_LEARNING; both: before and proposed")
+    ap.add_argument("--refine-iterations", type=int, default=None,
+                    help="L-BFGS iterations after the FTRL steps of the rig and proposed "
+                         "settings (default: the rig file's; 0: FTRL alone, as the reference "
+                         "ratio was measured; before: always 0)")
     ap.add_argument("--freeze-below", type=float, default=None,
                     help="freeze after the first loop below this RMVDPE %% (default: the "
                          "monitor's threshold - band)")
@@ -259,6 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     trajs = ("circle",) if args.quick else ("circle", "rectangle", "triangle")
     payloads = PAYLOADS[:1] if args.quick else PAYLOADS
     settings = ("before", "proposed") if args.learning == "both" else (args.learning,)
+    refine = {} if args.refine_iterations is None else \
+        {"refine_iterations": args.refine_iterations}
     results: list[tuple[str, ReplicaResult]] = []
     print(f"RMVDPE %; model frozen after the first loop below {freeze:g} % (the switch); "
           "app = mean of the frozen loops; app mm = MVDPE")
@@ -271,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name in settings:
                 rig = proposed_rig(rig0) if name == "proposed" else rig0
                 for seed in range(args.seeds):
-                    over = BEFORE_SPEC if name == "before" else {}
+                    over = BEFORE_SPEC if name == "before" else refine
                     r = run_replica(rig, traj, args.loops, seed=seed, freeze_below_pct=freeze,
                                     **over)
                     results.append((name, r))
@@ -299,7 +311,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   "switch <= 5)")
     comparison = proposed_vs_before(results)
     if comparison:
-        _print_comparison(comparison)
+        _print_comparison(comparison, args.refine_iterations)
     out = {
         "benchmark": "online_replica",
         "loops": args.loops,
@@ -313,6 +325,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "paper_table2": PAPER_TABLE2,
         "summary": summary,
         "last_loop_ratio_reference": LAST_LOOP_RATIO_REFERENCE,
+        "refine_iterations": args.refine_iterations,
         "proposed_vs_before": comparison,
         "cases": [{"learning": name, "trajectory": r.trajectory, "payload_g": r.payload_g,
                    "payload_mode": r.payload_mode, "released_target": r.released_target,

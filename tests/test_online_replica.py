@@ -66,7 +66,8 @@ def test_benchmark_prints_proposed_beside_before(tmp_path, capsys) -> None:
     out = tmp_path / "replica.json"
     threads = torch.get_num_threads()
     try:
-        assert main(["--json", str(out), "--quick", "--loops", "2"]) == 0
+        assert main(["--json", str(out), "--quick", "--loops", "2",
+                     "--refine-iterations", "0"]) == 0
     finally:
         torch.set_num_threads(threads)  # the benchmark runs torch on one thread
     doc = json.loads(out.read_text())
@@ -77,6 +78,7 @@ def test_benchmark_prints_proposed_beside_before(tmp_path, capsys) -> None:
     assert row["proposed_last_pct"] == cases["proposed"]["rmvdpe_pct"][-1]
     assert row["last_ratio"] == pytest.approx(row["proposed_last_pct"] / row["before_last_pct"])
     assert doc["last_loop_ratio_reference"] == LAST_LOOP_RATIO_REFERENCE
+    assert doc["refine_iterations"] == 0 and cases["proposed"]["accepted"]
     text = capsys.readouterr().out
     assert "proposed vs before" in text and f"{row['last_ratio']:6.3f}" in text
 
