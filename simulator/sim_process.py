@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import gc
 import math
 import os
 import signal
@@ -213,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rig = load_rig(args.rig, overrides=overrides_from_assignments(args.set))
     sys.setswitchinterval(0.0005)
+    gc.disable()  # until everything is built: then freeze it (below)
     if not args.lockstep and args.rt_priority > 0:
         _realtime_priority(args.rt_priority)
 
@@ -238,6 +240,13 @@ def main(argv: list[str] | None = None) -> int:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(args.pty_link)
             os.symlink(pty, args.pty_link)
+        # Everything the simulator keeps exists now (its modules, the plant, the emulators,
+        # the served bus): move it out of the collector's reach. Left in, a full collection
+        # walks ~120k objects, holding the GIL for 30-75 ms (measured), and no TPDO goes out
+        # meanwhile: a real-time controller counts that as a lost drive (tpdo_timeout_cycles).
+        gc.collect()
+        gc.freeze()
+        gc.enable()
         if not args.lockstep:
             bridge.start_realtime()
         injector = FaultInjector(sim, group, frames, ndi)
