@@ -7,13 +7,13 @@ Each switch moved figures of the learned tests on this machine kind (AMD EPYC, A
 - ``MKL_CBWR=COMPATIBLE``: torch's MKL in its reproducible mode (the online replica's RMVDPE);
 - ``ATEN_CPU_CAPABILITY=default``: torch's own kernels without AVX2/AVX-512 (the replica, the
   offline training's losses);
-- ``NUMBA_CPU_NAME=generic``: numba's kernels for a generic x86-64 (with fast-math, which the
-  learner's kernels no longer use, the L-BFGS refinement's loss: 0.00181 -> 0.00201);
+- ``NUMBA_CPU_NAME=generic`` is not set: it moved the L-BFGS refinement's loss (0.00181 ->
+  0.00201) only while the learner's kernels used fast-math; without it the native and generic
+  kernels agree to the bit (0.00258 both), and a clean checkout would compile every kernel a
+  second time (20-50 s) for nothing;
 - ``OPENBLAS_CORETYPE=Prescott``: numpy's and scipy's OpenBLAS (which the kernels' matrix
   products call) on its SSE3 kernels (the same loss: 0.00181 -> 0.00139).
 
-numba's cache keys a compiled kernel by the CPU name and features it was compiled for, so the
-generic kernels are stored beside the native ones and later runs load them.
 """
 
 from __future__ import annotations
@@ -28,11 +28,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: the generic code paths: CPU dispatch switches of MKL, ATen, numba and OpenBLAS
+#: the generic code paths: CPU dispatch switches of MKL, ATen and OpenBLAS
 GENERIC_CPU_ENV = {
     "MKL_CBWR": "COMPATIBLE",
     "ATEN_CPU_CAPABILITY": "default",
-    "NUMBA_CPU_NAME": "generic",
     "OPENBLAS_CORETYPE": "Prescott",
     # one thread each, as on a one-core machine: no spinning worker threads beside the suite;
     # OpenBLAS's thread count moved the released-tendon replica's figures (encoder targets)

@@ -78,13 +78,13 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
     circle brings RMVDPE below 1 % and the controller switches to application mode."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "6", "--loop-period-s", "10")
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--loop-period-s", "10")
         code, _, err = _finish(proc)
     assert code == 0, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
     loops = s["loops"]
-    assert len(loops) == 6
+    assert len(loops) == 5  # it switches in loop 3 here; 5 leaves room for another CPU's 4
     assert loops[0]["rmvdpe_pct"] > 5.0  # the pretrained model is far off on this rig
     assert s["application_mode_reached"]
     switched = next(r for r in loops if r["mode_after"] == "APPLICATION")

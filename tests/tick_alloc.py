@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import tracemalloc
 from collections.abc import Callable
 
@@ -14,6 +15,11 @@ WARMUP_CALLS = 3000  # counters bumped every few calls leave the small-int cache
 
 
 def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
+    # tracemalloc traces every thread, and a test process may have others (the pytest-xdist
+    # worker's message thread allocates whenever work arrives). A long GIL switch interval
+    # keeps them from running while the calls, which do not block, are measured.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(30.0)
     tracemalloc.start()
     try:
         # warm up while tracing, so objects a call replaces were themselves traced
@@ -26,6 +32,7 @@ def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
         cur, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
+        sys.setswitchinterval(switch)
     return cur - base, peak - base
 
 
