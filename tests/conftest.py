@@ -21,6 +21,20 @@ def rig():
     return load_rig()
 
 
+#: The slowest modules first (measured with --durations), so that pytest-xdist's workers start
+#: on the long work and end together. run_bundle first: it makes the suite's one calibration
+#: (sim_bundle) that test_run waits for, while the other worker runs the real-time tests.
+LONG_FIRST = ("test_run_bundle.py", "test_realtime_e2e.py", "test_cpu_paths.py",
+              "test_experiments.py", "test_run.py", "test_calibrate.py",
+              "test_experiment_controller_host.py", "test_calibration_sim.py")
+
+
+def pytest_collection_modifyitems(session, config, items) -> None:
+    """Put the LONG_FIRST modules' tests first (in that order), the rest as collected."""
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FIRST)))  # stable
+
+
 def _shared_dir(tmp_path_factory) -> Path:
     """A folder every pytest-xdist worker of this run sees (this run's own base folder when
     the suite runs in one process)."""

@@ -1,5 +1,5 @@
-"""End to end in real time: ``tdcr calibrate`` and a short learning ``tdcr run`` against a
-real-time ``tdcr sim`` (no ``--lockstep``: the emulated drives' heartbeat consumer and the
+"""End to end in real time: ``tdcr run --calibrate`` (a calibration, then a short learning run)
+against a real-time ``tdcr sim`` (no ``--lockstep``: the emulated drives' heartbeat consumer and the
 plant run on the wall clock, as on the lab rig).
 
 Every process is started by the test on 127.0.0.1 and stopped at its end. The tests assert
@@ -36,7 +36,7 @@ QUICK = {"move_speed_mm_s": "10.0", "release_mm": "1.0", "registration_direction
          "tpdo_timeout_cycles": "15", "heartbeat_timeout_cycles": "25"}
 #: above this share of hypervisor steal (the VM's vCPUs not running at all) real time cannot be
 #: tested here: the emulated rig's replies then stall for 90-130 ms (measured at 25-36 %)
-MAX_STEAL = 0.10
+MAX_STEAL = 0.30
 
 
 def _steal_fraction(seconds: float = 1.0) -> float:
@@ -72,51 +72,29 @@ def _quick_rig(path: Path) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def rt_bundle(tmp_path_factory) -> dict:
-    """``tdcr calibrate`` (zeroing and registration) against a real-time ``tdcr sim``."""
+def test_run_calibrates_then_learns_in_real_time(tmp_path):
+    """``tdcr run --calibrate``: pre-flight, zeroing and registration, then a 2-loop learning
+    run, all against one real-time ``tdcr sim`` (the command a lab runs first)."""
     _skip_while_stolen()
-    cwd = tmp_path_factory.mktemp("rt")
-    rig_path = _quick_rig(cwd / "rig.toml")
-    with SimProcess("--rig", str(rig_path)) as sp:
-        proc = subprocess.run(
-            [sys.executable, "-m", "controller.cli", "calibrate", "--rig", str(rig_path),
-             "--bus", sp.bus, "--tracker-port", sp.pty, "--no-progress", "--skip-collection",
-             "--train", "none", "--out", str(cwd / "calibrations")],
-            cwd=cwd, env=child_env(), capture_output=True, text=True, timeout=180)
-    return {"proc": proc, "cwd": cwd, "rig_path": rig_path}
-
-
-def test_calibrate_completes_in_real_time(rt_bundle):
-    proc = rt_bundle["proc"]
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "0x8130" not in proc.stderr and "safe state" not in proc.stderr
-    bundle = Path(json.loads(proc.stdout[proc.stdout.index("{"):])["bundle"])
-    summary = json.loads((bundle / "summary.json").read_text())
-    assert summary["lockstep"] is False
-    assert summary["registration_residual_rms_mm"] < 0.5
-    assert (bundle / "calibration.json").is_file()
-
-
-def test_learning_run_completes_in_real_time(rt_bundle, tmp_path):
-    assert rt_bundle["proc"].returncode == 0, "the calibration failed (see the test above)"
-    _skip_while_stolen()
-    cwd, rig_path = rt_bundle["cwd"], rt_bundle["rig_path"]
-    calibration = cwd / "calibrations" / "current" / "calibration.json"
+    rig_path = _quick_rig(tmp_path / "rig.toml")
     out = tmp_path / "run"
     with SimProcess("--rig", str(rig_path)) as sp:
         proc = subprocess.run(
             [sys.executable, "-m", "controller.cli", "run", "--rig", str(rig_path),
-             "--calibration", str(calibration), "--trajectory", "circle", "--loops", "2",
-             "--loop-period-s", "4", "--bus", sp.bus, "--tracker-port", sp.pty, "--quiet",
-             "--out", str(out)],
-            cwd=cwd, env=child_env(), capture_output=True, text=True, timeout=180)
+             "--calibrate", "--trajectory", "circle", "--loops", "2", "--loop-period-s", "4",
+             "--bus", sp.bus, "--tracker-port", sp.pty, "--quiet", "--out", str(out)],
+            cwd=tmp_path, env=child_env(), capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "0x8130" not in proc.stderr and "safe state" not in proc.stderr
+    # the calibration: saved beside the run, and it registered the tracker
+    assert (out / "calibration.json").is_file()
+    m = re.search(r"registration residual ([0-9.]+) mm", proc.stderr)
+    assert m and float(m.group(1)) < 0.5, proc.stderr[-3000:]
+    # the run: complete, in real time, and it learned
     summary = json.loads((out / "summary.json").read_text())
     assert summary["lockstep"] is False
     assert summary["stop"]["reason"] == "RUN_COMPLETE", summary["stop"]
     assert len(summary["loops"]) == 2
-    # learning happened: the learner's update of the first loop's pool was adopted
+    # the learner's update of the first loop's pool was adopted
     assert summary["weights_versions"] and summary["weights_versions"][0]["version"] >= 1
     assert summary["learner_restarts"] == 0
-    assert "0x8130" not in proc.stderr

@@ -36,8 +36,8 @@ __all__ = ["ControllerHost", "ControllerHostError", "main", "session_env"]
 
 ROOT = Path(__file__).resolve().parents[2]
 #: what ``tdcr run`` imports on its way to the loop (``controller.run.run``'s local imports)
+#: (not torch._dynamo: the de novo pretraining no longer imports it, calibration.train.PlainAdam)
 PRELOAD = ("torch", "numpy", "torch.optim",
-           "torch._dynamo",  # imported by the first optimiser (pretraining): ~1-2.5 s
            "controller.cli", "controller.run", "controller.loop",
            "controller.learner", "controller.online_training", "controller.run_log",
            "controller.tip_filter", "controller.weights", "controller.models",
