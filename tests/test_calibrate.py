@@ -37,7 +37,7 @@ HIDDEN = {
     "marker_offset_mm = [0.8, -0.5, 11.2]": "marker_offset_mm = [1.1, 0.7, 10.5]",
     "marker_offset_mm = [0.0, 0.0, 10.0]": "marker_offset_mm = [0.0, 0.0, 10.5]",
 }
-SAMPLES = 200  # shortened collection (the benchmark runs the full 4,025)
+SAMPLES = 120  # shortened collection, 20 per circle (the benchmark runs the full 4,025)
 SAMPLE_PERIOD_S = "0.15"  # tip at ~80 mm/s (the full collection: ~6 mm/s)
 
 
@@ -185,8 +185,17 @@ def test_sigint_during_collection_leaves_the_previous_bundle(calibrated):
     out = calibrated["out"]
     before = load_bundle(out, rig)
     names_before = sorted(p.name for p in (out / "bundles").iterdir())
-    with SimProcess("--lockstep", "--rig", str(calibrated["rig_path"])) as sp:
-        proc = subprocess.Popen(_calibrate_cmd(sp, calibrated["rig_path"], out, 4025),
+    # the same robot, calibrated with quicker moves and fewer registration poses: this test is
+    # about the interrupted collection, not the registration's accuracy
+    quick = calibrated["rig_path"].with_name("quick.toml")
+    text = calibrated["rig_path"].read_text()
+    for old, new in (("move_speed_mm_s = 5.0", "move_speed_mm_s = 10.0"),
+                     ("registration_directions = 8", "registration_directions = 4")):
+        assert old in text, old
+        text = text.replace(old, new)
+    quick.write_text(text)
+    with SimProcess("--lockstep", "--rig", str(quick)) as sp:
+        proc = subprocess.Popen(_calibrate_cmd(sp, quick, out, 4025),
                                 cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         lines: queue.Queue = queue.Queue()

@@ -11,7 +11,7 @@ import torch
 from controller.kinematics import cable_lengths_from_angles
 from controller.models.fkm import MLPForward
 from tests._fkm import cc_fitted_mlp
-from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
+from tests.tick_alloc import tick_alloc_bytes
 
 S, D = 200.0, 8.0
 
@@ -50,7 +50,10 @@ def test_jacobian_out_buffer_and_no_allocation(fkm):
     assert fkm.jacobian(l0, out) is out
     np.testing.assert_array_equal(out, fkm.jacobian(l0))
     growth, peak = tick_alloc_bytes(lambda: fkm.jacobian(l0, out), n=500)
-    assert growth <= TICK_ALLOC_SLACK_BYTES and peak <= TICK_ALLOC_SLACK_BYTES, (growth, peak)
+    # below one numpy temporary (>= ~130 bytes): in a pytest-xdist worker that ran other tests
+    # first a Python float or two per part were measured (32 / 104 bytes), never an array
+    slack = 128
+    assert growth <= slack and peak <= slack, (growth, peak)
 
 
 def test_jacobian_refuses_bad_input(fkm):

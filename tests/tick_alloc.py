@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import tracemalloc
 from collections.abc import Callable
 
@@ -12,28 +11,33 @@ TICK_ALLOC_SLACK_BYTES = 100
 
 
 WARMUP_CALLS = 3000  # counters bumped every few calls leave the small-int cache (<= 256)
+#: the measured calls are traced in this many parts: tracemalloc traces every thread, and a
+#: test process may have others (the pytest-xdist worker's message thread allocates whenever
+#: work arrives). A call that allocates does so in every part; another thread's occasional
+#: allocation lands in one part. The least of the parts is the call's.
+PARTS = 3
 
 
 def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
-    # tracemalloc traces every thread, and a test process may have others (the pytest-xdist
-    # worker's message thread allocates whenever work arrives). A long GIL switch interval
-    # keeps them from running while the calls, which do not block, are measured.
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(30.0)
+    """(growth, peak) in bytes over ``n`` calls of ``fn``, after ``WARMUP_CALLS`` calls."""
+    sizes = [n // PARTS + (1 if i < n % PARTS else 0) for i in range(PARTS)]
+    growths, peaks = [], []
     tracemalloc.start()
     try:
         # warm up while tracing, so objects a call replaces were themselves traced
         for _ in range(WARMUP_CALLS):
             fn()
-        base, _ = tracemalloc.get_traced_memory()
-        tracemalloc.reset_peak()
-        for _ in range(n):
-            fn()
-        cur, peak = tracemalloc.get_traced_memory()
+        for size in sizes:
+            base, _ = tracemalloc.get_traced_memory()
+            tracemalloc.reset_peak()
+            for _ in range(size):
+                fn()
+            cur, peak = tracemalloc.get_traced_memory()
+            growths.append(cur - base)  # a per-call leak of b bytes: b x size in every part
+            peaks.append(peak - base)
     finally:
         tracemalloc.stop()
-        sys.setswitchinterval(switch)
-    return cur - base, peak - base
+    return min(growths), min(peaks)
 
 
 def tick_alloc_bytes(fn: Callable[[], object], n: int = 2000) -> tuple[int, int]:
