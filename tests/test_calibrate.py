@@ -37,7 +37,7 @@ HIDDEN = {
     "marker_offset_mm = [0.8, -0.5, 11.2]": "marker_offset_mm = [1.1, 0.7, 10.5]",
     "marker_offset_mm = [0.0, 0.0, 10.0]": "marker_offset_mm = [0.0, 0.0, 10.5]",
 }
-SAMPLES = 120  # shortened collection, 20 per circle (the benchmark runs the full 4,025)
+SAMPLES = 200  # shortened collection (the benchmark runs the full 4,025)
 SAMPLE_PERIOD_S = "0.15"  # tip at ~80 mm/s (the full collection: ~6 mm/s)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import tracemalloc
 from collections.abc import Callable
 
@@ -22,6 +23,10 @@ def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
     """(growth, peak) in bytes over ``n`` calls of ``fn``, after ``WARMUP_CALLS`` calls."""
     sizes = [n // PARTS + (1 if i < n % PARTS else 0) for i in range(PARTS)]
     growths, peaks = [], []
+    # and the other threads wait meanwhile: a long GIL switch interval keeps them from taking
+    # the GIL from calls that do not block
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(30.0)
     tracemalloc.start()
     try:
         # warm up while tracing, so objects a call replaces were themselves traced
@@ -37,6 +42,7 @@ def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
             peaks.append(peak - base)
     finally:
         tracemalloc.stop()
+        sys.setswitchinterval(switch)
     return min(growths), min(peaks)
 
 
