@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import math
-import tracemalloc
 
 import numpy as np
 import pytest
 
 from controller.rig_config import ActuationParams, DrivesConfig
 from simulator.actuation import ActuationError, TendonActuators
+from tests.tick_alloc import tick_alloc_bytes
 
 ZERO_F = np.zeros(4)
 
@@ -129,19 +129,9 @@ def test_step_allocates_nothing() -> None:
     act = TendonActuators(DrivesConfig(), ActuationParams())
     force = np.array([5.0, 70.0, 1.0, 2.0])
     act.set_targets_mm(np.array([3.0, 2.0, -1.0, 0.5]))
-    for _ in range(10):  # warm up
-        act.step(1e-3, force)
-    tracemalloc.start()
-    try:
-        start, _ = tracemalloc.get_traced_memory()
-        tracemalloc.reset_peak()
-        for _ in range(1000):
-            act.step(1e-3, force)
-        end, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert end - start < 1024  # a leak of even one small object a step would show as > 10 kB
-    assert peak - start < 512  # four (4,) temporaries alive at once would exceed this
+    growth, peak = tick_alloc_bytes(lambda: act.step(1e-3, force), n=1000)
+    assert growth < 1024  # a leak of even one small object a step would show as > 10 kB
+    assert peak < 512  # four (4,) temporaries alive at once would exceed this
 
 
 def test_views_read_only_and_bad_input() -> None:

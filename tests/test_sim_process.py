@@ -25,6 +25,7 @@ def _run(drives, client, targets, ticks, ramp_ticks=1):
         assert drives.wait_for_tpdos(2.0)
         if k % 5 == 0:
             client.request("BX")
+            client.wait_reply()  # lockstep: the frame of this tick, whatever the machine's load
         s = client.poll()
         if s is not None:
             frame = s.reply.handles[0]
