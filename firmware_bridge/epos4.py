@@ -88,6 +88,8 @@ HEARTBEAT_RT_PRIORITY = 45
 BOOTUP_TIMEOUT_S = 3.0
 SDO_TIMEOUT_S = 0.5
 LOCKSTEP_TPDO_WAIT_S = 2.0  #: lockstep: longest wall wait for a SYNC's TPDOs in enable/shutdown
+LOCKSTEP_SDO_TIMEOUT_S = 5.0  #: lockstep: an SDO's wall-clock timeout (the hardware's: 0.5 s)
+LOCKSTEP_BOOTUP_TIMEOUT_S = 15.0  #: lockstep: boot-up wait after NMT reset (hardware: 3 s)
 NMT_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
 
 
@@ -143,6 +145,12 @@ class Epos4Drives:
         self.drives_cfg = d
         self.master_node_id = master_node_id
         self.eds_path = str(eds_path)
+        if lockstep:
+            # a lockstep simulator is never late on purpose: its wall-clock limits only catch a
+            # dead one, and a machine busy with other work (a real-time process at SCHED_FIFO
+            # beside it) must not time a configuration read out (seen at 0.5 s)
+            sdo_timeout = max(sdo_timeout, LOCKSTEP_SDO_TIMEOUT_S)
+            bootup_timeout = max(bootup_timeout, LOCKSTEP_BOOTUP_TIMEOUT_S)
         self.sdo_timeout = sdo_timeout
         self.bootup_timeout = bootup_timeout
         #: the bus is a lockstep simulator (each SYNC is one simulated cycle): the driver's own
