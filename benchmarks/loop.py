@@ -377,13 +377,16 @@ def measure_swap_overruns(tick: Tick, swap: Callable[[], object], rate_hz: float
     """Overruns of the project loop while ``swap()`` runs at the start of a tick every_s s."""
     every = max(1, round(every_s * rate_hz))
     tally = LoopTally()
-    attributed = {"n": 0, "before": -1}
+    attributed = {"n": 0, "before": -1, "next": 0}
 
     def between(k: int) -> None:
         if attributed["before"] >= 0:  # the tick after a swap has ended
             attributed["n"] += tally.overruns > attributed["before"]
             attributed["before"] = -1
-        if k % every == 0:
+        # the first tick at or after each every_s boundary: an overrun's skipped ticks may
+        # step over the boundary's own index
+        if k >= attributed["next"]:
+            attributed["next"] += every * ((k - attributed["next"]) // every + 1)
             attributed["before"] = tally.overruns
             swap()
 
