@@ -29,10 +29,24 @@ LONG_FIRST = ("test_run_bundle.py", "test_realtime_e2e.py", "test_cpu_paths.py",
               "test_experiment_controller_host.py", "test_calibration_sim.py")
 
 
+#: the allocation-free-tick tests (tracemalloc): their names say "allocat"
+ALLOCATION_TESTS = "allocat"
+#: set in tests/test_allocations.py's process of its own
+ALLOCATION_RUN = "TDCR_ALLOCATION_RUN"
+
+
 def pytest_collection_modifyitems(session, config, items) -> None:
-    """Put the LONG_FIRST modules' tests first (in that order), the rest as collected."""
+    """Put the LONG_FIRST modules' tests first (in that order), the rest as collected. In a
+    pytest-xdist worker the allocation tests are left to tests/test_allocations.py: tracemalloc
+    counts every thread, and the worker's own threads allocated into their measurements."""
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FIRST)))  # stable
+    if os.environ.get("PYTEST_XDIST_WORKER") and not os.environ.get(ALLOCATION_RUN):
+        skip = pytest.mark.skip(reason="an allocation measurement: tests/test_allocations.py "
+                                       "runs it in a process without pytest-xdist's threads")
+        for item in items:
+            if ALLOCATION_TESTS in item.name:
+                item.add_marker(skip)
 
 
 def _shared_dir(tmp_path_factory) -> Path:

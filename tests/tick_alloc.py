@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import sys
 import tracemalloc
 from collections.abc import Callable
@@ -27,6 +28,11 @@ def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
     # the GIL from calls that do not block
     switch = sys.getswitchinterval()
     sys.setswitchinterval(30.0)
+    # nor does the garbage collector run in them: a process that ran other tests first holds
+    # their garbage, and its finalisers allocated into a part (a 504-byte peak in each part)
+    gc.collect()
+    gc_was_on = gc.isenabled()
+    gc.disable()
     tracemalloc.start()
     try:
         # warm up while tracing, so objects a call replaces were themselves traced
@@ -42,6 +48,8 @@ def _measure(fn: Callable[[], object], n: int) -> tuple[int, int]:
             peaks.append(peak - base)
     finally:
         tracemalloc.stop()
+        if gc_was_on:
+            gc.enable()
         sys.setswitchinterval(switch)
     return min(growths), min(peaks)
 
