@@ -6,21 +6,31 @@ thread, then B's socket (two thread hand-offs per frame). Here A's reader thread
 frame to every other client's socket itself (each socket has its own send lock), which removes
 one hand-off and the copy. Clients are unchanged (``can.Bus(interface="remote")``); periodic
 tasks requested by a client still run on the per-client virtual bus, as in the stock server.
+
+A program that serves the hub can also be one of its clients without a socket:
+:meth:`HubServer.local_bus` gives a :class:`HubBus` whose frames go straight to the websocket
+clients, and whose received frames are handed to a ``receiver`` callable in the sending
+client's reader thread (or queued for ``recv()``). The emulated rig (``tdcr sim``) uses it:
+a lockstep cycle then crosses one socket each way instead of two, with one thread hand-off
+fewer per frame.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import can
-from can_remote.protocol import RemoteProtocolBase
 from can_remote.server import ClientRequestHandler, RemoteServer, RemoteServerProtocol
 from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
-__all__ = ["HubServer"]
+from firmware_bridge.transport import no_delay
+
+__all__ = ["HubBus", "HubServer"]
 
 log = logging.getLogger(__name__)
 
@@ -49,12 +59,7 @@ class _HubProtocol(RemoteServerProtocol):
                 continue
             if isinstance(event, can.Message):
                 event.timestamp = time.time()
-                for peer in self._hub.peers():
-                    if peer is not self:
-                        try:
-                            peer.send_msg(event)
-                        except OSError as exc:  # that client went away; its thread cleans up
-                            log.debug("drop frame to closed client: %s", exc)
+                _forward(self._hub, self, event)
             elif event.get("type") == "periodic_start":
                 msg = can.Message(**event["payload"]["msg"])
                 task = self._send_tasks.get(msg.arbitration_id)
@@ -82,6 +87,7 @@ class _HubHandler(ClientRequestHandler):
         self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
         self.send_header("Sec-WebSocket-Protocol", chosen)
         self.end_headers()
+        no_delay(self.request)
         hub: HubServer = self.server  # type: ignore[assignment]
         protocol = _HubProtocol(hub.config, WebSocket(None, chosen, sock=self.request), hub)
         try:
@@ -97,16 +103,74 @@ class HubServer(RemoteServer):
         super().__init__(host, port, **config)
         self.RequestHandlerClass = _HubHandler
         self._lock = threading.Lock()
-        self._peers: tuple[RemoteProtocolBase, ...] = ()
+        self._peers: tuple[Any, ...] = ()
 
-    def add(self, protocol: RemoteProtocolBase) -> None:
+    def add(self, protocol: Any) -> None:
+        """Join a client (a websocket protocol or a :class:`HubBus`: anything with ``send_msg``)."""
         with self._lock:
             self._peers = (*self._peers, protocol)
 
-    def remove(self, protocol: RemoteProtocolBase) -> None:
+    def remove(self, protocol: Any) -> None:
         with self._lock:
             self._peers = tuple(p for p in self._peers if p is not protocol)
 
-    def peers(self) -> tuple[RemoteProtocolBase, ...]:
+    def peers(self) -> tuple[Any, ...]:
         """The connected clients (a snapshot; safe to iterate while others connect)."""
         return self._peers
+
+    def local_bus(self) -> HubBus:
+        """A client of this hub inside this process (see :class:`HubBus`)."""
+        return HubBus(self)
+
+
+def _forward(hub: HubServer, sender: object, msg: can.Message) -> None:
+    for peer in hub.peers():
+        if peer is not sender:
+            try:
+                peer.send_msg(msg)
+            except OSError as exc:  # that client went away; its thread cleans up
+                log.debug("drop frame to closed client: %s", exc)
+
+
+class HubBus(can.BusABC):
+    """A python-can bus that is a client of a :class:`HubServer` in the same process.
+
+    ``send()`` writes the frame to every other client of the hub. A frame from another client
+    goes to ``receiver(msg)`` when one is set, called in that client's reader thread (it must
+    not block, and must not keep or change the message), else to a queue that ``recv()``
+    reads. An exception in the receiver is logged; the hub goes on.
+    """
+
+    def __init__(self, hub: HubServer, receiver: Callable[[can.Message], object] | None = None
+                 ) -> None:
+        self._hub = hub
+        self._queue: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        self.receiver = receiver
+        self.channel_info = "python-can-remote hub, in-process client"
+        super().__init__(channel="hub-local")
+        hub.add(self)
+
+    def send_msg(self, msg: can.Message) -> None:
+        """Called by the hub with a frame from another client."""
+        receiver = self.receiver
+        if receiver is None:
+            self._queue.put(msg)
+            return
+        try:
+            receiver(msg)
+        except Exception:  # one bad frame must not stop the sender's reader thread
+            log.exception("in-process hub client failed on frame 0x%03X", msg.arbitration_id)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        msg.timestamp = time.time()
+        _forward(self._hub, self, msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            return self._queue.get(timeout=timeout), False
+        except queue.Empty:
+            return None, False
+
+    def shutdown(self) -> None:
+        self._hub.remove(self)
+        super().shutdown()

@@ -598,6 +598,11 @@ class Epos4EmulatorGroup:
             n.check_after_sync()
         for n in self.nodes:
             n.send_tpdos()
+        # the timers too: on a lockstep clock time moves only here, and a receiver called by
+        # the bus (HubBus) leaves the serving thread asleep in recv() between frames
+        now = self.clock()
+        for n in self.nodes:
+            n.service(now)
 
     def service(self) -> float:
         """Run the nodes' timers now; returns the next due time (monotonic clock)."""

@@ -222,11 +222,16 @@ def main(argv: list[str] | None = None) -> int:
     url = args.bus
     if url is None:
         server, url = serve_remote_in_thread(args.port)
-    bus = open_bus_from_url(url, rig.bus.bitrate)
+    # Serving the bus here, the drives are the hub's in-process client: a frame crosses one
+    # socket, not two, and is handled in the hub thread that read it (a lockstep cycle took
+    # about half the time, measured with benchmarks/lockstep_cycle.py).
+    bus = server.local_bus() if server is not None else open_bus_from_url(url, rig.bus.bitrate)
     sim = SimulatedRig(rig)
     # in lockstep the drives' timers (heartbeat producer and consumer) run on simulated time
     clock = (lambda: sim.t_s) if args.lockstep else time.monotonic
     group = Epos4EmulatorGroup(bus, rig.drives.node_ids, clock=clock)
+    if server is not None:
+        bus.receiver = group.handle
     bridge = SimBridge(rig, sim, group, args.lockstep)
     group.on_sync = bridge.on_sync
     frames = _LockedFrames(sim, group.lock)

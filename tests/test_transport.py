@@ -108,6 +108,46 @@ def test_remote_hub_in_thread_fans_out_to_all_other_clients():
         server.server_close()
 
 
+def test_an_in_process_hub_client_trades_frames_with_the_socket_clients(caplog):
+    """HubBus: no socket of its own; a receiver gets frames in the sender's reader thread, a
+    failing receiver is logged and the hub goes on; without a receiver recv() queues."""
+    import socket
+    import threading
+
+    server, url = tr.serve_remote_in_thread()
+    local = server.local_bus()
+    try:
+        a, b = tr.open_bus_from_url(url), tr.open_bus_from_url(url)
+        assert a.socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+        a.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+        got = local.recv(2.0)
+        assert got.arbitration_id == 0x181 and bytes(got.data) == b"\x01"
+        assert b.recv(2.0).arbitration_id == 0x181  # the socket clients still see each other
+        seen: list[tuple[int, str]] = []
+
+        def receiver(msg: can.Message) -> None:
+            if msg.arbitration_id == 0x666:
+                raise RuntimeError("bad frame")
+            seen.append((msg.arbitration_id, threading.current_thread().name))
+            local.send(can.Message(arbitration_id=0x281, data=b"\x02", is_extended_id=False))
+
+        local.receiver = receiver
+        a.send(can.Message(arbitration_id=0x666, data=b"", is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        reply = a.recv(2.0)
+        assert reply is not None and reply.arbitration_id == 0x281  # not the failed frame
+        assert seen == [(0x080, seen[0][1])] and seen[0][1] != threading.current_thread().name
+        assert "0x666" in caplog.text
+        assert local.recv(0.1) is None  # with a receiver nothing is queued
+        for bus in (a, b):
+            bus.shutdown()
+    finally:
+        local.shutdown()
+        server.shutdown()
+        server.server_close()
+    assert local not in server.peers()
+
+
 def test_remote_hub_runs_periodic_tasks_server_side():
     server, url = tr.serve_remote_in_thread()
     try:
