@@ -103,6 +103,8 @@ class RunResult:
     ticks: int = 0
     overruns: int = 0
     lateness_us: dict[str, float] = field(default_factory=dict)
+    compute_us: dict[str, float] = field(default_factory=dict)
+    overrun_ticks: list[dict[str, float]] = field(default_factory=list)
     weights_versions: list[tuple[int, float]] = field(default_factory=list)
     learner_restarts: int = 0
     safety_counts: dict[str, int] = field(default_factory=dict)
@@ -596,12 +598,15 @@ class ControlLoop:
             log.error("drive shutdown: %s", exc)
         if self.run_log is not None:
             self.run_log.close()
-        lat = self.timer.lateness
+        lat, work = self.timer.lateness, self.timer.compute
         self.result = RunResult(
             stop=stop, loops=list(self.monitor.history), ticks=ticks,
             overruns=self.timer.overruns,
             lateness_us={"p50": lat.percentile(50), "p99": lat.percentile(99),
                          "max": lat.max_us} if lat.count else {},
+            compute_us={"p50": work.percentile(50), "p99": work.percentile(99),
+                        "max": work.max_us} if work.count else {},
+            overrun_ticks=self.timer.overrun_ticks(),
             weights_versions=list(self._versions), learner_restarts=self._learner_restarts,
             safety_counts={v.name: self.safety.count(v) for v in Verdict},
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,

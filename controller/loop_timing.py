@@ -32,6 +32,8 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from controller.clock import DEFAULT_SPIN_S, Clock, LockstepClock, RealClock
 from controller.latency_histogram import LatencyHistogram
 from controller.realtime import GcPause, RealtimeReport, realtime_setup
@@ -52,6 +54,8 @@ SKIP_POLICIES = ("skip", "catch_up")
 # a tick ending within this of the next deadline is on time: lockstep time that is advanced by
 # one period per tick accumulates rounding against the multiplied grid (1 ns < any real clock)
 _TOLERANCE_S = 1e-9
+#: overruns whose time, lateness and compute are kept (preallocated; later ones are counted only)
+OVERRUN_RECORDS = 64
 
 
 class CyclicTimer:
@@ -59,7 +63,9 @@ class CyclicTimer:
 
     ``lateness`` and ``compute`` are histograms (us) of wake-up lateness and of the time from
     wake-up to :meth:`done` (the work inside one tick); pass your own to accumulate over
-    several timers. Counters: ``ticks``, ``overruns``, ``skipped``.
+    several timers. Counters: ``ticks``, ``overruns``, ``skipped``. The first
+    :data:`OVERRUN_RECORDS` overruns are kept (:meth:`overrun_ticks`): when, and whether the
+    wake-up or the work was late, which says where to look.
     """
 
     def __init__(self, rate_hz: float, clock: Clock, spin_s: float = DEFAULT_SPIN_S,
@@ -96,6 +102,9 @@ class CyclicTimer:
         self.ticks = 0
         self.overruns = 0
         self.skipped = 0
+        # per overrun: deadline (s from the first), lateness (us), compute (us)
+        self._overrun_rec = np.full((OVERRUN_RECORDS, 3), np.nan)
+        self._late_us = 0.0
         self._first = math.nan
         self._index = 0
         self._deadline = math.nan
@@ -142,7 +151,8 @@ class CyclicTimer:
             now = self.clock.wait_until(deadline, self.prewarm_s)
         else:
             now = self.clock.wait_until(deadline, self.spin_s)
-        self.lateness.record_us((now - deadline) * 1e6)
+        self._late_us = (now - deadline) * 1e6
+        self.lateness.record_us(self._late_us)
         self._woke = now
         self._in_tick = True
         return deadline
@@ -156,12 +166,18 @@ class CyclicTimer:
             raise RuntimeError("done() without wait(): start the tick with wait()")
         self._in_tick = False
         now = self.clock.now_s()
-        self.compute.record_us((now - self._woke) * 1e6)
+        compute_us = (now - self._woke) * 1e6
+        self.compute.record_us(compute_us)
         self.ticks += 1
         period = self.period_s
         nxt = self._index + 1
         next_deadline = self._first + nxt * period
         if now > next_deadline + _TOLERANCE_S:
+            if self.overruns < OVERRUN_RECORDS:
+                rec = self._overrun_rec[self.overruns]
+                rec[0] = self._deadline - self._first
+                rec[1] = self._late_us
+                rec[2] = compute_us
             self.overruns += 1
             if self._skip:
                 k = int((now - self._first) / period) + 1
@@ -202,8 +218,16 @@ class CyclicTimer:
                 gap(slack)
         return count
 
+    def overrun_ticks(self) -> list[dict[str, float]]:
+        """The first :data:`OVERRUN_RECORDS` overruns: ``t_s`` (the tick's deadline, s after
+        the first tick's), ``lateness_us`` (its wake-up) and ``compute_us`` (its work)."""
+        n = min(self.overruns, OVERRUN_RECORDS)
+        return [{"t_s": round(float(t), 6), "lateness_us": round(float(late), 1),
+                 "compute_us": round(float(work), 1)}
+                for t, late, work in self._overrun_rec[:n]]
+
     def stats(self) -> dict[str, Any]:
         """Counters and lateness / compute summaries (us), JSON-ready."""
         return {"rate_hz": self.rate_hz, "ticks": self.ticks, "overruns": self.overruns,
                 "skipped": self.skipped, "lateness": self.lateness.summary(),
-                "compute": self.compute.summary()}
+                "compute": self.compute.summary(), "overrun_ticks": self.overrun_ticks()}

@@ -354,6 +354,7 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "weights_versions": [{"version": v, "t_s": t} for v, t in result.weights_versions],
         "learner_restarts": result.learner_restarts, "ticks": result.ticks,
         "overruns": result.overruns, "lateness_us": result.lateness_us,
+        "compute_us": result.compute_us, "overrun_ticks": result.overrun_ticks,
         "safety": result.safety_counts, "filter": result.filter_counts,
         "tracker": result.tracker_counts, "learning_counts": result.learning_counts,
     }

@@ -120,6 +120,13 @@ def test_overrun_catch_up_runs_missed_ticks_late():
     assert starts[4] == pytest.approx(5.5 * PERIOD)
     assert starts[6] == pytest.approx(6 * PERIOD)
     assert timer.lateness.max_us == pytest.approx(1.5 * PERIOD * 1e6, rel=1e-6)
+    # each overrun is kept with its time, its wake-up lateness and its work
+    rec = timer.overrun_ticks()
+    assert [r["t_s"] for r in rec] == pytest.approx([3 * PERIOD, 4 * PERIOD])
+    assert rec[0]["lateness_us"] == pytest.approx(0.0, abs=1e-3)
+    assert rec[0]["compute_us"] == pytest.approx(2.5 * PERIOD * 1e6, rel=1e-6)
+    assert rec[1]["lateness_us"] == pytest.approx(1.5 * PERIOD * 1e6, rel=1e-6)
+    assert timer.stats()["overrun_ticks"] == rec
 
 
 def test_timer_rejects_bad_input_and_misuse():
