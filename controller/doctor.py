@@ -31,6 +31,7 @@ from controller.doctor_checks import (
     can_checks,
     can_setup,
     cpu_checks,
+    cpu_latency_check,
     drive_checks,
     kernel_checks,
     realtime_checks,
@@ -53,6 +54,7 @@ def run_checks(rig: RigConfig, rig_path: str, offline: bool = False) -> list[Che
     checks += tracker_checks(rig, rig_path, probe=not offline)
     checks += realtime_checks(rig, rig_path)
     checks += kernel_checks(rig_path)
+    checks.append(cpu_latency_check(rig_path))
     checks += cpu_checks(rig, rig_path)
     checks.append(torch_check())
     return checks

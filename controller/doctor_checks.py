@@ -37,6 +37,7 @@ __all__ = [
     "can_checks",
     "can_setup",
     "cpu_checks",
+    "cpu_latency_check",
     "drive_checks",
     "frames_per_cycle",
     "kernel_checks",
@@ -59,6 +60,9 @@ COMMANDS: dict[str, str] = {
     "udev_reload": "sudo udevadm control --reload-rules && sudo udevadm trigger",
     "groups": 'sudo groupadd -f tdcr && sudo usermod -aG tdcr,dialout "$USER"',
     "limits": "sudo install -m 644 deploy/tdcr-limits.conf /etc/security/limits.d/",
+    "udev_realtime": "sudo install -m 644 deploy/99-tdcr-realtime.rules /etc/udev/rules.d/",
+    "udev_reload_latency": "sudo udevadm control --reload-rules && "
+                           "sudo udevadm trigger --name-match=cpu_dma_latency",
     "rt_kernel": "sudo apt install linux-image-rt-amd64",
     "governor": "echo performance | sudo tee /sys/devices/system/cpu/cpu*/cpufreq/scaling_governor",
     "grub": "sudo update-grub",
@@ -462,6 +466,23 @@ def kernel_checks(rig_path: str, sys_root: Path = Path("/sys"),
     return [_check("kernel.preempt_rt", DEGRADED, f"not PREEMPT_RT ({version}): wake-up "
                    "latencies of up to milliseconds", "install a real-time kernel and boot it",
                    ["rt_kernel"], rig_path)]
+
+
+def cpu_latency_check(rig_path: str, device: str | None = None) -> Check:
+    """Whether this user may hold the CPUs' wake-up latency down (PM QoS device writable; the
+    controller asks for 0 us while it runs in real time: controller.realtime)."""
+    from controller.realtime import CPU_LATENCY_DEVICE
+
+    dev = CPU_LATENCY_DEVICE if device is None else device
+    if not os.path.exists(dev):
+        return _check("rt.cpu_latency", DEGRADED, f"{dev} absent: this kernel has no PM QoS "
+                      "request; idle CPUs may wake the loop late")
+    if os.access(dev, os.W_OK):
+        return _check("rt.cpu_latency", OK, f"{dev} writable: idle CPUs are kept awake while "
+                      "the loop runs")
+    return _check("rt.cpu_latency", DEGRADED, f"{dev} not writable by this user: idle CPUs may "
+                  "wake the loop late (up to ms on a VM)", "install the udev rule for group tdcr",
+                  ["udev_realtime", "udev_reload_latency"], rig_path)
 
 
 def parse_cpu_list(text: str) -> list[int]:

@@ -9,6 +9,10 @@ process.
 :class:`GcPause` freezes the objects that exist when the cycle starts (``gc.freeze``), turns the
 automatic collector off, and collects only when the loop calls :meth:`GcPause.gap` with enough
 slack before the next deadline.
+
+:func:`hold_cpu_wakeup_latency` asks the kernel's PM QoS (``/dev/cpu_dma_latency``) to keep the
+CPUs out of idle states slower to leave than a given latency, as cyclictest and tuned's
+latency-performance profile do, for as long as the process lives.
 """
 
 from __future__ import annotations
@@ -27,10 +31,9 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from typing import Any
 
-__all__ = ["GIL_SWITCH_INTERVAL_S", "HELPER_RT_PRIORITY", "MCL_CURRENT", "MCL_FUTURE", "GcPause",
-           "RealtimeReport", "compute_priority", "helper_priority", "normal_priority",
-           "prepare_process",
-           "realtime_setup"]
+__all__ = ["CPU_LATENCY_DEVICE", "GIL_SWITCH_INTERVAL_S", "HELPER_RT_PRIORITY", "MCL_CURRENT",
+           "MCL_FUTURE", "GcPause", "RealtimeReport", "compute_priority", "helper_priority",
+           "hold_cpu_wakeup_latency", "normal_priority", "prepare_process", "realtime_setup"]
 
 #: GIL switch interval of a process that runs a control loop (s); CPython's default is 5 ms
 GIL_SWITCH_INTERVAL_S = 1e-4
@@ -152,6 +155,44 @@ def _set_affinity(cpus: frozenset[int]) -> tuple[str | None, tuple[int, ...] | N
     return None, tuple(sorted(os.sched_getaffinity(0)))
 
 
+#: the kernel's PM QoS request for the CPUs' wake-up latency (held while the file is open)
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_cpu_latency_fd: int | None = None
+
+
+def hold_cpu_wakeup_latency(max_us: int = 0, device: str = CPU_LATENCY_DEVICE) -> str | None:
+    """Keep every CPU out of idle states slower than ``max_us`` to wake from, until the process
+    ends (the kernel drops the request when its file is closed). Returns None when held (or
+    already held by this process), else the reason it is not.
+
+    Why: a CPU that waits in a deep idle state (a halted vCPU on a VM, a C-state on a PC) wakes
+    a sleeping thread late. Measured on a 2-vCPU VM of this project's CI kind (cpuidle
+    haltpoll), a SCHED_FIFO thread sleeping to 1 ms deadlines for 20 s: 99-640 wake-ups over
+    1 ms, up to 21 over 4 ms (max 2.7-9.5 ms) without the request; none over 1 ms (max 0.37 ms)
+    with 0 us held. The price: idle CPUs poll instead of halting, so they draw power (on a VM
+    their host sees them busy) while a real-time run or ``tdcr sim`` is up.
+    """
+    global _cpu_latency_fd
+    if _cpu_latency_fd is not None:
+        return None
+    if isinstance(max_us, bool) or not isinstance(max_us, int) or not 0 <= max_us < 2**31:
+        raise ValueError(f"max_us must be an int in [0, 2**31), got {max_us!r}")
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        hint = ("needs root, or write access for your group (deploy/99-tdcr-realtime.rules)"
+                if exc.errno in (errno.EACCES, errno.EPERM) else "no PM QoS on this kernel")
+        return (f"CPU wake-up latency not held ({device}: {_errno_name(exc)}, {hint}); "
+                "an idle CPU may wake the loop late")
+    try:
+        os.write(fd, int(max_us).to_bytes(4, sys.byteorder, signed=True))
+    except OSError as exc:
+        os.close(fd)
+        return f"CPU wake-up latency not held ({device}: write refused, {_errno_name(exc)})"
+    _cpu_latency_fd = fd
+    return None
+
+
 def realtime_setup(cpu: int | Iterable[int] | None = None, priority: int = 50, *,
                    sched_fifo: bool = True, lock_memory: bool = True,
                    warn: bool = True,
@@ -237,9 +278,10 @@ def normal_priority() -> None:
 
 def prepare_process(lock_memory: bool = True, warn: bool = True) -> bool:
     """Do the process-wide slow parts of the real-time set-up now, before the drives are brought
-    up: the GIL switch interval (:data:`GIL_SWITCH_INTERVAL_S`), a full garbage collection then
-    ``gc.freeze`` (so that :class:`GcPause` later only scans
-    what is new), and ``mlockall`` (when ``lock_memory``). Returns True when memory is locked.
+    up: the GIL switch interval (:data:`GIL_SWITCH_INTERVAL_S`), the CPUs' wake-up latency
+    (:func:`hold_cpu_wakeup_latency`, 0 us), a full garbage collection then ``gc.freeze`` (so
+    that :class:`GcPause` later only scans what is new), and ``mlockall`` (when
+    ``lock_memory``). Returns True when memory is locked.
 
     Why before: both hold the process for long (measured on this machine kind with the model
     loaded: ``gc.collect`` 0.20 s with the GIL held, ``mlockall`` 0.15 s with the address space
@@ -247,6 +289,9 @@ def prepare_process(lock_memory: bool = True, warn: bool = True) -> bool:
     pause that long (the drives' heartbeat consumer times out after 0.3 s).
     """
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # a waiting thread gets the GIL in 0.1 ms
+    msg = hold_cpu_wakeup_latency()
+    if msg and warn:
+        log.warning(msg)
     gc.collect()
     gc.freeze()
     if not lock_memory:

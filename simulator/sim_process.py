@@ -279,11 +279,13 @@ def main(argv: list[str] | None = None) -> int:
 def _realtime_priority(priority: int) -> None:
     """SCHED_FIFO at ``priority`` for this (main) thread, before any other thread starts: the
     threads it starts inherit it. A refusal is printed to stderr; the simulator goes on."""
-    from controller.realtime import realtime_setup
+    from controller.realtime import hold_cpu_wakeup_latency, realtime_setup
 
     rep = realtime_setup(priority=priority, lock_memory=False, warn=False,
                          switch_interval_s=None)
-    for msg in rep.problems:
+    # the rig it stands for answers within microseconds: no CPU may doze off meanwhile
+    latency = hold_cpu_wakeup_latency()
+    for msg in (*rep.problems, *([latency] if latency else [])):
         print(f"tdcr sim: {msg}", file=sys.stderr, flush=True)
 
 

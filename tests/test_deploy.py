@@ -150,9 +150,9 @@ def test_unit_verifies_with_systemd(tmp_path):
 _UDEV_TOKEN = re.compile(r'\s*([A-Z_]+(?:\{[^}]+\})?)\s*(==|!=|\+=|:=|=)\s*"([^"]*)"\s*(,|$)')
 
 
-def _udev_rules() -> list[dict[str, tuple[str, str]]]:
+def _udev_rules(name: str = "99-tdcr-tracker.rules") -> list[dict[str, tuple[str, str]]]:
     rules = []
-    for line in (DEPLOY / "99-tdcr-tracker.rules").read_text().splitlines():
+    for line in (DEPLOY / name).read_text().splitlines():
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         pos, rule = 0, {}
@@ -180,11 +180,20 @@ def test_udev_rule_names_ndi_converters_for_dialout():
             if fnmatch.fnmatchcase(p, ftdi)] == ["da70", "da71", "da72", "da73", "da74"]
 
 
-def test_udev_rule_verifies_with_udevadm():
+def test_udev_rule_lets_group_tdcr_hold_the_cpu_wakeup_latency():
+    from controller.realtime import CPU_LATENCY_DEVICE
+
+    [rule] = _udev_rules("99-tdcr-realtime.rules")
+    assert rule["KERNEL"] == ("==", Path(CPU_LATENCY_DEVICE).name)
+    assert rule["GROUP"] == ("=", "tdcr") and rule["MODE"] == ("=", "0660")
+
+
+@pytest.mark.parametrize("name", ["99-tdcr-tracker.rules", "99-tdcr-realtime.rules"])
+def test_udev_rule_verifies_with_udevadm(name):
     tool = shutil.which("udevadm")
     if tool is None:
         pytest.skip("udevadm not installed")
-    res = subprocess.run([tool, "verify", str(DEPLOY / "99-tdcr-tracker.rules")],
+    res = subprocess.run([tool, "verify", str(DEPLOY / name)],
                          capture_output=True, text=True)
     if "Unknown command" in res.stderr or "unknown" in res.stderr.lower():
         pytest.skip("this udevadm has no verify command")

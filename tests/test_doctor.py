@@ -293,6 +293,22 @@ def test_parse_cpu_list():
         parse_cpu_list("a-b")
 
 
+def test_cpu_latency_check_says_whether_the_pm_qos_request_can_be_held(tmp_path, monkeypatch):
+    from controller import doctor_checks
+    from controller.doctor_checks import cpu_latency_check
+
+    c = cpu_latency_check(RIG_PATH, device=str(tmp_path / "absent"))
+    assert c.status == DEGRADED and "absent" in c.detail and not c.commands
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    assert cpu_latency_check(RIG_PATH, device=str(dev)).status == OK
+    # as a user outside group tdcr (root may write whatever the mode: the answer is faked)
+    monkeypatch.setattr(doctor_checks.os, "access", lambda path, mode: False)
+    c = cpu_latency_check(RIG_PATH, device=str(dev))
+    assert c.status == DEGRADED and "not writable" in c.detail
+    assert c.commands == (COMMANDS["udev_realtime"], COMMANDS["udev_reload_latency"])
+
+
 def test_preempt_rt_detection(tmp_path):
     (c,) = kernel_checks(RIG_PATH, sys_root=tmp_path, uname_version="#1 SMP PREEMPT_RT Debian")
     assert c.status == OK

@@ -408,3 +408,27 @@ def test_gc_pause_with_timer_gap():
     with GcPause(threshold=20, generation=0, min_slack_s=1e-3) as gcp:
         timer.run(tick, n_ticks=100, gap=gcp.gap)
     assert gcp.collections >= 4
+
+
+def test_cpu_wakeup_latency_request_is_written_held_and_refused_clearly(tmp_path, monkeypatch):
+    """The PM QoS request: a 4-byte int written to the device and its file kept open (the
+    kernel drops the request when it is closed); held once per process; a device that cannot
+    be opened is named with the fix, and bad input is refused."""
+    monkeypatch.setattr(realtime, "_cpu_latency_fd", None)
+    missing = tmp_path / "no_such_device"
+    msg = realtime.hold_cpu_wakeup_latency(0, device=str(missing))
+    assert msg is not None and str(missing) in msg and "ENOENT" in msg
+    assert realtime._cpu_latency_fd is None
+    with pytest.raises(ValueError, match="max_us"):
+        realtime.hold_cpu_wakeup_latency(-1, device=str(missing))
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    assert realtime.hold_cpu_wakeup_latency(0, device=str(dev)) is None
+    fd = realtime._cpu_latency_fd
+    try:
+        assert fd is not None and os.fstat(fd).st_ino == dev.stat().st_ino  # still open
+        assert int.from_bytes(dev.read_bytes(), sys.byteorder, signed=True) == 0
+        assert len(dev.read_bytes()) == 4
+        assert realtime.hold_cpu_wakeup_latency(0, device=str(missing)) is None  # already held
+    finally:
+        os.close(fd)
