@@ -18,6 +18,11 @@ from firmware_bridge.ndi.protocol import (
 )
 from simulator.ndi_emulator import EmulatorProcess
 
+# one worker runs the module (pytest-xdist, loadgroup): its emulator fixture starts once and its
+# teardown check sees the commands of every test (split over two workers, one worker's share
+# was a test that sends none, and the check failed)
+pytestmark = pytest.mark.xdist_group("ndi_client")
+
 RADIUS_MM = 50.0
 
 
