@@ -1,4 +1,5 @@
-"""A record file written by its own thread from a ring the loop fills (run log, CAN log).
+"""A record file written by its own thread from a ring the loop fills (run log, CAN log, the
+simulator's truth log).
 
 The file is created exclusively (one per run). The writer thread drains the ring every
 ``write_interval_s`` and fsyncs at least every ``fsync_interval_s``, so a crash loses at most
@@ -9,12 +10,15 @@ raised by ``close``.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
 from pathlib import Path
 
-__all__ = ["BackgroundFileWriter"]
+import numpy as np
+
+__all__ = ["BackgroundFileWriter", "CsvRingWriter"]
 
 
 class BackgroundFileWriter:
@@ -104,3 +108,64 @@ class BackgroundFileWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class CsvRingWriter(BackgroundFileWriter):
+    """A CSV file of float rows fed through a preallocated single-producer ring.
+
+    :meth:`put` copies one row into the ring and returns at once (no allocation, no lock);
+    when the ring is full the row is dropped and counted (``dropped``). The writer thread
+    formats whole rows with ``row_format`` (override :meth:`_format` for a column that is not
+    a number) and appends them, so the file only ever holds complete rows.
+    """
+
+    def _open_csv(self, path: str | Path, columns: tuple[str, ...], row_format: str,
+                  capacity: int, write_interval_s: float, fsync_interval_s: float) -> None:
+        self._open(path, capacity, write_interval_s, fsync_interval_s,
+                   header=(",".join(columns) + "\n").encode())
+        self.ncols = len(columns)
+        self.row_format = row_format
+        self._ring = np.full((capacity, self.ncols), math.nan)
+        self._slots = [self._ring[i] for i in range(capacity)]  # row views, made once
+        self._head = 0  # rows put (written by the producer only)
+        self._tail = 0  # rows drained (written by the writer thread only)
+        self.dropped = 0  # rows refused because the ring was full
+        self.written = 0  # rows in the file (os.write done)
+
+    def put(self, row: np.ndarray) -> bool:
+        """Copy one (ncols,) row into the ring; False when dropped (ring full, counted).
+        Never blocks, never allocates."""
+        if self._closed:
+            raise self.error_type(f"{self.what} {self.path} is closed")
+        head = self._head
+        if head - self._tail >= self.capacity:
+            self.dropped += 1
+            return False
+        np.copyto(self._slots[head % self.capacity], row)
+        self._head = head + 1  # publish after the copy (the writer reads up to _head)
+        return True
+
+    @property
+    def pending(self) -> int:
+        """Rows in the ring not yet written."""
+        return self._head - self._tail
+
+    def _format(self, vals: list[float]) -> str:
+        """One row's line (the writer thread)."""
+        return self.row_format % tuple(vals)
+
+    def _drain(self, final: bool = False) -> None:
+        head = self._head
+        tail = self._tail
+        if head == tail:
+            return
+        cap = self.capacity
+        i, j = tail % cap, head % cap
+        if i < j:
+            block = self._ring[i:j].copy()
+        else:
+            block = np.concatenate([self._ring[i:], self._ring[:j]])
+        self._tail = head  # the slots are free again once copied
+        lines = [self._format(vals) for vals in block.tolist()]
+        self._write_all("".join(lines).encode())
+        self.written += len(lines)

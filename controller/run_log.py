@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.file_writer import BackgroundFileWriter
+from controller.file_writer import CsvRingWriter
 from controller.modes import Mode
 
 __all__ = [
@@ -106,7 +106,7 @@ class TickRecord:
         r[22] = lateness_us
 
 
-class RunLog(BackgroundFileWriter):
+class RunLog(CsvRingWriter):
     """CSV run log fed through a lock-free ring by the loop thread, written by its own thread.
 
     The file must not exist (one file per run). ``capacity`` is the ring size in rows. One
@@ -118,58 +118,18 @@ class RunLog(BackgroundFileWriter):
 
     def __init__(self, path: str | Path, capacity: int = DEFAULT_CAPACITY, *,
                  write_interval_s: float = 0.25, fsync_interval_s: float = 0.5) -> None:
-        self._open(path, capacity, write_interval_s, fsync_interval_s,
-                   header=(",".join(COLUMNS) + "\n").encode())
-        self._ring = np.full((capacity, NCOLS), math.nan)
-        self._slots = [self._ring[i] for i in range(capacity)]  # row views, made once
-        self._head = 0  # rows put (written by the loop thread only)
-        self._tail = 0  # rows drained (written by the writer thread only)
-        self.dropped = 0  # rows refused because the ring was full
-        self.written = 0  # rows in the file (os.write done)
+        self._open_csv(path, COLUMNS, _ROW_FMT, capacity, write_interval_s, fsync_interval_s)
         self._start("run-log-writer")
-
-    # ------------------------------------------------------------------ loop thread side
 
     def put(self, record: TickRecord | np.ndarray) -> bool:
         """Copy one row (a TickRecord or a (NCOLS,) array) into the ring; False when dropped
         (ring full, counted). Never blocks, never allocates."""
-        if self._closed:
-            raise RunLogError(f"run log {self.path} is closed")
-        row = record.row if isinstance(record, TickRecord) else record
-        head = self._head
-        if head - self._tail >= self.capacity:
-            self.dropped += 1
-            return False
-        np.copyto(self._slots[head % self.capacity], row)
-        self._head = head + 1  # publish after the copy (the writer reads up to _head)
-        return True
+        return super().put(record.row if isinstance(record, TickRecord) else record)
 
-    @property
-    def pending(self) -> int:
-        """Rows in the ring not yet written."""
-        return self._head - self._tail
-
-    # ---------------------------------------------------------------- writer thread side
-
-    def _drain(self, final: bool = False) -> None:
-        head = self._head
-        tail = self._tail
-        if head == tail:
-            return
-        cap = self.capacity
-        i, j = tail % cap, head % cap
-        if i < j:
-            block = self._ring[i:j].copy()
-        else:
-            block = np.concatenate([self._ring[i:], self._ring[:j]])
-        self._tail = head  # the slots are free again once copied
-        lines = []
-        for vals in block.tolist():
-            mode = vals[_MODE_COL]
-            vals[_MODE_COL] = _MODE_NAMES.get(mode, "nan" if mode != mode else f"{mode:g}")
-            lines.append(_ROW_FMT % tuple(vals))
-        self._write_all("".join(lines).encode())
-        self.written += len(lines)
+    def _format(self, vals: list[float]) -> str:
+        mode = vals[_MODE_COL]
+        vals[_MODE_COL] = _MODE_NAMES.get(mode, "nan" if mode != mode else f"{mode:g}")
+        return _ROW_FMT % tuple(vals)
 
 
 def read_run_log(path: str | Path) -> dict[str, np.ndarray]:

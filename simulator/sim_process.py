@@ -35,6 +35,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
@@ -44,6 +45,7 @@ from simulator.epos4_emulator import Epos4EmulatorGroup
 from simulator.ndi_emulator import NdiEmulator
 from simulator.rig_sim import SimulatedRig
 from simulator.tracker_model import TrackerFrame
+from simulator.truth_log import TruthLog, TruthLogError
 
 __all__ = ["SIM_RT_PRIORITY", "FaultInjector", "SimBridge", "SimProcess", "main", "rig_on_sim"]
 
@@ -129,11 +131,13 @@ class SimBridge:
     """Couples the emulated drives to the simulated rig (called with the group's lock held)."""
 
     def __init__(self, rig: RigConfig, sim: SimulatedRig, group: Epos4EmulatorGroup,
-                 lockstep: bool) -> None:
+                 lockstep: bool, truth: TruthLog | None = None) -> None:
         self.rig = rig
         self.sim = sim
         self.group = group
         self.lockstep = lockstep
+        self.truth = truth
+        self._R_TB, self._t_TB = sim.tracker.T_tracker_base()
         self.cycle_s = 1.0 / rig.loop.rate_hz
         self.counts_per_mm = rig.drives.counts_per_mm
         self._targets = np.zeros(4)
@@ -149,6 +153,15 @@ class SimBridge:
             self.sim.advance(self.cycle_s)
         self.publish()
         self.syncs += 1
+        if self.truth is not None:
+            self._record_truth()
+
+    def _record_truth(self) -> None:
+        """The SYNC's truth, with the counts its TPDOs are about to report."""
+        st = self.sim.plant.state
+        marker_T = self._R_TB @ self.sim.tracker.marker_in_base(st.tip_mm, st.tip_R) + self._t_TB
+        counts = [node.actual_counts for node in self.group.nodes]
+        self.truth.record(self.sim.t_s, self.syncs, counts, st.tip_mm, marker_T, st.tensions_n)
 
     def take_targets(self) -> None:
         pos = self.sim.actuators.positions_mm
@@ -204,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="port of the served remote bus (default: any free port)")
     p.add_argument("--lockstep", action="store_true", help="advance time by one cycle per SYNC")
     p.add_argument("--pty-link", help="also make this symlink to the tracker's pty")
+    p.add_argument("--truth-log", type=Path, metavar="PATH",
+                   help="write what only the simulator knows (true tip, marker, tensions, "
+                        "encoder counts) per SYNC to this new CSV file (simulator.truth_log)")
     p.add_argument("--rt-priority", type=int, default=SIM_RT_PRIORITY, metavar="N",
                    help="real time only: SCHED_FIFO priority of the simulator's threads "
                         f"(default {SIM_RT_PRIORITY}; 0: normal scheduling)")
@@ -213,6 +229,11 @@ def main(argv: list[str] | None = None) -> int:
                         "(repeatable)")
     args = p.parse_args(argv)
     rig = load_rig(args.rig, overrides=overrides_from_assignments(args.set))
+    try:
+        truth = TruthLog(args.truth_log) if args.truth_log is not None else None
+    except TruthLogError as exc:
+        print(f"tdcr sim: {exc}", file=sys.stderr, flush=True)
+        return 2
     sys.setswitchinterval(0.0005)
     gc.disable()  # until everything is built: then freeze it (below)
     if not args.lockstep and args.rt_priority > 0:
@@ -232,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     group = Epos4EmulatorGroup(bus, rig.drives.node_ids, clock=clock)
     if server is not None:
         bus.receiver = group.handle
-    bridge = SimBridge(rig, sim, group, args.lockstep)
+    bridge = SimBridge(rig, sim, group, args.lockstep, truth)
     group.on_sync = bridge.on_sync
     frames = _LockedFrames(sim, group.lock)
     ndi = NdiEmulator(frames, clock=lambda: sim.t_s)
@@ -266,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         group.stop()
         ndi.close()
         bus.shutdown()
+        if truth is not None:
+            with group.lock:  # no SYNC records into it while it closes
+                bridge.truth = None
+            truth.close()
         if args.pty_link:
             with contextlib.suppress(OSError):
                 os.unlink(args.pty_link)

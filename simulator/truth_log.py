@@ -1,0 +1,115 @@
+"""Truth log of the emulated rig: what only the simulator knows, one CSV row per SYNC.
+
+``tdcr sim --truth-log PATH`` writes it; the controller never reads it (it has no way to: the
+file belongs to the simulator's process). A report joins it with a run log afterwards
+(:func:`true_tips_for_run_log`) by the modules' encoder positions, which both sides record:
+the drives report them in their TPDOs, and the run log keeps them as ``act_p*_mm``.
+
+CSV columns (header row first; written through the ring of
+:class:`controller.file_writer.CsvRingWriter`, fsynced every 0.5 s, so a crash loses at most
+the last second and the file never holds half a row):
+
+==================================  ==========================================================
+``t_s``                             simulated time of the SYNC, s
+``sync``                            SYNCs received so far (1 for the first)
+``enc_p1 .. enc_p4``                encoder counts the drives report for this SYNC
+``tip_x_mm .. tip_z_mm``            true tip in frame B
+``marker_x_mm .. marker_z_mm``      true marker origin in the tracker frame T (no noise)
+``tension_1_n .. tension_4_n``      tendon tensions of the last plant solve, N
+==================================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from controller.file_writer import CsvRingWriter
+
+__all__ = ["COLUMNS", "TruthLog", "TruthLogError", "read_truth_log", "true_tips_for_run_log"]
+
+COLUMNS: tuple[str, ...] = (
+    "t_s", "sync",
+    "enc_p1", "enc_p2", "enc_p3", "enc_p4",
+    "tip_x_mm", "tip_y_mm", "tip_z_mm",
+    "marker_x_mm", "marker_y_mm", "marker_z_mm",
+    "tension_1_n", "tension_2_n", "tension_3_n", "tension_4_n",
+)
+_ROW_FMT = ",".join(["%.6f", "%.0f"] + ["%.0f"] * 4 + ["%.5f"] * 6 + ["%.4f"] * 4) + "\n"
+
+
+class TruthLogError(RuntimeError):
+    """The truth log cannot be created or read."""
+
+
+class TruthLog(CsvRingWriter):
+    """The simulator's truth file (see the module doc); :meth:`record` once per SYNC."""
+
+    what = "truth log"
+    error_type = TruthLogError
+
+    def __init__(self, path: str | Path, capacity: int = 4096) -> None:
+        self._open_csv(path, COLUMNS, _ROW_FMT, capacity, 0.25, 0.5)
+        self._row = np.full(len(COLUMNS), math.nan)
+        self._start("truth-log-writer")
+
+    def record(self, t_s: float, sync: int, encoder_counts: np.ndarray, tip_B_mm: np.ndarray,
+               marker_T_mm: np.ndarray, tensions_n: np.ndarray) -> bool:
+        """One SYNC's truth (time s, SYNC count, counts (4,), tip in B (3,) mm, marker in T
+        (3,) mm, tensions (4,) N); False when the ring was full (counted in ``dropped``)."""
+        r = self._row
+        r[0] = t_s
+        r[1] = sync
+        r[2:6] = encoder_counts
+        r[6:9] = tip_B_mm
+        r[9:12] = marker_T_mm
+        r[12:16] = tensions_n
+        return self.put(r)
+
+
+def read_truth_log(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a truth log as float arrays; a last line without its newline is left out."""
+    text = Path(path).read_text()
+    lines = text.split("\n")
+    if not lines or lines[0] != ",".join(COLUMNS):
+        raise TruthLogError(f"{path}: not a truth log (header {lines[0][:60]!r})")
+    rows = [ln.split(",") for ln in lines[1:-1]]
+    for k, r in enumerate(rows):
+        if len(r) != len(COLUMNS):
+            raise TruthLogError(f"{path}: row {k + 1} has {len(r)} fields, "
+                                f"expected {len(COLUMNS)}")
+    data = np.array(rows, dtype=float).reshape(len(rows), len(COLUMNS))
+    return {name: data[:, c] for c, name in enumerate(COLUMNS)}
+
+
+def true_tips_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
+                          counts_per_mm: float) -> np.ndarray:
+    """The true tip in B (N, 3) mm for each of a run log's N rows, NaN where no truth row fits.
+
+    Rows are matched by the encoder counts both logs hold (the run log's ``act_p*_mm`` times
+    ``counts_per_mm``, rounded), in order: a run-log row takes the truth row after the last
+    match when its counts are the same, else the last match again when those are (the robot
+    holds still and the run log has more rows of it), else the first truth row after the last
+    match with its counts."""
+    act = np.column_stack([run_log[f"act_p{i}_mm"] for i in range(1, 5)])
+    keys_rl = np.rint(act * counts_per_mm).tolist()
+    enc = np.column_stack([truth[f"enc_p{i}"] for i in range(1, 5)]).tolist()
+    tips = np.column_stack([truth["tip_x_mm"], truth["tip_y_mm"], truth["tip_z_mm"]])
+    where: dict[tuple[float, ...], list[int]] = {}
+    for j, row in enumerate(enc):
+        where.setdefault(tuple(row), []).append(j)
+    out = np.full((len(keys_rl), 3), math.nan)
+    last = -1
+    for i, key in enumerate(keys_rl):
+        if last + 1 < len(enc) and enc[last + 1] == key:
+            last += 1
+        elif not (last >= 0 and enc[last] == key):
+            rows = where.get(tuple(key), [])
+            k = int(np.searchsorted(rows, last + 1))  # the first such SYNC after the last match
+            if k == len(rows):
+                continue  # none (or NaN counts: NaN equals nothing)
+            last = rows[k]
+        out[i] = tips[last]
+    return out
