@@ -71,8 +71,10 @@ _OLD_NCOLS = COLUMNS.index("corr_l1_mm")  # logs before the correction columns
 _NO_TRAJ_NCOLS = COLUMNS.index("traj_t_s")  # logs before the trajectory clock column
 _MODE_COL = COLUMNS.index("mode")
 DEFAULT_CAPACITY = 4096  # rows: 8 s at 500 Hz, far more than one write interval
-_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 19 + ["%s", "%.0f", "%.1f"] + ["%.4f"] * 4
-                    + ["%.6f"]) + "\n"
+# act_p*_mm to 1 nm: the encoders' own resolution (a count is ~0.06 um), so that a row can be
+# matched with the simulator's truth log by its encoder counts (simulator.truth_log)
+_ROW_FMT = ",".join(["%.6f"] + ["%.4f"] * 15 + ["%.6f"] * 4 + ["%s", "%.0f", "%.1f"]
+                    + ["%.4f"] * 4 + ["%.6f"]) + "\n"
 _MODE_NAMES = {float(m.value): m.name.lower() for m in Mode}
 
 

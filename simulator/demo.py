@@ -36,9 +36,12 @@ def run_learning_demo(rig_path: str | None, trajectory: str = "circle", loops: i
 
     rig = load_rig(rig_path)
     out = out or Path(tempfile.mkdtemp(prefix="tdcr-demo-"))
+    # the simulator's truth, beside the run folder: the controller never reads it
+    truth_path = out.parent / f"{out.name}.truth.csv"
     console = Console()
     console.print("[bold]tdcr demo[/]: starting the emulated rig (tdcr sim --lockstep) ...")
-    args = ("--lockstep",) + (("--rig", str(rig_path)) if rig_path else ())
+    args = ("--lockstep", "--truth-log", str(truth_path)) + \
+        (("--rig", str(rig_path)) if rig_path else ())
     with SimProcess(*args) as sp:
         console.print(f"  drives on {sp.bus}, tracker on {sp.pty}; calibrating, then "
                       f"{loops} loops of the {trajectory} with online learning")
@@ -46,8 +49,26 @@ def run_learning_demo(rig_path: str | None, trajectory: str = "circle", loops: i
                                  loop_period_s=loop_period_s, calibrate=True, bus=sp.bus,
                                  tracker_port=sp.pty, lockstep=True))
     _print_summary(summary)
+    _print_truth(out, truth_path, rig, console)
     console.print(f"run folder: {out}")
     return summary
+
+
+def _print_truth(out: Path, truth_path: Path, rig: RigConfig, console: Console) -> None:
+    """The tracker-measured and the true error per loop; ``truth_figures.json`` in ``out``."""
+    from controller.atomic_io import atomic_write_json
+    from simulator.truth_log import truth_figures
+
+    fig = truth_figures(out, truth_path, rig)
+    atomic_write_json(out / "truth_figures.json", fig)
+    table = Table(title="the tracker's view against the truth (the simulator's true tip, "
+                        "which the controller never sees)")
+    for col in ("loop", "MVDPE mm (tracker)", "true MVDPE mm", "true MaxVDPE mm"):
+        table.add_column(col, justify="right")
+    for row in fig["loops"]:
+        table.add_row(str(row["loop"]), f"{row['mvdpe_mm']:.2f}", f"{row['true_mvdpe_mm']:.2f}",
+                      f"{row['true_max_vdpe_mm']:.2f}")
+    console.print(table)
 
 
 def run_open_loop_demo(rig: RigConfig, trajectory: str = "circle", loops: int = 2) -> None:

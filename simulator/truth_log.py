@@ -27,8 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from controller.file_writer import CsvRingWriter
+from controller.rig_config import RigConfig
 
-__all__ = ["COLUMNS", "TruthLog", "TruthLogError", "read_truth_log", "true_tips_for_run_log"]
+__all__ = ["COLUMNS", "TruthLog", "TruthLogError", "loop_errors_xy", "read_truth_log",
+           "true_tips_for_run_log", "truth_figures"]
 
 COLUMNS: tuple[str, ...] = (
     "t_s", "sync",
@@ -113,3 +115,56 @@ def true_tips_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.nd
             last = rows[k]
         out[i] = tips[last]
     return out
+
+
+def loop_errors_xy(run_log: dict[str, np.ndarray], tips_xy: np.ndarray, points: np.ndarray,
+                   loop_period_s: float, loops: int) -> np.ndarray:
+    """Per loop, the x-y distance (mm) of ``tips_xy`` (N, 2), one per run-log row, from each
+    trajectory point ``points`` (P, 2) in B: (loops, P), NaN where the run log has no row.
+
+    The samples are the controller's own: point n of the run (loop n // P) is taken at the
+    first row whose trajectory clock ``traj_t_s`` reaches n * loop_period_s / P, the tick that
+    recorded it. With the run log's filtered tip this gives the summary's MVDPE of every loop;
+    with the true tip (:func:`true_tips_for_run_log`) the robot's own error."""
+    n_pts = len(points)
+    spacing = loop_period_s / n_pts
+    clock = run_log["traj_t_s"]
+    out = np.full((loops, n_pts), math.nan)
+    for n in range(loops * n_pts):
+        i = int(np.searchsorted(clock, n * spacing - 1e-9))
+        if i < len(clock):
+            d = tips_xy[i] - points[n % n_pts]
+            out[n // n_pts, n % n_pts] = math.hypot(d[0], d[1])
+    return out
+
+
+def truth_figures(run_dir: str | Path, truth_path: str | Path, rig: RigConfig
+                  ) -> dict[str, object]:
+    """Per loop of the run in ``run_dir`` (its run log and summary), the tracker-measured and
+    the true x-y errors (mm) at the trajectory points, JSON-ready: ``loops`` (one object per
+    loop: ``mvdpe_mm`` and ``max_vdpe_mm`` of the filtered tip, as the summary has them,
+    ``true_mvdpe_mm`` and ``true_max_vdpe_mm`` of the true tip), and ``matched`` (the share
+    of run-log rows the truth log explains)."""
+    import json
+
+    from controller.run_log import read_run_log
+    from controller.trajectories import make_trajectory
+
+    run_dir = Path(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    run_log = read_run_log(run_dir / "run_log.csv")
+    tips = true_tips_for_run_log(run_log, read_truth_log(truth_path), rig.drives.counts_per_mm)
+    points = make_trajectory(summary["trajectory"], summary["points_per_loop"]).points
+    n_loops = len(summary["loops"])
+    filtered = np.column_stack([run_log["filtered_x_mm"], run_log["filtered_y_mm"]])
+    est = loop_errors_xy(run_log, filtered, points, summary["loop_period_s"], n_loops)
+    true = loop_errors_xy(run_log, tips[:, :2], points, summary["loop_period_s"], n_loops)
+
+    def stat(fn, row: np.ndarray) -> float:
+        return float(fn(row)) if np.isfinite(row).any() else math.nan
+
+    loops = [{"loop": i + 1, "mvdpe_mm": stat(np.nanmean, est[i]),
+              "max_vdpe_mm": stat(np.nanmax, est[i]),
+              "true_mvdpe_mm": stat(np.nanmean, true[i]),
+              "true_max_vdpe_mm": stat(np.nanmax, true[i])} for i in range(n_loops)]
+    return {"loops": loops, "matched": float(np.isfinite(tips[:, 0]).mean()) if len(tips) else 0.0}

@@ -126,9 +126,13 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
     SYNC, a due current is waited for and the learner's weights come at a fixed simulated time
     after the pool, so two runs write the same run log, byte for byte, learning included."""
     logs = []
+    truth = tmp_path / "truth.csv"
     for name in ("a", "b"):
         out = tmp_path / name
-        with SimProcess("--lockstep") as sp:
+        # the first simulator also writes its truth log (the run cannot see it, and does not
+        # change: the logs are compared below)
+        with SimProcess("--lockstep", *(("--truth-log", str(truth)) if name == "a" else ())
+                        ) as sp:
             code, _, err = _finish(_start_run(sp, calibration_file, out, "--loops", "2"))
         assert code == 0, err[-3000:]
         versions = _summary(out)["weights_versions"]
@@ -136,6 +140,18 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
         logs.append(((out / "run_log.csv").read_bytes(), versions))
     assert logs[0][1] == logs[1][1]
     assert logs[0][0] == logs[1][0]
+    # joined with the truth log, the run log's filtered tip gives the summary's figures of
+    # every loop (the sampling is the controller's), and the true tip its own, close by
+    from simulator.truth_log import truth_figures
+
+    fig = truth_figures(tmp_path / "a", truth, load_rig())
+    assert fig["matched"] == 1.0
+    for got, want in zip(fig["loops"], _summary(tmp_path / "a")["loops"], strict=True):
+        # (the run log keeps 0.1 um: a single point differs by that much, measured 3e-5 mm)
+        assert got["mvdpe_mm"] == pytest.approx(want["mvdpe_mm"], abs=1e-3)
+        assert got["max_vdpe_mm"] == pytest.approx(want["max_vdpe_mm"], abs=1e-3)
+        # the filter's estimate is within a few mm of the truth (tracker noise, marker offset)
+        assert abs(got["true_mvdpe_mm"] - got["mvdpe_mm"]) < 3.0
 
 
 def test_killed_learner_is_restarted_and_the_loop_goes_on(calibration_file, tmp_path):
