@@ -104,7 +104,6 @@ class CyclicTimer:
         self.skipped = 0
         # per overrun: deadline (s from the first), lateness (us), compute (us)
         self._overrun_rec = np.full((OVERRUN_RECORDS, 3), np.nan)
-        self._late_us = 0.0
         self._first = math.nan
         self._index = 0
         self._deadline = math.nan
@@ -151,8 +150,7 @@ class CyclicTimer:
             now = self.clock.wait_until(deadline, self.prewarm_s)
         else:
             now = self.clock.wait_until(deadline, self.spin_s)
-        self._late_us = (now - deadline) * 1e6
-        self.lateness.record_us(self._late_us)
+        self.lateness.record_us((now - deadline) * 1e6)
         self._woke = now
         self._in_tick = True
         return deadline
@@ -176,7 +174,7 @@ class CyclicTimer:
             if self.overruns < OVERRUN_RECORDS:
                 rec = self._overrun_rec[self.overruns]
                 rec[0] = self._deadline - self._first
-                rec[1] = self._late_us
+                rec[1] = (self._woke - self._deadline) * 1e6
                 rec[2] = compute_us
             self.overruns += 1
             if self._skip:

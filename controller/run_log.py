@@ -126,7 +126,8 @@ class RunLog(CsvRingWriter):
     def put(self, record: TickRecord | np.ndarray) -> bool:
         """Copy one row (a TickRecord or a (NCOLS,) array) into the ring; False when dropped
         (ring full, counted). Never blocks, never allocates."""
-        return super().put(record.row if isinstance(record, TickRecord) else record)
+        # the base's put called directly: super() would build an object on every tick
+        return CsvRingWriter.put(self, record.row if isinstance(record, TickRecord) else record)
 
     def _format(self, vals: list[float]) -> str:
         mode = vals[_MODE_COL]

@@ -150,7 +150,7 @@ def open_bus(interface: str, channel: str, bitrate: int = 1_000_000,
             bus = can.Bus(interface="remote", channel=url, bitrate=bitrate, **kw)
         except OSError as exc:
             raise TransportError(f"remote bus server {url} unreachable: {exc}") from exc
-        no_delay(bus.socket)
+        no_delay(bus.socket)  # http.client sets it when it connects; kept whatever it does
         return bus
     if interface == "virtual":
         return can.Bus(interface="virtual", channel=channel, bitrate=bitrate, **kw)

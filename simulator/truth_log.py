@@ -21,6 +21,7 @@ the last second and the file never holds half a row):
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -28,6 +29,8 @@ import numpy as np
 
 from controller.file_writer import CsvRingWriter
 from controller.rig_config import RigConfig
+from controller.run_log import read_run_log
+from controller.trajectories import make_trajectory
 
 __all__ = ["COLUMNS", "TruthLog", "TruthLogError", "loop_errors_xy", "read_truth_log",
            "true_tips_for_run_log", "truth_figures"]
@@ -127,15 +130,14 @@ def loop_errors_xy(run_log: dict[str, np.ndarray], tips_xy: np.ndarray, points: 
     recorded it. With the run log's filtered tip this gives the summary's MVDPE of every loop;
     with the true tip (:func:`true_tips_for_run_log`) the robot's own error."""
     n_pts = len(points)
-    spacing = loop_period_s / n_pts
     clock = run_log["traj_t_s"]
-    out = np.full((loops, n_pts), math.nan)
-    for n in range(loops * n_pts):
-        i = int(np.searchsorted(clock, n * spacing - 1e-9))
-        if i < len(clock):
-            d = tips_xy[i] - points[n % n_pts]
-            out[n // n_pts, n % n_pts] = math.hypot(d[0], d[1])
-    return out
+    due = np.arange(loops * n_pts) * (loop_period_s / n_pts)
+    rows = np.searchsorted(clock, due - 1e-9)  # the first row at or after each due time
+    out = np.full(loops * n_pts, math.nan)
+    ok = rows < len(clock)
+    d = tips_xy[rows[ok]] - np.tile(points, (loops, 1))[ok]
+    out[ok] = np.hypot(d[:, 0], d[:, 1])
+    return out.reshape(loops, n_pts)
 
 
 def truth_figures(run_dir: str | Path, truth_path: str | Path, rig: RigConfig
@@ -145,11 +147,6 @@ def truth_figures(run_dir: str | Path, truth_path: str | Path, rig: RigConfig
     loop: ``mvdpe_mm`` and ``max_vdpe_mm`` of the filtered tip, as the summary has them,
     ``true_mvdpe_mm`` and ``true_max_vdpe_mm`` of the true tip), and ``matched`` (the share
     of run-log rows the truth log explains)."""
-    import json
-
-    from controller.run_log import read_run_log
-    from controller.trajectories import make_trajectory
-
     run_dir = Path(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     run_log = read_run_log(run_dir / "run_log.csv")
