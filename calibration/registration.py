@@ -13,18 +13,33 @@ What is known of the poses, without any kinematic model of the bent robot:
   per class of phi modulo 90 degrees: a diagonal bend of four tendons is not an axial one), at
   the commanded direction phi (phi = 0 towards tendon 1) plus a lag psi that friction gives a
   sweep (the same size with the opposite sign when the sweep runs the other way, by mirror
-  symmetry), at unknown radius r and height z; the tip rotations are bends by one angle beta
-  towards phi plus their own lag, with a small twist of the same symmetry. Sweep both ways:
-  otherwise the lag is taken as zero and biases the x direction.
+  symmetry; one lag per direction, since the tendons that carry the bend differ from one
+  direction to the next), at unknown radius r and height z; the tip rotations are bends by one
+  angle beta towards phi plus their own lag, with a small twist of the same symmetry. Sweep
+  both ways: otherwise the lag is taken as zero and biases the x direction.
 
 Each pose gives the marker position p_k and rotation R_k (T <- M, measured, averaged over many
 frames with outlier frames dropped). Since R_TB R_tip,k = R_k R_tip<-M^T, the marker origin is
 p_k = R_TB c_k + R_k R_tip<-M^T o + t_TB with c_k the tip in B. Least squares over R_TB, t_TB,
-(o_x, o_y), R_tip<-M and each circle's (r, z, psi, beta, orientation lag, twist) fits all pose
-means, positions in mm and orientations in rad weighted by ``ROT_WEIGHT_MM``. The straight pose
-enters with its along-axis coordinate only: friction can leave it bent by a fraction of a
-degree, which would bias the lateral origin and R_tip<-M. Poses whose residual is beyond k
-robust sigmas are dropped one at a time and the fit repeated.
+(o_x, o_y), R_tip<-M, each circle's (r, z, beta, twist) and each direction's two lags fits all
+pose means, positions in mm and orientations in rad weighted by ``ROT_WEIGHT_MM``. Poses whose
+position residual is beyond k robust sigmas (and over ``MIN_OUTLIER_POSE_MM``) are dropped one
+at a time and the fit repeated.
+
+A robot built off its drawing is not symmetric, and what that does is the fit's main error: a
+robot that bends further towards +x than towards -x (a tendon hole 0.3 mm further in) puts its
+tips on a circle shifted towards +x and tilted, exactly as a base shifted and tilted would.
+Three things keep the two apart. Each pose's tip follows its own measured bend (``_circle_tips``:
+the tip orientation says how far this direction bent). The straight pose enters with its whole
+position, which pins the axis at the tip's height: a shifted base moves it, a lopsided bend does
+not. And the orientations weigh little (10 mm per rad), because friction bends the rod unevenly
+along its length, so that a built robot's tip orientation departs from the model by degrees at
+some directions. Measured on 28 sampled robots of the robustness family (seeds 0 and 1, the
+tracker model's noise; docs/calibration.md): the true tip error at the working bend fell from
+0.64 mm median, 2.22 mm worst (the straight pose along the axis only, one lag per circle, 50 mm
+per rad) to 0.13 mm median, 0.45 mm worst. A bent straight pose (friction after zeroing, or lopsided
+pretension on a thin backbone: 0.05-0.7 mm off the axis on those robots) is where the controller
+starts from and comes back to, so the frame through it is the frame the controller works in.
 
 Not observable from tip poses alone: the marker offset along the tip axis. Shifting it by d and
 the base origin by -d along z changes no measurement (each circle's radius changes by -d sin beta
@@ -68,12 +83,16 @@ __all__ = [
     "mean_pose",
 ]
 
-DEFAULT_MAX_RESIDUAL_MM = 0.5  # want: calibration.registration_max_rms_mm
+DEFAULT_MAX_RESIDUAL_MM = 1.0  # want: calibration.registration_max_rms_mm
 DEFAULT_OUTLIER_K = 4.0  # frames / poses beyond k robust sigmas (1.4826 MAD) are dropped
-MIN_OUTLIER_MM = 0.05  # never call a residual under this an outlier (noise-free data)
+MIN_OUTLIER_MM = 0.05  # never call a frame under this an outlier (noise-free data)
+# never drop a pose whose position residual is under this: a robot built off its drawing leaves
+# 0.1-0.6 mm of honest misfit (and several degrees of orientation misfit at one direction), and
+# dropping such a pose loses its direction's azimuth; a bumped or slipped marker is mm off
+MIN_OUTLIER_POSE_MM = 1.0
 MIN_FRAMES = 5
 MIN_CIRCLE_POSES = 4
-ROT_WEIGHT_MM = 50.0  # orientation residuals (rad) weighted as position at this lever (mm)
+ROT_WEIGHT_MM = 10.0  # orientation residuals (rad) weighted as position at this lever (mm)
 CIRCLE_BEND_RAD = 0.62  # bend of the default 60 mm circle under constant curvature (reports)
 
 
@@ -142,11 +161,11 @@ def mean_pose(obs: PoseObservation, outlier_k: float = DEFAULT_OUTLIER_K,
     return PoseMean(p.mean(axis=0), R, int(p.shape[0]), int((~keep).sum() + (~ok).sum()))
 
 
-def _outlier_threshold(values: np.ndarray, k: float) -> float:
-    """Median + k robust sigmas of non-negative residual sizes, at least MIN_OUTLIER_MM."""
+def _outlier_threshold(values: np.ndarray, k: float, floor: float = MIN_OUTLIER_MM) -> float:
+    """Median + k robust sigmas of non-negative residual sizes, at least ``floor``."""
     med = float(np.median(values))
     mad = float(np.median(np.abs(values - med)))
-    return max(med + k * 1.4826 * mad, MIN_OUTLIER_MM)
+    return max(med + k * 1.4826 * mad, floor)
 
 
 @dataclass(frozen=True)
@@ -336,16 +355,35 @@ def _class_key(obs: PoseObservation) -> tuple[int, float]:
     return obs.circle, round(math.degrees(obs.phi_rad) % 90.0, 3) % 90.0
 
 
+def _direction_key(obs: PoseObservation) -> tuple[int, float]:
+    """Poses at one commanded direction of one circle (reached sweeping either way)."""
+    return obs.circle, round(math.degrees(obs.phi_rad) % 360.0, 3) % 360.0
+
+
 def bend_rotation(a: float, beta: float, twist: float = 0.0) -> np.ndarray:
     """Rz(a) Ry(beta) Rz(twist - a): a bend by beta towards a, with a small twist."""
     return (Rotation.from_rotvec([0.0, 0.0, a]) * Rotation.from_rotvec([0.0, beta, 0.0])
             * Rotation.from_rotvec([0.0, 0.0, twist - a])).as_matrix()
 
 
-def _circle_tip(r: float, z: float, a: float, beta: float, a_tip: float, R_tip: np.ndarray,
-                length_mm: float) -> np.ndarray:
-    """Tip (3,) mm in B of a circle pose at azimuth ``a`` whose measured tip orientation in B is
-    ``R_tip`` and whose modelled one is a bend by ``beta`` towards ``a_tip``.
+def _bend_rotations(a: np.ndarray, beta: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """``bend_rotation`` for arrays (n,) of directions, bends and twists: (n, 3, 3)."""
+    def rz(t: np.ndarray) -> np.ndarray:
+        c, s = np.cos(t), np.sin(t)
+        out = np.zeros((len(t), 3, 3))
+        out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
+        return out
+
+    c, s = np.cos(beta), np.sin(beta)
+    ry = np.zeros((len(beta), 3, 3))
+    ry[:, 0, 0], ry[:, 0, 2], ry[:, 1, 1], ry[:, 2, 0], ry[:, 2, 2] = c, s, 1.0, -s, c
+    return rz(a) @ ry @ rz(twist - a)
+
+
+def _circle_tips(r: np.ndarray, z: np.ndarray, a: np.ndarray, beta: np.ndarray,
+                 a_tip: np.ndarray, R_tip: np.ndarray, length_mm: float) -> np.ndarray:
+    """Tips (n, 3) mm in B of circle poses at azimuths ``a`` whose measured tip orientations in
+    B are ``R_tip`` (n, 3, 3) and whose modelled ones are bends by ``beta`` towards ``a_tip``.
 
     A robot as built is not 90-degree symmetric: holes a tenth of a mm or a degree off bend it a
     little more or less, and a little to the side, at each direction. The tip goes where its own
@@ -353,14 +391,14 @@ def _circle_tip(r: float, z: float, a: float, beta: float, a_tip: float, R_tip: 
     tip's azimuth by the same angle and its radius and height by the constant-curvature slopes
     dr/dbeta, dz/dbeta of a rod of ``length_mm``. A symmetric robot departs by nothing.
     """
-    tz = R_tip[:, 2]
-    db = math.atan2(math.hypot(tz[0], tz[1]), tz[2]) - beta
-    da = (math.atan2(tz[1], tz[0]) - a_tip + math.pi) % (2.0 * math.pi) - math.pi
-    bb = max(beta, 1e-6)
-    sb, cb = math.sin(bb), math.cos(bb)
+    tz = R_tip[:, :, 2]
+    db = np.arctan2(np.hypot(tz[:, 0], tz[:, 1]), tz[:, 2]) - beta
+    da = (np.arctan2(tz[:, 1], tz[:, 0]) - a_tip + math.pi) % (2.0 * math.pi) - math.pi
+    bb = np.maximum(beta, 1e-6)
+    sb, cb = np.sin(bb), np.cos(bb)
     rr = r + length_mm * (sb / bb - (1.0 - cb) / bb**2) * db
-    return np.array([rr * math.cos(a + da), rr * math.sin(a + da),
-                     z + length_mm * (cb / bb - sb / bb**2) * db])
+    return np.column_stack([rr * np.cos(a + da), rr * np.sin(a + da),
+                            z + length_mm * (cb / bb - sb / bb**2) * db])
 
 
 def fit_registration(observations: Sequence[PoseObservation], length_mm: float,
@@ -424,62 +462,76 @@ def fit_registration(observations: Sequence[PoseObservation], length_mm: float,
     Rtm_init = R_init.T @ R0.as_matrix()  # tip <- marker, if the straight pose were exact
     nc = len(keys)
     cidx = {c: j for j, c in enumerate(keys)}
-    NP = 6  # per class: r, z, lag, beta, orientation lag, twist
+    # friction lags the sweep by a different amount at each direction (the tendons that carry
+    # the bend there are not the same): one lag of position and of orientation per direction
+    dkeys = sorted({_direction_key(o) for o in obs if o.kind == "circle"})
+    didx = {d: j for j, d in enumerate(dkeys)}
+    NP, ND = 4, 2  # per class: r, z, beta, twist; per direction: lag, orientation lag
+    n_glob = 11
+    M = np.array([m.rotation for m in means])
+    P = np.array([m.position_mm for m in means])
+    is_circle = np.array([o.kind == "circle" for o in obs])
+    phi = np.array([o.phi_rad for o in obs])
+    cls = np.array([cidx[_class_key(o)] if o.kind == "circle" else 0 for o in obs])
+    dirs = np.array([didx[_direction_key(o)] if o.kind == "circle" else 0 for o in obs])
+    sg = np.array([float(o.sweep) if o.kind == "circle" and has_lag[_class_key(o)] else 0.0
+                   for o in obs])
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                       np.ndarray]:
+                                       np.ndarray, np.ndarray]:
         R = R_init @ Rotation.from_rotvec(x[0:3]).as_matrix()
         t = x[3:6]
         o = np.array([x[6], x[7], marker_axial_mm])
         Rtm = Rtm_init @ Rotation.from_rotvec(x[8:11]).as_matrix()
-        return R, t, o, Rtm, x[11:].reshape(nc, NP)
+        cl = x[n_glob:n_glob + NP * nc].reshape(nc, NP)
+        dl = x[n_glob + NP * nc:].reshape(len(dkeys), ND)
+        return R, t, o, Rtm, cl, dl
 
     def residuals(x: np.ndarray, ks: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Position residuals (n, 3) mm and orientation residuals (n, 3) rad per pose."""
-        R, t, o, Rtm, cl = unpack(x)
-        ep = np.zeros((len(ks), 3))
-        er = np.zeros((len(ks), 3))
-        n_axis = R[:, 2]
-        for row, k in enumerate(ks):
-            ob, m = obs[k], means[k]
-            off = m.rotation @ Rtm.T @ o  # R_TB R_tip o from the measured marker rotation
-            if ob.kind == "straight":
-                # only along the axis: friction may leave the straight pose slightly bent
-                d = R @ np.array([0.0, 0.0, length_mm]) + off + t - m.position_mm
-                ep[row, 2] = float(np.dot(n_axis, d))
-                continue
-            r, z, lag, beta, olag, twist = cl[cidx[_class_key(ob)]]
-            sg = float(ob.sweep) if has_lag[_class_key(ob)] else 0.0
-            R_meas = R.T @ m.rotation @ Rtm.T  # the tip's measured orientation in B
-            c = _circle_tip(r, z, ob.phi_rad + sg * lag, beta, ob.phi_rad + sg * olag, R_meas,
-                            length_mm)
-            ep[row] = R @ c + off + t - m.position_mm
-            R_tip = bend_rotation(ob.phi_rad + sg * olag, beta, sg * twist)
-            er[row] = Rotation.from_matrix(R_tip.T @ R_meas).as_rotvec()
+        R, t, o, Rtm, cl, dl = unpack(x)
+        k = np.asarray(ks, dtype=int)
+        Mk = M[k]
+        off = Mk @ (Rtm.T @ o)  # R_TB R_tip o from the measured marker rotation
+        R_meas = np.einsum("ji,njk,lk->nil", R, Mk, Rtm)  # each tip's measured orientation in B
+        c = np.tile(np.array([0.0, 0.0, length_mm]), (len(k), 1))  # the straight pose
+        er = np.zeros((len(k), 3))
+        circ = is_circle[k]
+        if circ.any():
+            kc = k[circ]
+            r, z, beta, twist = cl[cls[kc]].T
+            lag, olag = dl[dirs[kc]].T
+            s_ = sg[kc]
+            c[circ] = _circle_tips(r, z, phi[kc] + s_ * lag, beta, phi[kc] + s_ * olag,
+                                   R_meas[circ], length_mm)
+            R_tip = _bend_rotations(phi[kc] + s_ * olag, beta, s_ * twist)
+            er[circ] = Rotation.from_matrix(np.transpose(R_tip, (0, 2, 1))
+                                            @ R_meas[circ]).as_rotvec()
+        ep = c @ R.T + off + t - P[k]
         return ep, er
 
     def stacked(x: np.ndarray, ks: list[int]) -> np.ndarray:
         ep, er = residuals(x, ks)
         return np.concatenate([ep.ravel(), ROT_WEIGHT_MM * er.ravel()])
 
-    x0 = np.zeros(11 + NP * nc)
+    x0 = np.zeros(n_glob + NP * nc + ND * len(dkeys))
     x0[3:6] = t_init
     for c, items in classes_of(active).items():
-        j = 11 + NP * cidx[c]
+        j = n_glob + NP * cidx[c]
         Pb = np.array([R_init.T @ (m.position_mm - t_init) for _, m in items])
         x0[j] = float(np.mean(np.hypot(Pb[:, 0], Pb[:, 1])))
         x0[j + 1] = float(np.mean(Pb[:, 2]))
         tilt = [math.acos(float(np.clip((R_init.T @ m.rotation @ Rtm_init.T)[2, 2], -1, 1)))
                 for _, m in items]
-        x0[j + 3] = float(np.mean(tilt))
+        x0[j + 2] = float(np.mean(tilt))
     x = x0
     while True:
         sol = least_squares(lambda v, ks=active: stacked(v, ks), x, method="lm",
                             xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=5000)
         x = sol.x
         ep, er = residuals(x, active)
-        e = np.linalg.norm(ep, axis=1) + ROT_WEIGHT_MM * np.linalg.norm(er, axis=1)
-        thr = _outlier_threshold(e, outlier_k)
+        e = np.linalg.norm(ep, axis=1)  # by position: the orientation model is the coarser
+        thr = _outlier_threshold(e, outlier_k, MIN_OUTLIER_POSE_MM)
         worst = int(np.argmax(e))
         if e[worst] <= thr:
             break
@@ -490,13 +542,16 @@ def fit_registration(observations: Sequence[PoseObservation], length_mm: float,
             break
         rejected.append(active[worst])
         active = trial
-    R, t, o, Rtm, cl = unpack(x)
+    R, t, o, Rtm, cl, dl = unpack(x)
     ep, er = residuals(x, active)
     e = np.linalg.norm(ep, axis=1)
     rms = float(np.sqrt(np.sum(e**2) / max(1, len(active))))
     circ = [k for k in active if obs[k].kind == "circle"]
     rot_rms = float(np.degrees(np.sqrt(np.mean(np.sum(er[[active.index(k) for k in circ]]**2,
                                                       axis=1)))))
+    class_lag = [float(np.mean([dl[didx[d], 0] for d in dkeys if (d[0], round(d[1] % 90.0, 3)
+                                                                   % 90.0) == c]))
+                 for c in keys]
     per_pose = [math.nan] * len(obs)
     for k, v in zip(active, e, strict=True):
         per_pose[k] = float(v)
@@ -516,11 +571,12 @@ def fit_registration(observations: Sequence[PoseObservation], length_mm: float,
         frames_dropped=int(sum(m.frames_dropped for m in means)),
         circle_radius_mm=tuple(float(v) for v in cl[:, 0]),
         circle_z_mm=tuple(float(v) for v in cl[:, 1]),
-        circle_lag_rad=tuple(float(v) if has_lag[c] else 0.0
-                             for c, v in zip(keys, cl[:, 2], strict=True)),
+        circle_lag_rad=tuple(class_lag[j] if has_lag[c] else 0.0 for j, c in enumerate(keys)),
         duration_s=float(duration_s),
         extra={"rotation_residual_rms_deg": rot_rms,
-               "circle_bend_rad": [float(v) for v in cl[:, 3]],
+               "circle_bend_rad": [float(v) for v in cl[:, 2]],
+               "direction_lag_rad": {f"{d[0]}:{d[1]:g}": float(dl[j, 0])
+                                     for j, d in enumerate(dkeys)},
                "circle_classes": [[c[0], c[1]] for c in keys]},
     )
     if not math.isfinite(rms) or rms > max_residual_mm:

@@ -283,7 +283,7 @@ class CalibrationConfig:
     move_speed_mm_s: float = _f(5.0, 0.01, 500.0, "ramp rate of calibration moves")
     registration_bend_rad: float = _f(1.2, 0.1, 2.5, "bend of the registration pose sweep")
     registration_directions: int = _f(8, 4, 64, "held directions per turn (a multiple of 4)")
-    registration_max_rms_mm: float = _f(0.5, 0.01, 10.0, "refuse a registration whose pose "
+    registration_max_rms_mm: float = _f(1.0, 0.01, 10.0, "refuse a registration whose pose "
                                         "residual RMS exceeds this")
     registration_outlier_k: float = _f(4.0, 1.0, 20.0, "robust-sigma threshold for dropping "
                                        "frames and poses")

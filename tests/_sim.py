@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from calibration.registration import axial_tip_error
+from calibration.sim_check import TIP_CHECK_BEND_RAD
 from simulator.sim_process import SimProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,13 +50,17 @@ def assert_registration_of_the_built_robot(errs: dict) -> None:
 
     The base origin along B's z sits where the rig file's length and axial marker offset put
     it: neither is observable from the poses, so that part is the length error less the
-    axial offset's error (given - true). Across, and in
-    rotation, what is left is the built robot's asymmetry (holes off by tenths of a mm and a
-    degree): the circle poses then lie off a circle about the true axis, which moves the fitted
-    axis by 0.12 deg noise-free (0.000 deg for the robot as drawn; docs/calibration.md).
+    axial offset's error (given - true). Across, and in rotation, what is left is the built
+    robot's asymmetry (holes off by tenths of a mm and a degree), which a lopsided bend shares
+    with a shifted, tilted base: 0.05 mm and 0.11 deg noise-free on the default plant (0.000 for
+    the robot as drawn; docs/calibration.md). What the controller feels is the tip: the true tip
+    error at the default circle's bend, 0.13 mm noise-free of which 0.06 mm is the axial
+    offset's error, is held to the axial part plus 0.3 mm.
     """
     assert errs["pretension_error_mm"] < 0.05, errs
     assert errs["registration_lateral_error_mm"] < 0.3, errs
     expected = errs["length_error_mm"] - errs["marker_axial_error_mm"]
     assert abs(errs["registration_axial_error_mm"] - expected) < 0.2, errs
     assert errs["registration_error_deg"] < 0.25, errs
+    axial_part = axial_tip_error(errs["marker_axial_error_mm"], TIP_CHECK_BEND_RAD)[0]
+    assert errs["tip_error_xy_mm_at_bend"] < axial_part + 0.3, errs
