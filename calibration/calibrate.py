@@ -35,6 +35,7 @@ import numpy as np
 
 from calibration.collect import DEFAULT_SAMPLE_PERIOD_S, CollectionConfig
 from calibration.datasets import SIX_CIRCLE_SAMPLES, Dataset
+from calibration.latency import with_measured_latency
 from calibration.registration import CIRCLE_BEND_RAD, axial_note, axial_tip_error
 from calibration.rig_io import RigIO
 from controller.rig_config import RigConfig, default_rig_path, load_rig
@@ -236,6 +237,8 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
         pre.raise_if_failed()
         _phase(st, io, "preflight", t0)
         zero, reg = zero_and_register(io, rig)
+        rig_measured, latency_note = with_measured_latency(rig, reg)
+        log.info("%s", latency_note)
         st.zero = np.asarray(zero.zero_mm)
         st.phases["zeroing"] = zero.duration_s
         st.phases["registration"] = reg.duration_s
@@ -248,7 +251,7 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
             log.info("collecting %d samples on %d circles", cfg.total, len(cfg.diameters_mm))
             with _Progress(opts.progress) as bar:
                 raw = collect_six_circles(io, rig, zero.zero_mm, cfg, progress=bar)
-            ds = io.run_while_holding(lambda: to_dataset(raw, rig, reg, io.cycle_s, cfg))
+            ds = io.run_while_holding(lambda: to_dataset(raw, rig_measured, reg, io.cycle_s, cfg))
             _phase(st, io, "collection", t0)
         if opts.train != "none":
             t0 = io.ticks
@@ -299,6 +302,8 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
                "marker_axial_mm": reg.marker_offset_mm[2],
                "marker_axial": "given (rig file tracker.marker_offset_mm[2]); not observable",
                "tip_error_per_axial_mm_at_0.62_rad": axial_tip_error(1.0, CIRCLE_BEND_RAD)[0],
+               "tracker_latency": reg.extra.get("tracker_latency"),
+               "tracker_latency_used_s": float(rig_measured.tracker.latency_s),
                "zero_mm": list(zero.zero_mm), "samples": len(ds) if ds is not None else 0,
                "train": opts.train, "training": training, "forward_models": forward}
 

@@ -14,12 +14,14 @@ the base z axis by the robot's 90-degree symmetry when ``directions`` is a multi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from calibration.latency import LatencyError, SweepMotion, estimate_latency
 from calibration.registration import (
     DEFAULT_MAX_RESIDUAL_MM,
     PoseObservation,
@@ -66,11 +68,27 @@ def _collect(io: RigIO, seconds: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _sweep_to(io: RigIO, zero: np.ndarray, theta: float, D: float, phi_from: float,
-              phi_to: float, speed: float) -> None:
+              phi_to: float, speed: float, motions: list[SweepMotion] | None = None) -> None:
+    """Turn the bend from ``phi_from`` to ``phi_to``; with ``motions``, record the segment (the
+    encoders on every tick and the frames that arrived) for ``calibration.latency``."""
     omega = speed / (theta * D)  # rad/s so that no tendon exceeds ``speed``
     steps = max(1, math.ceil(abs(phi_to - phi_from) / (omega * io.cycle_s)))
+    n0 = len(io.frames)
+    ticks, modules = [], []
     for k in range(1, steps + 1):
         io.tick(bend_targets(zero, theta, phi_from + (phi_to - phi_from) * k / steps, D))
+        if motions is not None:
+            ticks.append(io.ticks)
+            modules.append(io.position_mm)
+    if motions is not None:
+        fr = io.frames[n0:]
+        motions.append(SweepMotion(
+            sweep=1 if phi_to > phi_from else -1, ticks=np.asarray(ticks, float),
+            modules_mm=np.asarray(modules, float).reshape(-1, 4),
+            frame_ticks=np.array([f.tick for f in fr], float),
+            frame_numbers=np.array([f.frame_number for f in fr], float),
+            positions_mm=np.array([f.position_mm for f in fr], float).reshape(-1, 3),
+            quaternions=np.array([f.quaternion for f in fr], float).reshape(-1, 4)))
 
 
 def collect_registration_poses(io: RigIO, zero_mm: Sequence[float], tendon_radius_mm: float, *,
@@ -78,10 +96,13 @@ def collect_registration_poses(io: RigIO, zero_mm: Sequence[float], tendon_radiu
                                directions: int = DEFAULT_DIRECTIONS,
                                pose_collect_s: float = POSE_COLLECT_S,
                                straight_collect_s: float = STRAIGHT_COLLECT_S,
-                               speed_mm_s: float = SWEEP_SPEED_MM_S) -> list[PoseObservation]:
+                               speed_mm_s: float = SWEEP_SPEED_MM_S,
+                               motions: list[SweepMotion] | None = None
+                               ) -> list[PoseObservation]:
     """Run the pose sweep from the zero and return the observations (straight first).
 
-    Starts and ends at ``zero_mm`` (4,) mm; the caller must have zeroed the tendons.
+    Starts and ends at ``zero_mm`` (4,) mm; the caller must have zeroed the tendons. With
+    ``motions``, every moving segment around the axis is appended to it (``SweepMotion``).
     """
     if directions < 4 or directions % 4:
         raise RigIOError(f"directions = {directions}: must be a multiple of 4 (>= 4) so the "
@@ -97,11 +118,11 @@ def collect_registration_poses(io: RigIO, zero_mm: Sequence[float], tendon_radiu
     phi = 0.0
     for sweep in (1, -1):
         target = phi + sweep * WARMUP_RAD
-        _sweep_to(io, zero, bend_rad, D, phi, target, speed_mm_s)
+        _sweep_to(io, zero, bend_rad, D, phi, target, speed_mm_s, motions)
         phi = target
         for k in range(directions):
             if k:
-                _sweep_to(io, zero, bend_rad, D, phi, phi + sweep * step, speed_mm_s)
+                _sweep_to(io, zero, bend_rad, D, phi, phi + sweep * step, speed_mm_s, motions)
                 phi += sweep * step
             pos, quat = _collect(io, pose_collect_s)
             obs.append(PoseObservation("circle", pos, quat, phi_rad=phi % (2 * math.pi),
@@ -118,12 +139,25 @@ def register(io: RigIO, rig: RigConfig, zero_mm: Sequence[float], *,
     """Collect the poses and fit them (``fit_registration``); robot time in ``duration_s``.
 
     ``marker_axial_mm`` (the marker offset along the tip axis, not observable) defaults to the
-    rig file's ``tracker.marker_offset_mm[2]``.
+    rig file's ``tracker.marker_offset_mm[2]``. The tracker's latency measured from the same
+    sweep (``calibration.latency``) is in ``extra["tracker_latency"]`` (its ``error`` when the
+    sweep could not give it).
     """
     t0 = io.ticks
-    obs = collect_registration_poses(io, zero_mm, rig.robot.tendon_radius_mm, **sweep_kw)
+    motions: list[SweepMotion] = []
+    obs = collect_registration_poses(io, zero_mm, rig.robot.tendon_radius_mm, motions=motions,
+                                     **sweep_kw)
     axial = rig.tracker.marker_offset_mm[2] if marker_axial_mm is None else marker_axial_mm
     duration = (io.ticks - t0) * io.cycle_s
-    return io.run_while_holding(lambda: fit_registration(
-        obs, rig.robot.length_mm, float(axial), max_residual_mm=max_residual_mm,
-        duration_s=duration))
+
+    def fit() -> Registration:
+        reg = fit_registration(obs, rig.robot.length_mm, float(axial),
+                               max_residual_mm=max_residual_mm, duration_s=duration)
+        try:
+            lat: dict[str, Any] = estimate_latency(
+                motions, obs, reg, zero_mm, rig.tracker.frame_rate_hz, io.cycle_s).to_dict()
+        except LatencyError as exc:
+            lat = {"error": str(exc)}
+        return dataclasses.replace(reg, extra={**reg.extra, "tracker_latency": lat})
+
+    return io.run_while_holding(fit)

@@ -287,6 +287,9 @@ class CalibrationConfig:
                                         "residual RMS exceeds this")
     registration_outlier_k: float = _f(4.0, 1.0, 20.0, "robust-sigma threshold for dropping "
                                        "frames and poses")
+    use_measured_latency: bool = _f(True, doc="run with the tracker latency the registration "
+                                    "sweep measured (calibration.latency) instead of "
+                                    "tracker.latency_s")
 
 
 @dataclass(frozen=True)

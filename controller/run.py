@@ -120,6 +120,7 @@ def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0,
 def run(opts: RunOptions) -> dict[str, Any]:
     """Run the controller; returns the summary (also written to ``out/summary.json``)."""
     from calibration.calibrate import zero_and_register
+    from calibration.latency import with_measured_latency
     from calibration.preflight import run_preflight
     from calibration.result import CalibrationResult
     from calibration.rig_io import RigIO
@@ -198,8 +199,10 @@ def run(opts: RunOptions) -> dict[str, Any]:
             calib.save(out / "calibration.json")
             log.info("calibrated: registration residual %.3f mm",
                      reg.residual_rms_mm)
+        run_rig, latency_note = with_measured_latency(rig, calib.registration)
+        log.info("%s", latency_note)
         run_log = RunLog(out / "run_log.csv")
-        loop = ControlLoop(rig, drives, client, scripted, weights, calib.zero_mm,
+        loop = ControlLoop(run_rig, drives, client, scripted, weights, calib.zero_mm,
                            Registration.from_calibration(calib.registration), traj, opts.loops,
                            learner=learner, learning=opts.learning, lockstep=opts.lockstep,
                            run_log=run_log,
@@ -229,6 +232,8 @@ def run(opts: RunOptions) -> dict[str, Any]:
     summary = _summary(opts, traj, result, source)
     summary["started_at"] = started_at
     summary["length_mm"] = rig.robot.length_mm
+    summary["tracker_latency_s"] = run_rig.tracker.latency_s
+    summary["tracker_latency"] = latency_note
     summary["can_log"] = can_log.stats()
     atomic_write_json(out / "summary.json", summary)
     return summary

@@ -5,6 +5,7 @@ write, its checks on load, and SIGINT during data collection."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import queue
 import shutil
@@ -319,3 +320,18 @@ def test_collection_plan_keeps_inside_the_rate_limit():
     assert max(t for _, t in fast) > 1  # the big circles had to slow down
     with pytest.raises(Exception, match="workspace"):
         plan(rig, zero, CollectionConfig(total=200, diameters_mm=(300.0,)), cycle)
+
+
+def test_calibrate_measures_the_tracker_latency_and_runs_with_it(calibrated):
+    """The sweep's latency lands between the hidden shortest latency and its jitter plus the
+    reply pipeline and the filter's own lag on a circle (a few ms): the rig file's 14 ms is
+    not what it reports, and the bundle's summary says the measured value is the one used."""
+    rig = calibrated["rig"]
+    bundle = load_bundle(calibrated["out"], rig)
+    lat = bundle.calibration.registration.extra["tracker_latency"]
+    hidden = rig.plant.tracker
+    assert hidden.latency_s < lat["latency_s"] < hidden.latency_s + hidden.latency_jitter_s \
+        + 0.008, lat
+    assert lat["frames_used"] > 100, lat
+    summary = json.loads((bundle.path / "summary.json").read_text())
+    assert summary["tracker_latency_used_s"] == pytest.approx(lat["latency_s"])

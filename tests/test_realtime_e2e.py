@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 from _sim import child_env
 
-from controller.rig_config import default_rig_path
+from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
 
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
@@ -98,3 +98,8 @@ def test_run_calibrates_then_learns_in_real_time(tmp_path):
     # the learner's update of the first loop's pool was adopted
     assert summary["weights_versions"] and summary["weights_versions"][0]["version"] >= 1
     assert summary["learner_restarts"] == 0
+    # the registration sweep measured the tracker's latency and the run's filter used it
+    hidden = load_rig(rig_path).plant.tracker
+    assert "measured" in summary["tracker_latency"], summary["tracker_latency"]
+    assert hidden.latency_s < summary["tracker_latency_s"] \
+        < hidden.latency_s + hidden.latency_jitter_s + 0.012, summary["tracker_latency"]
