@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.online_replica import run_replica
+from benchmarks.online_replica import calibrate_on_sim, run_replica
 from benchmarks.report import machine_info, parser, write_json
 from controller.online_training import Trainer
 from controller.rig_config import RigConfig, load_rig
@@ -100,22 +100,25 @@ def _variant(rig: RigConfig, name: str) -> tuple[RigConfig, dict[str, Any]]:
                      "(refine=N, refine-below=G, epochs=N and alpha=A take any value)")
 
 
-def run_variant(base: RigConfig, name: str, seeds: int, say: Callable[[str], None] = print
-                ) -> dict[str, Any]:
-    """One variant over trajectories x seeds: per load the LMVDPE per case and their mean."""
+def run_variant(base: RigConfig, name: str, seeds: int, say: Callable[[str], None] = print,
+                calibration: Any = None) -> dict[str, Any]:
+    """One variant over trajectories x seeds: per load the LMVDPE per case and their mean,
+    measured through ``calibration`` (a ``CalibrationResult``; None: the simulator's truth)."""
     rig, kw = _variant(base, name)
     s = base.robot.length_mm
     freeze = base.learning.threshold_pct - base.learning.band_pct
     out: dict[str, Any] = {"cases": [], "update_ms": []}
     for traj in TRAJECTORIES:
         for seed in range(seeds):
-            free = run_replica(rig, traj, MAX_LOOPS, seed=seed, freeze_below_pct=freeze, **kw)
+            free = run_replica(rig, traj, MAX_LOOPS, seed=seed, freeze_below_pct=freeze,
+                               calibration=calibration, **kw)
             row = {"trajectory": traj, "seed": seed,
                    "free_mvdpe_mm": [e * s / 100 for e in free.rmvdpe_pct[:free.switch_loop]]}
             for load in LOADS:
                 lrig = rig.replace(plant=replace(rig.plant, payload_g=50.0, payload_mode=load))
                 r = run_replica(lrig, traj, MAX_LOOPS, seed=seed, freeze_below_pct=freeze,
-                                start_weights=free.final_weights, noise_seed=seed + 10, **kw)
+                                start_weights=free.final_weights, noise_seed=seed + 10,
+                                calibration=calibration, **kw)
                 per_loop = [e * s / 100 for e in r.rmvdpe_pct[:r.switch_loop]]
                 row[load] = {"mvdpe_mm": per_loop, "switch_loop": r.switch_loop,
                              "lmvdpe_mm": per_loop[-1] if r.switch_loop else None}
@@ -139,6 +142,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=2, help="seeds 0..N-1 per trajectory")
     ap.add_argument("--variants", default=",".join(VARIANTS),
                     help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument("--truth", action="store_true",
+                    help="measure with the simulator's truth (true zero and tip) instead of a "
+                         "calibration on tdcr sim: comparison only, never for tuning")
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
@@ -151,7 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(str(exc))
     torch.set_num_threads(1)
     t0 = time.monotonic()
-    results = {n: run_variant(base, n, args.seeds) for n in names}
+    cal = None if args.truth else calibrate_on_sim()
+    results = {n: run_variant(base, n, args.seeds, calibration=cal) for n in names}
     print(f"\nmean LMVDPE (mm) over {len(TRAJECTORIES)} trajectories x {args.seeds} seeds; "
           f"paper {PAPER_LMVDPE_MM['hanging']} / {PAPER_LMVDPE_MM['pulley']}, goal <= {GOAL_MM}")
     print(f"{'variant':14} {'constant':>9} {'variable':>9} {'update ms':>10}")
@@ -164,6 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_json(args.json, {
         "benchmark": "load_protocol", "machine": machine_info(), "seeds": args.seeds,
         "max_loops": MAX_LOOPS, "paper_lmvdpe_mm": PAPER_LMVDPE_MM, "goal_mm": GOAL_MM,
+        "measured_with": "truth" if cal is None else "calibrated on tdcr sim",
         "variants": results, "wall_s": time.monotonic() - t0})
     return 0
 

@@ -11,12 +11,15 @@ There is no Kalman filter, drive dynamics or clock: it measures the learning dyn
 RMVDPE of a loop: mean x-y distance between the desired points and the measured tip at each
 point, in percent of the robot length, for the weights the loop ran with (before its update).
 
-What it measures with: by default the simulator's truth (the plant's true zero ``zero_mm``,
-its exact module positions, its true tip in B plus noise), which no controller has. Given a
-calibration (``--calibration PATH``, a ``tdcr calibrate`` / ``tdcr experiment`` result) it
-measures as the controller does: the calibrated zero, the module positions as the encoders
-count them, and the tip from the marker's pose in the tracker frame T through the
+What it measures with: as the controller does, by default. It first calibrates the rig on
+``tdcr sim`` (pre-flight, zeroing and the registration sweep in lockstep,
+:func:`calibrate_on_sim`, ~15 s), or takes ``--calibration PATH`` (a ``tdcr calibrate`` /
+``tdcr experiment`` result), and measures with the calibrated zero, the module positions as the
+encoders count them, and the tip from the marker's pose in the tracker frame T through the
 calibration's registration and marker offset (``calibration.registration.tip_in_base``).
+``--truth`` measures with the simulator's truth instead (the plant's true zero ``zero_mm``, its
+exact module positions, its true tip in B plus noise), which no controller has: for comparing
+only, never for tuning.
 
 With ``freeze_below_pct`` (the command line's default, the monitor's threshold - band = 0.9 %)
 the run follows the paper's protocol (sec. 3.1.1): learning until a loop's RMVDPE is below it
@@ -25,7 +28,7 @@ loops are the open-loop application run. ``--learning proposed`` runs the learni
 measured in docs/controller.md (:data:`PROPOSED_LEARNING`) instead of the rig file's.
 
     python -m benchmarks.online_replica --json PATH [--loops 8] [--seeds 3] [--quick]
-        [--learning rig|proposed|both] [--refine-iterations N] [--calibration PATH]
+        [--learning rig|proposed|both] [--refine-iterations N] [--calibration PATH | --truth]
 
 With both settings it prints "proposed vs before" case by case (last loop, ratio, switch loops,
 application RMVDPE) beside :data:`LAST_LOOP_RATIO_REFERENCE`; the reference's case is
@@ -54,8 +57,8 @@ from controller.trajectories import make_trajectory
 from simulator.plant import Plant
 
 __all__ = ["BEFORE_SPEC", "LAST_LOOP_RATIO_REFERENCE", "PAPER_TABLE2", "PAYLOADS",
-           "PROPOSED_LEARNING", "ReplicaResult", "loops_to", "main", "proposed_rig",
-           "proposed_vs_before", "run_replica"]
+           "PROPOSED_LEARNING", "ReplicaResult", "calibrate_on_sim", "loops_to", "main",
+           "proposed_rig", "proposed_vs_before", "run_replica"]
 
 #: Duan et al. 2025, Table 2 (CCMINN, free space): first and last loop RMVDPE (%)
 PAPER_TABLE2 = {
@@ -289,6 +292,24 @@ def _print_comparison(rows: Sequence[dict[str, object]], refine: int | None) -> 
               f"{LAST_LOOP_RATIO_REFERENCE:5.2f} {switch:>10} {app:>11}")
 
 
+def calibrate_on_sim(rig_path: str | Path | None = None,
+                     say: Callable[[str], None] = print) -> CalibrationResult:
+    """Zero and register ``rig_path`` (the shipped rig by default) on ``tdcr sim`` in lockstep,
+    as ``tdcr calibrate`` does: what the replica then measures with (no truth)."""
+    from calibration.registration import Registration
+    from calibration.sim_check import run_on_sim
+    from calibration.zeroing import ZeroingResult
+    from controller.rig_config import default_rig_path
+
+    path = Path(rig_path) if rig_path is not None else default_rig_path()
+    res = run_on_sim(path)
+    cal = CalibrationResult.of(load_rig(path), ZeroingResult.from_dict(res["zeroing"]),
+                               Registration.from_dict(res["registration"]))
+    say(f"calibrated on tdcr sim (lockstep, {res['wall_s']:.0f} s): registration residual "
+        f"{cal.registration.residual_rms_mm:.3f} mm; measuring as the controller does")
+    return cal
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the cases, print a table beside the paper's Table 2, write JSON."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks.online_replica", description=__doc__,
@@ -307,14 +328,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "ratio was measured; before: always 0)")
     ap.add_argument("--calibration", type=Path, default=None,
                     help="measure as the controller would, with this calibration's zero and "
-                         "registration (default: with the simulator's truth)")
+                         "registration (default: calibrate on tdcr sim first)")
+    ap.add_argument("--truth", action="store_true",
+                    help="measure with the simulator's truth (true zero and tip): comparison "
+                         "only, never for tuning")
     ap.add_argument("--freeze-below", type=float, default=None,
                     help="freeze after the first loop below this RMVDPE %% (default: the "
                          "monitor's threshold - band)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     base = load_rig()
-    cal = None if args.calibration is None else CalibrationResult.load(args.calibration, base)
+    if args.truth and args.calibration is not None:
+        ap.error("give --calibration PATH or --truth, not both")
+    cal = (None if args.truth else CalibrationResult.load(args.calibration, base)
+           if args.calibration is not None else calibrate_on_sim())
     freeze = args.freeze_below if args.freeze_below is not None else \
         base.learning.threshold_pct - base.learning.band_pct
     trajs = ("circle",) if args.quick else ("circle", "rectangle", "triangle")
@@ -367,7 +394,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "benchmark": "online_replica",
         "loops": args.loops,
         "noise_mm": NOISE_MM,
-        "measured_with": "truth" if args.calibration is None else str(args.calibration),
+        "measured_with": "truth" if cal is None else str(args.calibration or "calibrated on "
+                                                              "tdcr sim"),
         "freeze_below_pct": freeze,
         "learning": {k: getattr(base.learning, k) for k in
                      ("ftrl_alpha", "ftrl_beta", "ftrl_initial_accum", "ftrl_max_accum",
