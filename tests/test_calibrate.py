@@ -104,7 +104,7 @@ def test_calibrate_recovers_the_hidden_registration_and_offsets(calibrated):
                          reg.with_marker_axial(AXIAL_TRUE_MM))
     assert_registration_of_the_built_robot(fixed)
     assert fixed["marker_offset_xy_error_mm"] < 0.3, fixed
-    # measured 0.35 mm: the built robot's registration bias (tests/_sim.py), not the offset
+    # what is left is the built robot's registration bias (tests/_sim.py), not the offset
     assert fixed["tip_error_xy_mm_at_bend"] < 0.45 < side, fixed
     # the defaults the code saw are far from the truth: the calibration found them
     assert np.max(np.abs(np.asarray(bundle.calibration.zero_mm) - 0.2)) > 0.3
