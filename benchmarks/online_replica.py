@@ -340,8 +340,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     base = load_rig()
     if args.truth and args.calibration is not None:
         ap.error("give --calibration PATH or --truth, not both")
-    cal = (None if args.truth else CalibrationResult.load(args.calibration, base)
-           if args.calibration is not None else calibrate_on_sim())
+    if args.truth:
+        cal = None
+    elif args.calibration is not None:
+        cal = CalibrationResult.load(args.calibration, base)
+    else:
+        cal = calibrate_on_sim()
     freeze = args.freeze_below if args.freeze_below is not None else \
         base.learning.threshold_pct - base.learning.band_pct
     trajs = ("circle",) if args.quick else ("circle", "rectangle", "triangle")

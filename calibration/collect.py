@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from calibration.datasets import SIX_CIRCLE_SAMPLES, Dataset, random_split, six_circle_counts
 from calibration.registration import Registration
@@ -240,14 +239,6 @@ def smooth_track(t_s: np.ndarray, positions_mm: np.ndarray, noise_mm: float,
     return np.asarray(xs)[:, :3, 0] if np.asarray(xs).ndim == 3 else np.asarray(xs)[:, :3]
 
 
-def _tips_in_base(reg: Registration, marker_mm: np.ndarray, quat: np.ndarray) -> np.ndarray:
-    """Vectorised ``Registration.tip_in_base`` for (m, 3) positions and (m, 4) quaternions."""
-    R_tm = Rotation.from_quat(quat, scalar_first=True).as_matrix()
-    R_mt = Rotation.from_quat(reg.marker_rotation, scalar_first=True).as_matrix().T
-    o_m = R_mt @ np.asarray(reg.marker_offset_mm, float)
-    return reg.to_base(marker_mm - R_tm @ o_m)
-
-
 def to_dataset(result: CollectionResult, rig: Any, reg: Registration, cycle_s: float,
                config: CollectionConfig = CollectionConfig()) -> Dataset:
     """The samples of ``result`` (smoothed tips in B, encoders, cable lengths) as a Dataset."""
@@ -271,7 +262,7 @@ def to_dataset(result: CollectionResult, rig: Any, reg: Registration, cycle_s: f
         offset = float(np.median(arrival_s - fn_s)) - latency - (REPLY_TICKS + 0.5) * cycle_s
         offsets.append(offset)
         t_frame = fn_s + offset
-        raw = _tips_in_base(reg, rec.marker_mm, rec.marker_quat)
+        raw = reg.tip_in_base(rec.marker_mm, rec.marker_quat)
         sm = smooth_track(t_frame, raw, noise)
         resid_sq += float(np.sum((raw - sm) ** 2))
         resid_n += raw.shape[0]

@@ -23,6 +23,7 @@ backbone's own dynamics) counts in L too, as the filter needs it to.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -140,10 +141,7 @@ def estimate_latency(motions: Sequence[SweepMotion], holds: Sequence[PoseObserva
                                                                     axis=1)
         if not ok.any():
             continue
-        R_tm = Rotation.from_quat(mo.quaternions[ok], scalar_first=True).as_matrix()
-        R_mt = Rotation.from_quat(reg.marker_rotation, scalar_first=True).as_matrix().T
-        o_m = R_mt @ np.asarray(reg.marker_offset_mm, float)
-        tips = reg.to_base(mo.positions_mm[ok] - R_tm @ o_m)
+        tips = reg.tip_in_base(mo.positions_mm[ok], mo.quaternions[ok])
         az = np.arctan2(tips[:, 1], tips[:, 0])
         segs.append((mo.sweep, t, phi, rate, mo.frame_numbers[ok] / frame_rate_hz + m0, az))
     if not segs:
@@ -202,8 +200,6 @@ def with_measured_latency(rig: Any, reg: Registration) -> tuple[Any, str]:
     """``rig`` with ``tracker.latency_s`` set to the value ``reg``'s sweep measured, when it
     has one and ``calibration.use_measured_latency`` is on; and one line saying which was
     used (for the log and the report)."""
-    import dataclasses
-
     given = float(rig.tracker.latency_s)
     lat = measured_latency_s(reg)
     if lat is None:

@@ -219,7 +219,8 @@ class Registration:
         return (np.asarray(p_tracker_mm, float) - self.t_tb) @ self.R_tb
 
     def tip_in_base(self, p_marker_mm: np.ndarray, q_marker: np.ndarray) -> np.ndarray:
-        """Tip disk centre (3,) mm in B from one marker frame (position in T, quaternion T<-M)."""
+        """Tip disk centre in B, mm, from marker frames: one frame (position (3,) in T,
+        quaternion (4,) T<-M) gives (3,), a batch ((n, 3), (n, 4)) gives (n, 3)."""
         R_tm = Rotation.from_quat(q_marker, scalar_first=True).as_matrix()
         R_mt = Rotation.from_quat(self.marker_rotation, scalar_first=True).as_matrix().T
         o_m = R_mt @ np.asarray(self.marker_offset_mm, float)
@@ -362,8 +363,8 @@ def _direction_key(obs: PoseObservation) -> tuple[int, float]:
 
 def bend_rotation(a: float, beta: float, twist: float = 0.0) -> np.ndarray:
     """Rz(a) Ry(beta) Rz(twist - a): a bend by beta towards a, with a small twist."""
-    return (Rotation.from_rotvec([0.0, 0.0, a]) * Rotation.from_rotvec([0.0, beta, 0.0])
-            * Rotation.from_rotvec([0.0, 0.0, twist - a])).as_matrix()
+    return _bend_rotations(np.array([a], float), np.array([beta], float),
+                           np.array([twist], float))[0]
 
 
 def _bend_rotations(a: np.ndarray, beta: np.ndarray, twist: np.ndarray) -> np.ndarray:
@@ -549,9 +550,9 @@ def fit_registration(observations: Sequence[PoseObservation], length_mm: float,
     circ = [k for k in active if obs[k].kind == "circle"]
     rot_rms = float(np.degrees(np.sqrt(np.mean(np.sum(er[[active.index(k) for k in circ]]**2,
                                                       axis=1)))))
-    class_lag = [float(np.mean([dl[didx[d], 0] for d in dkeys if (d[0], round(d[1] % 90.0, 3)
-                                                                   % 90.0) == c]))
-                 for c in keys]
+    dir_class = np.zeros(len(dkeys), dtype=int)
+    dir_class[dirs[is_circle]] = cls[is_circle]
+    class_lag = [float(np.mean(dl[dir_class == j, 0])) for j in range(nc)]
     per_pose = [math.nan] * len(obs)
     for k, v in zip(active, e, strict=True):
         per_pose[k] = float(v)
