@@ -35,11 +35,12 @@ position, which pins the axis at the tip's height: a shifted base moves it, a lo
 not. And the orientations weigh little (10 mm per rad), because friction bends the rod unevenly
 along its length, so that a built robot's tip orientation departs from the model by degrees at
 some directions. Measured on 28 sampled robots of the robustness family (seeds 0 and 1, the
-tracker model's noise; docs/calibration.md): the true tip error at the working bend fell from
-0.64 mm median, 2.22 mm worst (the straight pose along the axis only, one lag per circle, 50 mm
-per rad) to 0.13 mm median, 0.45 mm worst. A bent straight pose (friction after zeroing, or lopsided
-pretension on a thin backbone: 0.05-0.7 mm off the axis on those robots) is where the controller
-starts from and comes back to, so the frame through it is the frame the controller works in.
+tracker model's noise; ``python -m benchmarks.registration_family``): the true tip error at the
+working bend fell from 0.64 mm median, 2.22 mm worst (the straight pose along the axis only,
+one lag per circle, 50 mm per rad) to 0.14 mm median, 0.45 mm worst. A bent straight pose
+(friction after zeroing, or lopsided pretension on a thin backbone: 0.05-0.7 mm off the axis
+on those robots) is where the controller starts from and comes back to, so the frame through
+it is the frame the controller works in.
 
 Not observable from tip poses alone: the marker offset along the tip axis. Shifting it by d and
 the base origin by -d along z changes no measurement (each circle's radius changes by -d sin beta
