@@ -91,10 +91,10 @@ class CollectionRecord:
 
     group: int
     desired_mm: np.ndarray  # (n, 2) the circle's points, frame B
-    sample_ticks: np.ndarray  # (n,) RigIO tick at which point j was commanded
+    sample_times_s: np.ndarray  # (n,) RigIO.clock_s of the tick point j was commanded at
     module_mm: np.ndarray  # (n, 4) encoders at those ticks
     frame_numbers: np.ndarray  # (m,) tracker frame numbers (visible frames)
-    frame_ticks: np.ndarray  # (m,) tick of arrival
+    frame_times_s: np.ndarray  # (m,) RigIO.clock_s of the tick each frame arrived at
     marker_mm: np.ndarray  # (m, 3) marker position, frame T
     marker_quat: np.ndarray  # (m, 4) T <- M
     missing_frames: int = 0
@@ -176,14 +176,14 @@ def collect_six_circles(io: RigIO, rig: Any, zero_mm: Sequence[float],
         io.move_to(q[0], config.move_speed_mm_s)
         io.clear_frames()  # frames of the hold before the first sample bracket it
         io.hold(SETTLE_S)
-        ticks = np.zeros(len(pts), dtype=np.int64)
+        times = np.zeros(len(pts))
         module = np.zeros((len(pts), 4))
         for k in range(len(q)):
             io.tick(q[k])
             ticks_left -= 1
             if k % tps == 0 and k // tps < len(pts):
                 j = k // tps
-                ticks[j] = io.ticks
+                times[j] = io.clock_s
                 module[j] = io.position_mm
                 done += 1
                 if progress is not None:
@@ -192,9 +192,9 @@ def collect_six_circles(io: RigIO, rig: Any, zero_mm: Sequence[float],
         frames = list(io.frames)
         vis = [f for f in frames if f.visible]
         records.append(CollectionRecord(
-            group=g, desired_mm=pts.copy(), sample_ticks=ticks, module_mm=module,
+            group=g, desired_mm=pts.copy(), sample_times_s=times, module_mm=module,
             frame_numbers=np.array([f.frame_number for f in vis], dtype=np.int64),
-            frame_ticks=np.array([f.tick for f in vis], dtype=np.int64),
+            frame_times_s=np.array([f.time_s for f in vis], dtype=float),
             marker_mm=np.array([f.position_mm for f in vis]).reshape(-1, 3),
             marker_quat=np.array([f.quaternion for f in vis]).reshape(-1, 4),
             missing_frames=len(frames) - len(vis)))
@@ -253,11 +253,11 @@ def to_dataset(result: CollectionResult, rig: Any, reg: Registration, cycle_s: f
         if rec.frame_numbers.size < 2:
             raise CollectionError(f"circle {rec.group + 1}: {rec.frame_numbers.size} visible "
                                   "tracker frames; is the tool in view?")
-        # tick-clock time of each frame: frame number / rate on the tracker's clock, offset by
+        # host-clock time of each frame: frame number / rate on the tracker's clock, offset by
         # the typical arrival delay: latency, the reply pipeline, and on average half a tick
         # of waiting for the next poll (the 60 Hz frames fall at all phases of the ticks); the
         # median, as a request answered late or early only moves a few frames
-        arrival_s = rec.frame_ticks * cycle_s
+        arrival_s = rec.frame_times_s
         fn_s = rec.frame_numbers / rate
         offset = float(np.median(arrival_s - fn_s)) - latency - (REPLY_TICKS + 0.5) * cycle_s
         offsets.append(offset)
@@ -266,7 +266,7 @@ def to_dataset(result: CollectionResult, rig: Any, reg: Registration, cycle_s: f
         sm = smooth_track(t_frame, raw, noise)
         resid_sq += float(np.sum((raw - sm) ** 2))
         resid_n += raw.shape[0]
-        t_sample = rec.sample_ticks * cycle_s
+        t_sample = rec.sample_times_s
         # nearest frame to each sample: refuse to interpolate across a tracking gap
         idx = np.clip(np.searchsorted(t_frame, t_sample), 1, t_frame.size - 1)
         gap = np.minimum(np.abs(t_frame[idx] - t_sample), np.abs(t_frame[idx - 1] - t_sample))

@@ -53,15 +53,17 @@ class LatencyError(RuntimeError):
 class SweepMotion:
     """One moving segment of the sweep: the encoders on every tick and the frames that arrived.
 
-    ``ticks`` (n,) and ``modules_mm`` (n, 4): tick index and encoder module positions;
-    ``frame_ticks`` (m,) arrival tick, ``frame_numbers`` (m,), ``positions_mm`` (m, 3) and
+    ``times_s`` (n,) and ``modules_mm`` (n, 4): each tick's time on the host clock (s;
+    ``RigIO.clock_s``) and the encoder module positions; ``frame_times_s`` (m,) the host time of
+    each frame's arrival (that of the tick it was read at), ``frame_numbers`` (m,),
+    ``positions_mm`` (m, 3) and
     ``quaternions`` (m, 4) T <- M (NaN rows: tool missing); ``sweep`` +1 / -1.
     """
 
     sweep: int
-    ticks: np.ndarray
+    times_s: np.ndarray
     modules_mm: np.ndarray
-    frame_ticks: np.ndarray
+    frame_times_s: np.ndarray
     frame_numbers: np.ndarray
     positions_mm: np.ndarray
     quaternions: np.ndarray
@@ -117,24 +119,24 @@ def _offset_at(table: tuple[np.ndarray, np.ndarray], phi: np.ndarray) -> np.ndar
 
 
 def estimate_latency(motions: Sequence[SweepMotion], holds: Sequence[PoseObservation],
-                     reg: Registration, zero_mm: Sequence[float], frame_rate_hz: float,
-                     cycle_s: float) -> LatencyEstimate:
+                     reg: Registration, zero_mm: Sequence[float], frame_rate_hz: float
+                     ) -> LatencyEstimate:
     """The latency L (s) that dates the sweep's moving frames onto its encoders (module
     docstring). ``holds``: the sweep's pose observations (both sweep directions);
     ``reg``: its registration; ``zero_mm`` (4,) the zero the pattern is relative to."""
     offsets = _hold_offsets(holds, reg)
     zero = np.asarray(zero_mm, float)
-    arrivals = [m.frame_ticks * cycle_s - m.frame_numbers / frame_rate_hz
-                for m in motions if m.frame_ticks.size]
+    arrivals = [m.frame_times_s - m.frame_numbers / frame_rate_hz
+                for m in motions if m.frame_times_s.size]
     if not arrivals:
         raise LatencyError("no tracker frame arrived while the sweep moved")
     m0 = float(min(np.min(a) for a in arrivals))
     segs = []
     for mo in motions:
-        if mo.sweep not in offsets or mo.ticks.size < 3 or mo.frame_ticks.size == 0:
+        if mo.sweep not in offsets or mo.times_s.size < 3 or mo.frame_times_s.size == 0:
             continue
         q = mo.modules_mm - zero
-        t = mo.ticks * cycle_s
+        t = mo.times_s
         phi = np.unwrap(np.arctan2(q[:, 1] - q[:, 3], q[:, 0] - q[:, 2]))
         rate = np.gradient(phi, t)
         ok = np.all(np.isfinite(mo.positions_mm), axis=1) & np.all(np.isfinite(mo.quaternions),

@@ -74,18 +74,18 @@ def _sweep_to(io: RigIO, zero: np.ndarray, theta: float, D: float, phi_from: flo
     omega = speed / (theta * D)  # rad/s so that no tendon exceeds ``speed``
     steps = max(1, math.ceil(abs(phi_to - phi_from) / (omega * io.cycle_s)))
     n0 = len(io.frames)
-    ticks, modules = [], []
+    times, modules = [], []
     for k in range(1, steps + 1):
         io.tick(bend_targets(zero, theta, phi_from + (phi_to - phi_from) * k / steps, D))
         if motions is not None:
-            ticks.append(io.ticks)
+            times.append(io.clock_s)
             modules.append(io.position_mm)
     if motions is not None:
         fr = io.frames[n0:]
         motions.append(SweepMotion(
-            sweep=1 if phi_to > phi_from else -1, ticks=np.asarray(ticks, float),
+            sweep=1 if phi_to > phi_from else -1, times_s=np.asarray(times, float),
             modules_mm=np.asarray(modules, float).reshape(-1, 4),
-            frame_ticks=np.array([f.tick for f in fr], float),
+            frame_times_s=np.array([f.time_s for f in fr], float),
             frame_numbers=np.array([f.frame_number for f in fr], float),
             positions_mm=np.array([f.position_mm for f in fr], float).reshape(-1, 3),
             quaternions=np.array([f.quaternion for f in fr], float).reshape(-1, 4)))
@@ -155,7 +155,7 @@ def register(io: RigIO, rig: RigConfig, zero_mm: Sequence[float], *,
                                max_residual_mm=max_residual_mm, duration_s=duration)
         try:
             lat: dict[str, Any] = estimate_latency(
-                motions, obs, reg, zero_mm, rig.tracker.frame_rate_hz, io.cycle_s).to_dict()
+                motions, obs, reg, zero_mm, rig.tracker.frame_rate_hz).to_dict()
         except LatencyError as exc:
             lat = {"error": str(exc)}
         return dataclasses.replace(reg, extra={**reg.extra, "tracker_latency": lat})

@@ -61,6 +61,7 @@ class TrackerFrameData:
     visible: bool
     out_of_volume: bool
     tick: int  # RigIO tick at which it arrived
+    time_s: float  # RigIO.clock_s of that tick
 
 
 class RigIO:
@@ -87,6 +88,8 @@ class RigIO:
         self.position_max_mm = float(d.position_max_mm)
         self.max_speed_mm_s = float(d.max_velocity_mm_s)
         self.ticks = 0
+        self.clock_s = 0.0  # the host time of the current tick (robot_time_s in lockstep)
+        self._t_made = time.monotonic()
         self.targets_mm = np.array(drives.position_mm, dtype=float)
         self.frames: list[TrackerFrameData] = []  # every new frame since the last clear
         self.last_frame: TrackerFrameData | None = None
@@ -122,6 +125,10 @@ class RigIO:
             self._next_wall = max(self._next_wall + self.cycle_s, time.monotonic())
         self.drives.tick(self.targets_mm)
         self.ticks += 1
+        # in real time a stalled tick is not caught up, so ticks / rate falls behind the clock
+        # the tracker's frames keep: what dates frames against encoders is the clock's time
+        self.clock_s = self.ticks * self.cycle_s if self.lockstep \
+            else time.monotonic() - self._t_made
         if self.lockstep:
             self._wait_tpdos()
         else:
@@ -156,7 +163,7 @@ class RigIO:
         pos = np.asarray(h.position_mm, float) if visible else np.full(3, np.nan)
         quat = np.asarray(h.quaternion, float) if visible else np.full(4, np.nan)
         frame = TrackerFrameData(int(h.frame_number), pos, quat, visible,
-                                 bool(h.out_of_volume), self.ticks)
+                                 bool(h.out_of_volume), self.ticks, self.clock_s)
         self.last_frame = frame
         self.frames.append(frame)
 
