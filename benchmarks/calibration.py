@@ -10,7 +10,7 @@ give the true tip error it leaves (with the registration's own) at bend 0.62 rad
 simulator runs in its own process, ``calibrate`` (pre-flight, zeroing, registration, the six
 circles, training, bundle) runs here over the cross-process CAN bus and the tracker pty. The
 recovered values are compared with the rig file's ``[plant]`` values
-(``calibration.sim_check.truth_errors``); the bundle is then loaded back (``load_bundle``).
+(``tdcr.sim_check.truth_errors``); the bundle is then loaded back (``load_bundle``).
 ``duration_s`` is robot time: simulated seconds while the drives were enabled.
 
 Extra figure: ``dataset_tip_error_mm``, the collected (smoothed) tips against the simulator's
@@ -31,9 +31,10 @@ import numpy as np
 from benchmarks.report import write_json
 from calibration.bundle import load_bundle
 from calibration.calibrate import CalibrateOptions, calibrate
-from calibration.datasets import SIX_CIRCLE_SAMPLES, Dataset
-from calibration.sim_check import truth_errors
+from controller.records.dataset import Dataset
 from controller.rig_config import default_rig_path, load_rig
+from controller.trajectories import SIX_CIRCLE_SAMPLES
+from tdcr.sim_check import truth_errors
 
 HIDDEN = {
     # the rig file keeps the drawing's axial offset (10.0 mm; the example rig's is touched off)
@@ -46,7 +47,7 @@ HIDDEN = {
 }
 
 # the base origin's error along B's z is the length's and the axial offset's (neither is
-# observable; calibration.sim_check): the 0.3 mm goal is on its part across B's z
+# observable; tdcr.sim_check): the 0.3 mm goal is on its part across B's z
 GOALS = {"registration_lateral_error_mm": ("<", 0.3), "registration_error_deg": ("<", 0.1),
          "marker_offset_xy_error_mm": ("<", 0.3), "pretension_error_mm": ("<", 0.05),
          "duration_s": ("<", 15 * 60.0)}

@@ -96,9 +96,9 @@ def _run(args: tuple[str, int, str, int, int, float]) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from calibration.datasets import Dataset
     from calibration.train import TrainConfig, train
     from controller.models import make_inverse_model
+    from controller.records.dataset import Dataset
 
     name, seed, path, epochs, batch, lr = args
     ds = Dataset.load(path)
@@ -115,8 +115,8 @@ def _run(args: tuple[str, int, str, int, int, float]) -> dict[str, Any]:
 
 def dataset_path(arg: str | None) -> Path:
     """The dataset file: ``arg`` (recorded there if missing) or a fresh recording in /tmp."""
-    from calibration.datasets import make_plant, six_circles
     from controller.rig_config import load_rig
+    from simulator.datasets import make_plant, six_circles
 
     path = Path(arg) if arg else Path(f"/tmp/tdcr-six-circles-{os.getpid()}.npz")
     if not path.exists():

@@ -3,7 +3,7 @@
     python -m benchmarks.experiments [--json PATH] [--out DIR] [--repeats 3] [--jobs 2]
 
 Runs ``tdcr experiment all`` (free-space, transfer, constant-load, variable-load, closed-loop;
-see ``simulator.experiments``) through the real stack and writes, in ``--json``, the results:
+see ``tdcr.experiments``) through the real stack and writes, in ``--json``, the results:
 ``free_space``, ``transfer``, ``constant_load``, ``variable_load``, ``closed_loop`` keyed by
 trajectory (and by model or condition), the paper's columns in snake case (each MVDPE /
 MaxVDPE in mm with its ``true_...`` one, on the simulator's true tip), ``means``,
@@ -24,9 +24,9 @@ __all__ = ["main"]
 
 def main(argv: list[str] | None = None) -> int:
     """Run the suite; print the goals beside the measurements; write JSON."""
-    from simulator.experiments.cli import run_and_report
-    from simulator.experiments.protocol import TRAJECTORIES, SuiteOptions
-    from simulator.experiments.report import goals
+    from tdcr.experiments.cli import run_and_report
+    from tdcr.experiments.protocol import TRAJECTORIES, SuiteOptions
+    from tdcr.experiments.report import goals
 
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, help="folder for the sessions, report and figures")

@@ -4,14 +4,14 @@ The harness (:class:`SimBench`) is the control loop's tick without protocols: th
 rig (``simulator.rig_sim.SimulatedRig``: drive dynamics, plant, tracker noise, latency and
 60 Hz frames) advanced one loop cycle per tick, frames mapped to B with the true registration
 (standing in for a calibrated one), the project's ``TipFilter`` and ``SafetyFilter``, the
-inverse model for the setpoint, and optionally :class:`controller.feedback.FeedbackCorrector`.
+inverse model for the setpoint, and optionally :class:`controller.loop.feedback.FeedbackCorrector`.
 MVDPE of a loop: mean x-y distance between each trajectory point and the filtered tip at the
 point's due time, as the loop's quality monitor measures it (``true``: the simulated tip).
 
 Protocol of :func:`compare`: the paper's de novo CCMINN learns online (``Trainer.update`` per
 loop on that loop's pool, the rig's FTRL settings) for ``learn_loops`` loops without feedback;
 the forward model is an :class:`MLPForward` fitted on the six calibration circles recorded on
-the free-space plant (``calibration.datasets.six_circles``); then ``eval_loops`` loops with the
+the free-space plant (``simulator.datasets.six_circles``); then ``eval_loops`` loops with the
 learned weights frozen, pure feed-forward, and ``eval_loops`` more with the corrector, on the
 same rig (the same payload).
 
@@ -32,11 +32,11 @@ import numpy as np
 import torch
 
 from benchmarks.report import write_json
-from controller.feedback import FeedbackCorrector
+from controller.loop.feedback import FeedbackCorrector
+from controller.loop.safety import SafetyFilter, Verdict
+from controller.loop.tip_filter import Registration, TipFilter
 from controller.models.fkm import MLPForward
 from controller.rig_config import RigConfig, load_rig
-from controller.safety import SafetyFilter, Verdict
-from controller.tip_filter import Registration, TipFilter
 from controller.trajectories import Trajectory, make_trajectory
 from simulator.rig_sim import SimulatedRig
 
@@ -174,7 +174,7 @@ def scripted_inverse(model: torch.nn.Module) -> Inverse:
 def learned_ccminn(rig: RigConfig, bench: SimBench, loops: int, seed: int = 0):
     """The de novo CCMINN learned online on ``bench`` for ``loops`` loops; (model, errors)."""
     from calibration.train import pretrain_de_novo
-    from controller.online_training import Trainer, TrainerSpec
+    from controller.learning.online_training import Trainer, TrainerSpec
 
     model, _ = pretrain_de_novo(rig, seed)
     trainer = Trainer(TrainerSpec.from_rig(rig, seed=seed), model.get_flat())
@@ -187,7 +187,7 @@ def learned_ccminn(rig: RigConfig, bench: SimBench, loops: int, seed: int = 0):
 def fit_fkm_on_six_circles(rig: RigConfig, samples: int = 1200, epochs: int = 150,
                            hidden: int = 32, seed: int = 0) -> MLPForward:
     """An MLP forward model fitted on the six calibration circles of the free-space plant."""
-    from calibration.datasets import six_circles
+    from simulator.datasets import six_circles
     from simulator.plant import Plant
 
     free = rig.replace(plant=_free_space(rig))

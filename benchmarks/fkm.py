@@ -36,15 +36,16 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from calibration.datasets import Dataset, make_plant, record_trajectories
     from controller.models.fkm import (
         CCForward,
         grid_search_mlp,
         grid_search_rbf,
         mean_errors,
     )
+    from controller.records.dataset import Dataset
     from controller.rig_config import load_rig
     from controller.trajectories import figure_eight
+    from simulator.datasets import make_plant, record_trajectories
 
     p = parser(__doc__.split("\n")[0])
     p.add_argument("--dataset", default=None, help="six-circle .npz (recorded if missing)")

@@ -45,8 +45,8 @@ def measure(name: str, calls: int, weights: str | None, cold_calls: int = 0) -> 
 
     from controller.models import CCMINNNumpy, FlatSwapper, FNNNumpy, make_inverse_model
     from controller.models.flat import script_and_warm
+    from controller.models.weights import load_weights
     from controller.rig_config import load_rig
-    from controller.weights import load_weights
 
     rig = load_rig()
     s, D = rig.robot.length_mm, rig.robot.tendon_radius_mm
@@ -112,7 +112,7 @@ def in_thread(fn: Callable[[], dict[str, Any]], priority: int) -> tuple[dict[str
     """
     import threading
 
-    from controller.realtime import realtime_setup
+    from controller.loop.realtime import realtime_setup
 
     box: dict[str, Any] = {}
 

@@ -6,7 +6,7 @@
   as the learner runs it (epochs_per_update x pool / batch_size steps of MAPE + backward + FTRL,
   then validation), torch with one thread, in this process; wall and CPU time. Goal (issue 5):
   under 200 ms. ``proposed_*``: the same with ``benchmarks.online_replica.PROPOSED_LEARNING``
-  (full-batch updates of 500 steps in ``controller.ccminn_fit``'s compiled loop).
+  (full-batch updates of 500 steps in ``controller.learning.ccminn_fit``'s compiled loop).
 * ``submit_us_median``: ``LearnerHandle.submit`` of a 100-pair pool (copy into the staging
   array, crc32, seqlocked copy into the inbox), the loop's cost of feeding the learner.
 * ``swap_us_median`` (``_p99``): ``LearnerHandle.poll_new_weights`` when a new version is there
@@ -79,8 +79,8 @@ def learner_update_ms(n_pairs: int = 100, updates: int = 15, rig: Any = None,
     pool MAPE (%) before the first and after the last update and the accepted share."""
     import torch
 
-    from controller.ftrl import FtrlParams
-    from controller.online_training import Trainer, TrainerSpec
+    from controller.learning.ftrl import FtrlParams
+    from controller.learning.online_training import Trainer, TrainerSpec
     from controller.rig_config import load_rig
 
     rig = rig or load_rig()
@@ -122,11 +122,11 @@ def swap_cost_us(reads: int = 20000) -> dict[str, float]:
     this process writes the versions into the handle's weights segment)."""
     import torch
 
-    from controller.learner import LearnerHandle
+    from controller.learning.learner import LearnerHandle
+    from controller.learning.online_training import TrainerSpec
+    from controller.learning.weight_share import SharedVector
     from controller.models import make_inverse_model, script_and_warm
-    from controller.online_training import TrainerSpec
     from controller.rig_config import load_rig
-    from controller.weight_share import SharedVector
 
     rig = load_rig()
     spec = TrainerSpec.from_rig(rig)
@@ -178,11 +178,11 @@ def loop_benchmark_hooks(rig: Any = None) -> tuple[Any, Any, Any]:
     pool from the pretrained CCMINN (one torch thread, as in the learner); ``close()`` frees."""
     import torch
 
-    from controller.learner import LearnerHandle
+    from controller.learning.learner import LearnerHandle
+    from controller.learning.online_training import Trainer, TrainerSpec
+    from controller.learning.weight_share import SharedVector
     from controller.models import make_inverse_model, script_and_warm
-    from controller.online_training import Trainer, TrainerSpec
     from controller.rig_config import load_rig
-    from controller.weight_share import SharedVector
 
     rig = rig or load_rig()
     spec = TrainerSpec.from_rig(rig)
@@ -223,7 +223,7 @@ def loop_benchmark_hooks(rig: Any = None) -> tuple[Any, Any, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; see the module docstring."""
-    from controller.weight_share import adoption_cost_us
+    from controller.learning.weight_share import adoption_cost_us
 
     p = parser(__doc__.split("\n")[0])
     p.add_argument("--updates", type=int, default=15)

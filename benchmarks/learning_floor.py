@@ -36,10 +36,10 @@ import torch
 from benchmarks.load_protocol import lbfgs_refine
 from benchmarks.report import machine_info, parser, write_json
 from calibration.result import CalibrationResult
-from controller.online_training import Trainer, TrainerSpec
+from controller.learning.online_training import Trainer, TrainerSpec
+from controller.models.weights import read_weights
+from controller.records.run_log import read_run_log
 from controller.rig_config import RigConfig, load_rig
-from controller.run_log import read_run_log
-from controller.weights import read_weights
 
 __all__ = ["EXPERIMENTS", "main", "session_floor"]
 

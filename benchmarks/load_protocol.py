@@ -36,7 +36,7 @@ import torch
 
 from benchmarks.online_replica import calibrate_on_sim, run_replica
 from benchmarks.report import machine_info, parser, write_json
-from controller.online_training import Trainer
+from controller.learning.online_training import Trainer
 from controller.rig_config import RigConfig, load_rig
 
 __all__ = ["PAPER_LMVDPE_MM", "VARIANTS", "main", "run_variant"]

@@ -4,7 +4,7 @@
                               [--workload loop|ccminn|mlp] [--parts] [--cpu N] [--priority 50]
                               [--no-rt] [--spin-us 150]
 
-For each rate, the project's loop (a thread running :class:`controller.loop_timing.CyclicTimer`
+For each rate, the project's loop (a thread running :class:`controller.loop.timing.CyclicTimer`
 on the real clock, after ``realtime_setup`` and inside ``GcPause``, calling the tick workload)
 and a minimal C loop (``benchmarks/loop_reference.c``: clock_nanosleep to absolute deadlines,
 compiled here with the system compiler into a temporary directory) run in alternating chunks of
@@ -68,9 +68,9 @@ from typing import Any
 import numpy as np
 
 from benchmarks.report import atomic_write_json, machine_info, parser, print_rows
-from controller.clock import RealClock
-from controller.latency_histogram import LatencyHistogram
-from controller.loop_timing import CyclicTimer, GcPause, RealtimeReport, realtime_setup
+from controller.loop.clock import RealClock
+from controller.loop.latency_histogram import LatencyHistogram
+from controller.loop.timing import CyclicTimer, GcPause, RealtimeReport, realtime_setup
 
 Tick = Callable[[int, float], object]
 TickFactory = Callable[[], Tick]

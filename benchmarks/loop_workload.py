@@ -1,18 +1,18 @@
 """The control loop's in-process tick work, for ``benchmarks.loop --workload loop``.
 
-What :class:`controller.loop.ControlLoop` does per tick between the bus and serial reads and
-writes, in its order and with its own objects: a tracker frame every 60 Hz (registration T -> B,
-``TipFilter.fuse``), ``TipFilter.predict``, ``CachePool.push_positions``,
+What :class:`controller.loop.control_loop.ControlLoop` does per tick between the bus and serial
+reads and writes, in its order and with its own objects: a tracker frame every 60 Hz (registration T
+-> B, ``TipFilter.fuse``), ``TipFilter.predict``, ``CachePool.push_positions``,
 ``Trajectory.position_at``, ``SafetyFilter.check_desired``, the scripted CCMINN (1, 2) -> (1, 4),
 module positions p = zero + s - l, ``SafetyFilter.apply``, the run-log row filled and put into a
-:class:`~controller.run_log.RunLog` whose writer thread writes a CSV in a temporary folder.
+:class:`~controller.records.run_log.RunLog` whose writer thread writes a CSV in a temporary folder.
 Left out: ``Epos4Drives.poll`` / ``tick`` and ``NdiClient.poll`` / ``request`` (I/O; measured by
-``benchmarks.bridge`` and ``benchmarks.ndi_roundtrip``), and the once-per-point monitor and
-pool work (``benchmarks.tick_components``).
+``benchmarks.bridge`` and ``benchmarks.ndi_roundtrip``), and the once-per-point monitor and pool
+work (``benchmarks.tick_components``).
 
 ``parts`` (optional) times each step per tick (perf_counter_ns, ~0.1 us each) into
-:class:`~controller.latency_histogram.LatencyHistogram` objects, to tell which parts a cold tick
-spends its time in.
+:class:`~controller.loop.latency_histogram.LatencyHistogram` objects, to tell which parts a cold
+tick spends its time in.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.latency_histogram import LatencyHistogram
-from controller.loop import positions_from_lengths
+from controller.loop.control_loop import positions_from_lengths
+from controller.loop.latency_histogram import LatencyHistogram
 
 __all__ = ["PARTS", "LoopWorkload"]
 
@@ -41,12 +41,12 @@ class LoopWorkload:
                  rig: Any = None) -> None:
         import torch
 
+        from controller.loop.safety import SafetyFilter
+        from controller.loop.tip_filter import Registration, TipFilter
         from controller.models import make_inverse_model, script_and_warm
         from controller.modes import Mode
+        from controller.records.run_log import RunLog, TickRecord
         from controller.rig_config import load_rig
-        from controller.run_log import RunLog, TickRecord
-        from controller.safety import SafetyFilter
-        from controller.tip_filter import Registration, TipFilter
         from controller.trajectories import make_trajectory
 
         torch.set_num_threads(1)  # as the loop process runs it
@@ -61,7 +61,7 @@ class LoopWorkload:
         self.filter = TipFilter.from_rig(rig)
         self.registration = Registration.identity((0.0, 0.0, 0.0))
         self.safety = SafetyFilter(rig, zero_mm=self.zero, initial_mm=self.zero)
-        from controller.cache_pool import CachePool
+        from controller.learning.cache_pool import CachePool
 
         self.pool = CachePool.from_rig(rig, self.zero)
         self.traj = make_trajectory("circle", 100)

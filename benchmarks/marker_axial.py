@@ -11,7 +11,7 @@ circles at one or more bends give (o_z, s) by linear least squares
 dynamics, the tracker model with its noise) through ``collect_registration_poses`` at the given
 bends, fits the registration with the drawing's 10.0 mm, then the constant-curvature estimate,
 and compares with the hidden truth: the o_z error, the fitted length, the constant-curvature
-residual, and the true tip error at bend 0.62 rad (``calibration.sim_check.tip_errors_at_bend``)
+residual, and the true tip error at bend 0.62 rad (``tdcr.sim_check.tip_errors_at_bend``)
 with the drawing's value and with the estimate. Plant variants change gravity, friction and the
 backbone's diameter. ``--length`` gives the fit a wrong nominal length (the robot is 200 mm).
 Reads the rig's ``[plant]`` section: a truth-reporting benchmark.
@@ -30,8 +30,8 @@ import numpy as np
 from benchmarks.report import write_json
 from calibration.pose_sweep import collect_registration_poses
 from calibration.registration import PoseObservation, Registration, fit_registration
-from calibration.sim_check import tip_errors_at_bend
 from controller.rig_config import RigConfig, load_rig
+from tdcr.sim_check import tip_errors_at_bend
 
 NOMINAL_AXIAL_MM = 10.0  # the drawing's value (the rig file's)
 

@@ -50,8 +50,8 @@ from scipy.spatial.transform import Rotation
 from benchmarks.report import write_json
 from calibration.result import CalibrationResult
 from calibration.train import TrainConfig, pretrain_cc
+from controller.learning.online_training import Trainer, TrainerSpec
 from controller.models import make_inverse_model
-from controller.online_training import Trainer, TrainerSpec
 from controller.rig_config import RigConfig, load_rig
 from controller.trajectories import make_trajectory
 from simulator.plant import Plant
@@ -297,9 +297,9 @@ def calibrate_on_sim(rig_path: str | Path | None = None,
     """Zero and register ``rig_path`` (the shipped rig by default) on ``tdcr sim`` in lockstep,
     as ``tdcr calibrate`` does: what the replica then measures with (no truth)."""
     from calibration.registration import Registration
-    from calibration.sim_check import run_on_sim
     from calibration.zeroing import ZeroingResult
     from controller.rig_config import default_rig_path
+    from tdcr.sim_check import run_on_sim
 
     path = Path(rig_path) if rig_path is not None else default_rig_path()
     res = run_on_sim(path)

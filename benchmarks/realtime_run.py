@@ -11,7 +11,7 @@ times. Options after ``--`` go to ``tdcr run`` (e.g. ``--set drives.tpdo_timeout
 
 The reference is the machine's own floor: a SCHED_FIFO thread (priority 60 when permitted)
 that sleeps to 1 ms deadlines for ``--floor-s`` seconds, alone, once as it is and once with the
-CPUs' wake-up latency held at 0 us (``controller.realtime.hold_cpu_wakeup_latency``, what the
+CPUs' wake-up latency held at 0 us (``controller.loop.realtime.hold_cpu_wakeup_latency``, what the
 controller and the simulator do in real time), and a thread that never sleeps (it reads the
 clock in a loop at normal priority, as a SCHED_FIFO spinner would be throttled by the
 kernel's real-time bandwidth limit: its gaps are the CPU taken away from it). Their delays
@@ -43,7 +43,7 @@ import json, os, sys, time
 hold = sys.argv[2] == "1"
 spin = sys.argv[4] == "1"
 if hold:
-    from controller.realtime import hold_cpu_wakeup_latency
+    from controller.loop.realtime import hold_cpu_wakeup_latency
     held = hold_cpu_wakeup_latency() is None
 else:
     held = False
@@ -96,7 +96,7 @@ def one_run(out: Path, loops: int, extra: list[str]) -> dict[str, Any]:
     t0 = time.monotonic()
     with SimProcess("--truth-log", str(truth)) as sp:
         proc = subprocess.run(
-            [sys.executable, "-m", "controller.cli", "run", "--calibrate", "--trajectory",
+            [sys.executable, "-m", "tdcr.cli", "run", "--calibrate", "--trajectory",
              "circle", "--loops", str(loops), "--bus", sp.bus, "--tracker-port", sp.pty,
              "--quiet", "--out", str(out), *extra],
             capture_output=True, text=True, env=env, cwd=out.parent, timeout=1800)

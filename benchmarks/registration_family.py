@@ -8,7 +8,7 @@ For each plant of ``benchmarks.robustness.sample_plants`` (per seed, as many pla
 plant's own tracker model and noise) and fitted by ``calibration.registration.fit_registration``
 with the drawing's length and the rig file's axial marker offset, as ``tdcr calibrate`` does.
 The fit sees the tracker frames only; the simulator's truth then judges it: the true tip error
-in x-y at the working bend (``calibration.sim_check.tip_errors_at_bend``), per plant and as a
+in x-y at the working bend (``tdcr.sim_check.tip_errors_at_bend``), per plant and as a
 distribution (median, 90 %, worst), with the pose residual RMS and the poses dropped. About
 2 s a plant. docs/calibration.md, "A robot built off its drawing", has the figures.
 """
@@ -28,8 +28,8 @@ from benchmarks.report import machine_info, print_rows, write_json
 from benchmarks.robustness import sample_plants, write_rigs
 from calibration.pose_sweep import DEFAULT_BEND_RAD
 from calibration.registration import fit_registration
-from calibration.sim_check import tip_errors_at_bend
 from controller.rig_config import load_rig
+from tdcr.sim_check import tip_errors_at_bend
 
 __all__ = ["main", "plant_row"]
 

@@ -13,7 +13,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from controller.atomic_io import atomic_write_json
+from controller.records.atomic_io import atomic_write_json
 
 __all__ = ["atomic_write_json", "machine_info", "parser", "per_call_us", "print_rows",
            "write_json"]

@@ -13,7 +13,7 @@ says). Per plant, through the real stack, with the shipped controller settings u
 2. ``tdcr calibrate --lockstep --skip-collection --train none`` (tendon zeroing and the
    registration, as the experiment suite calibrates) against ``tdcr sim --lockstep`` of the
    unloaded plant: a bundle;
-3. one learning session (``simulator.experiments.sessions.run_session``: ``tdcr sim
+3. one learning session (``tdcr.experiments.sessions.run_session``: ``tdcr sim
    --lockstep`` of the plant with its payload hung, ``plant.payload_g`` through ``--set``, and
    a truth log; ``tdcr run`` with the bundle's calibration): the experiment suite's free-space
    CCMINN session (de novo start, learning until a loop is below the threshold, then one
@@ -22,7 +22,7 @@ says). Per plant, through the real stack, with the shipped controller settings u
    far as on the default robot), no ``tdcr run --set`` (the suite's clamp included: the shipped
    ``safety.out_of_travel = "hold"``);
 4. after the run, reporting only, the truth log joined with the run log (``join_truth``) and
-   the calibration compared with the plant (``calibration.sim_check.truth_errors``).
+   the calibration compared with the plant (``tdcr.sim_check.truth_errors``).
 
 Plant ranges (:data:`RANGES`; per tendon: four independent draws):
 
@@ -312,7 +312,7 @@ def write_rigs(sample: PlantSample, folder: Path) -> tuple[Path, Path]:
     """``folder/plant.toml`` (the simulator's: the shipped rig with the sample's ``[robot]``
     and ``[plant]``, unloaded) and ``folder/rig.toml`` (the controller's: the same without a
     ``[plant]`` section); both loaded back with ``load_rig`` to check them."""
-    from controller.atomic_io import atomic_write_text
+    from controller.records.atomic_io import atomic_write_text
 
     folder.mkdir(parents=True, exist_ok=True)
     base = tomllib.loads(default_rig_path().read_text())
@@ -348,9 +348,9 @@ def calibrate_plant(sample: PlantSample, plant_rig: Path, ctrl_rig: Path, folder
     ``tdcr sim --lockstep``; (the calibration.json of its bundle, its figures). Raises
     RuntimeError naming what failed."""
     from calibration.bundle import load_bundle
-    from calibration.sim_check import truth_errors
-    from simulator.experiments.controller_host import run_cli
     from simulator.sim_process import SimProcess
+    from tdcr.experiments.controller_host import run_cli
+    from tdcr.sim_check import truth_errors
 
     console = folder / "calibrate.log"
     with SimProcess("--lockstep", "--rig", str(plant_rig)) as sp:
@@ -378,7 +378,7 @@ def calibrate_plant(sample: PlantSample, plant_rig: Path, ctrl_rig: Path, folder
 def plant_session(sample: PlantSample) -> Any:
     """The plant's learning session: the suite's free-space CCMINN session on its circle,
     its payload hung, on the rig's own controller settings."""
-    from simulator.experiments.sessions import Session
+    from tdcr.experiments.sessions import Session
 
     return Session(sample.key, "robustness", "circle", "ccminn", loops=SESSION_LOOPS,
                    loop_period_s=LOOP_PERIOD_S,
@@ -391,7 +391,7 @@ def run_plant(sample: PlantSample, folder: Path, host: Any = None,
               say: Callable[[str], None] = lambda text: None) -> dict[str, Any]:
     """Rig files, calibration and session of one plant into ``folder``; its record
     (:func:`plant_record`). Never raises for a failed step: the record says what failed."""
-    from simulator.experiments.sessions import run_session
+    from tdcr.experiments.sessions import run_session
 
     t0 = time.monotonic()
     threshold = load_rig().learning.threshold_pct
@@ -465,7 +465,7 @@ def plant_record(sample: PlantSample, calibration: Mapping[str, Any] | None, res
     """One plant's JSON record from its calibration figures (None: failed) and finished
     session (a ``SessionResult``, None: not run); ``error``: what failed before or around the
     session."""
-    from simulator.experiments.tables import session_row
+    from tdcr.experiments.tables import session_row
 
     rec: dict[str, Any] = {"key": sample.key, "index": sample.index, "params": sample.params(),
                            "skipped": list(sample.skipped), "calibration": calibration,
@@ -629,7 +629,7 @@ def print_goals(results: Mapping[str, Any]) -> None:
 def run(n: int, seed: int, jobs: int, out: Path,
         say: Callable[[str], None] = print) -> dict[str, Any]:
     """Sample ``n`` plants, run each (``jobs`` at a time) into ``out/<plant>``; the results."""
-    from simulator.experiments.controller_host import ControllerHost, session_env
+    from tdcr.experiments.controller_host import ControllerHost, session_env
 
     if jobs < 1:
         raise ValueError(f"jobs = {jobs}: must be >= 1")

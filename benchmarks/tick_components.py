@@ -32,13 +32,13 @@ def measure(calls: int) -> dict[str, Any]:
     """Every figure of the benchmark."""
     from filterpy.kalman import KalmanFilter
 
-    from controller.cache_pool import CachePool
+    from controller.learning.cache_pool import CachePool
+    from controller.learning.monitor import QualityMonitor
+    from controller.loop.safety import SafetyFilter
+    from controller.loop.tip_filter import Registration, TipFilter
     from controller.modes import Mode
-    from controller.monitor import QualityMonitor
+    from controller.records.run_log import RunLog, TickRecord
     from controller.rig_config import load_rig
-    from controller.run_log import RunLog, TickRecord
-    from controller.safety import SafetyFilter
-    from controller.tip_filter import Registration, TipFilter
 
     rig = load_rig()
     rng = np.random.default_rng(0)

@@ -49,8 +49,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import write_json
+from controller.loop.tip_filter import FuseResult, TipFilter
 from controller.rig_config import RigConfig, load_rig
-from controller.tip_filter import FuseResult, TipFilter
 from controller.trajectories import Trajectory, make_trajectory
 
 __all__ = ["FILTERS", "TRAJECTORIES", "Scenario", "corner_indices", "evaluate", "main",

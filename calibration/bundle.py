@@ -42,7 +42,7 @@ from calibration.result import (
     json_digest,
     rig_geometry,
 )
-from controller.atomic_io import atomic_write_json, fsync_dir
+from controller.records.atomic_io import atomic_write_json, fsync_dir
 from controller.rig_config import RigConfig
 
 __all__ = [
@@ -193,8 +193,8 @@ def _check_geometry(where: Path, geometry: dict[str, Any], rig: RigConfig) -> No
 def load_bundle(path: str | Path, rig: RigConfig) -> Bundle:
     """Verify and open the bundle at ``path`` (a bundle, or a root whose ``current`` is used)
     for ``rig``. Raises BundleError naming the offending file."""
+    from controller.models.weights import WeightsError, model_from_file
     from controller.rig_config import RigConfigError, load_rig
-    from controller.weights import WeightsError, model_from_file
 
     bdir = resolve_bundle(path)
     manifest = _read_manifest(bdir)

@@ -34,11 +34,12 @@ from typing import Any
 import numpy as np
 
 from calibration.collect import DEFAULT_SAMPLE_PERIOD_S, CollectionConfig
-from calibration.datasets import SIX_CIRCLE_SAMPLES, Dataset
 from calibration.latency import with_measured_latency
 from calibration.registration import CIRCLE_BEND_RAD, axial_note, axial_tip_error
 from calibration.rig_io import RigIO
+from controller.records.dataset import Dataset
 from controller.rig_config import RigConfig, default_rig_path, load_rig
+from controller.trajectories import SIX_CIRCLE_SAMPLES
 
 __all__ = ["CalibrateOptions", "CalibrationInterrupted", "calibrate", "main"]
 
@@ -217,8 +218,8 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
     rig_text = opts.rig_path.read_bytes()
     st = _State()
     wall0 = time.monotonic()
-    if not opts.lockstep:  # as tdcr run does in real time (controller.realtime)
-        from controller.realtime import helper_priority, prepare_process
+    if not opts.lockstep:  # as tdcr run does in real time (controller.loop.realtime)
+        from controller.loop.realtime import helper_priority, prepare_process
 
         helper_priority()  # this thread ticks; it and the threads it starts: SCHED_FIFO 30
         prepare_process()  # no full collection (GIL held 0.2 s) once the drives are enabled
@@ -283,7 +284,7 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
             drives.stop_heartbeat()
         bus.shutdown()
         if not opts.lockstep:
-            from controller.realtime import normal_priority
+            from controller.loop.realtime import normal_priority
 
             normal_priority()  # the drives are off: training and the bundle need no priority
     if stop.is_set():
@@ -309,8 +310,8 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
 
     def build(tmp: Path) -> None:
         from calibration.report import write_report
-        from controller.atomic_io import atomic_write_bytes, atomic_write_json
-        from controller.weights import save_weights
+        from controller.models.weights import save_weights
+        from controller.records.atomic_io import atomic_write_bytes, atomic_write_json
 
         atomic_write_bytes(tmp / "rig.toml", rig_text)
         calib.save(tmp / "calibration.json")

@@ -12,11 +12,11 @@ is run slower.
 Recorded per tick: encoder module positions; per tracker frame: the marker pose (frame T) and
 its frame number. Offline, the frames of each circle are mapped to the tip in frame B with the
 registration (``Registration.tip_in_base``), timed by their frame numbers (the tracker's clock,
-offset to the tick clock by the median arrival delay less the tracker latency and the reply
-pipeline), and smoothed with a
-constant-velocity Kalman filter and filterpy's RTS smoother. A sample pairs the smoothed tip at
-the tick where the desired point was commanded with the encoders read at that tick; the cable
-lengths are l_i = s - (p_i - zero_i) (mm). The result is a :class:`calibration.datasets.Dataset`.
+offset to the host clock, ``RigIO.clock_s``, by the median arrival delay less the tracker latency
+and the reply pipeline), and smoothed with a constant-velocity Kalman filter and filterpy's RTS
+smoother. A sample pairs the smoothed tip at the tick where the desired point was commanded with the
+encoders read at that tick; the cable lengths are l_i = s - (p_i - zero_i) (mm). The result is a
+:class:`controller.records.dataset.Dataset`.
 """
 
 from __future__ import annotations
@@ -28,11 +28,16 @@ from typing import Any
 
 import numpy as np
 
-from calibration.datasets import SIX_CIRCLE_SAMPLES, Dataset, random_split, six_circle_counts
 from calibration.registration import Registration
 from calibration.rig_io import DEFAULT_MOVE_SPEED_MM_S, RigIO
 from controller.kinematics import cable_lengths_from_tip
-from controller.trajectories import DATA_COLLECTION_DIAMETERS_MM, circle
+from controller.records.dataset import Dataset, random_split
+from controller.trajectories import (
+    DATA_COLLECTION_DIAMETERS_MM,
+    SIX_CIRCLE_SAMPLES,
+    circle,
+    six_circle_counts,
+)
 
 __all__ = [
     "COLLECT_RATE_FRACTION",

@@ -2,7 +2,7 @@
 
 The tip filter dates tracker frame k at t_k = n_k / rate + m - L on the host's clock (frame
 number n_k, the tracker's frame rate, m the smallest arrival offset a_k - n_k / rate seen: an
-arrival is never early; ``controller.tip_filter``), L being the latency from the camera's
+arrival is never early; ``controller.loop.tip_filter``), L being the latency from the camera's
 exposure to the reply the host reads. A datasheet gives L to a few ms; a wrong L dates every
 frame early or late, and the estimate trails or leads a moving tip by speed x error (13 ms on a
 42 mm/s circle: 0.55 mm, which the loop then drives onto the path, moving the tip off it).

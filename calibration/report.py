@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from calibration.datasets import Dataset
 from calibration.registration import Registration, axial_note
 from calibration.zeroing import ZeroingResult
+from controller.records.dataset import Dataset
 
 __all__ = ["figure_coverage", "figure_residuals", "figure_training", "write_report"]
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from calibration.registration import Registration
 from calibration.zeroing import ZeroingResult
-from controller.atomic_io import atomic_write_json
+from controller.records.atomic_io import atomic_write_json
 from controller.rig_config import RigConfig
 
 __all__ = ["CalibrationError", "CalibrationResult"]

@@ -228,7 +228,7 @@ class RigIO:
         box: dict[str, Any] = {}
 
         def work() -> None:
-            from controller.realtime import compute_priority
+            from controller.loop.realtime import compute_priority
 
             # below the ticking thread and the master heartbeat, never preempted by other
             # processes while it holds the GIL they need (see compute_priority)

@@ -8,7 +8,7 @@ model (:class:`TrainConfig`); seeds fix the initial weights and the batch order.
 fresh model's first outputs are not random.
 
 CLI: ``python -m calibration.train --dataset six.npz --model ccminn --out w.safetensors``
-(``--record`` first records the six-circle dataset from the simulator into ``--dataset``).
+(record one on the simulated plant first with ``python -m simulator.datasets --out six.npz``).
 """
 
 from __future__ import annotations
@@ -20,15 +20,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from calibration.datasets import Dataset, cc_pretraining_set, make_plant, six_circles
+from controller.kinematics import cable_lengths_from_angles, forward_tip
 from controller.models import make_inverse_model
 from controller.models.flat import FlatModule
+from controller.models.weights import save_weights
+from controller.records.dataset import Dataset, DatasetError
 from controller.rig_config import RigConfig, load_rig
-from controller.weights import save_weights
 
-__all__ = ["History", "TrainConfig", "evaluate", "mape", "pretrain_cc", "to_tensors", "train"]
+__all__ = ["PRETRAIN_RADIUS_MM", "History", "TrainConfig", "cc_pretraining_set", "evaluate", "mape",
+           "pretrain_cc", "to_tensors", "train"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,46 @@ class History:
     config: dict[str, float] = field(default_factory=dict)
     #: finer test-loss samples: (epochs trained, may be fractional; test MAPE %), see train()
     fine: list[tuple[float, float]] = field(default_factory=list)
+
+
+#: the pretraining disk's radius on the 200 mm robot: the largest data circle's (216 mm)
+PRETRAIN_RADIUS_MM = 108.0
+
+
+def cc_pretraining_set(rig: RigConfig, n: int = 100, seed: int = 0,
+                       max_radius_mm: float | None = None) -> Dataset:
+    """The sec. 3.1.1 pretraining set: ``n`` pairs from the constant-curvature model alone.
+
+    Tips are uniform over the disk of radius ``max_radius_mm`` (None: the largest data circle's
+    :data:`PRETRAIN_RADIUS_MM` scaled by s / 200 mm, the same bend on any length, so that a
+    short robot stays below the 0.7 s limit): a bending direction phi uniform, a tip radius
+    r = R sqrt(u), theta solving the CC arc r(theta) (bisection); tip and lengths by eqs. (1)
+    and the arc, so the pairs are exact CC. All are training samples; module positions assume
+    zero = 0.
+    """
+    s = rig.robot.length_mm
+    D = rig.robot.tendon_radius_mm
+    if max_radius_mm is None:
+        max_radius_mm = PRETRAIN_RADIUS_MM * s / 200.0
+    if not 0 < max_radius_mm < 0.7 * s:
+        raise DatasetError(f"max_radius_mm = {max_radius_mm}: must be in (0, 0.7 s)")
+    rng = np.random.default_rng(seed)
+    phi = rng.uniform(-np.pi, np.pi, n)
+    r = max_radius_mm * np.sqrt(rng.uniform(0.0, 1.0, n))
+    lo = np.zeros(n)
+    hi = np.full(n, 2.3)
+    for _ in range(60):  # r(theta) = s (1 - cos theta)/theta increases on (0, 2.33)
+        mid = 0.5 * (lo + hi)
+        up = s * (1.0 - np.cos(mid)) / np.maximum(mid, 1e-300) < r
+        lo = np.where(up, mid, lo)
+        hi = np.where(up, hi, mid)
+    theta = 0.5 * (lo + hi)
+    tip = forward_tip(theta, phi, s)
+    lengths = cable_lengths_from_angles(theta, phi, s, D)
+    meta = {"name": "cc-pretraining", "s_mm": s, "D_mm": D, "seed": seed, "noise_mm": 0.0,
+            "plant": "constant-curvature model", "max_radius_mm": max_radius_mm}
+    return Dataset(tip, lengths, s - lengths, tip[:, :2].copy(), np.zeros(n, np.int64),
+                   np.ones(n, bool), meta)
 
 
 def mape(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
@@ -287,8 +330,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calibration.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", required=True, type=Path, help="dataset .npz (see datasets.py)")
-    ap.add_argument("--record", action="store_true",
-                    help="record the six-circle dataset from the simulator into --dataset first")
     ap.add_argument("--rig", type=Path, default=None, help="rig file (default: shipped rig)")
     ap.add_argument("--model", default="ccminn", choices=("ccminn", "fnn"))
     ap.add_argument("--epochs", type=int, default=TrainConfig.epochs)
@@ -301,8 +342,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)  # a ~700-parameter net: threads only add overhead
     rig = load_rig(args.rig)
-    if args.record:
-        six_circles(make_plant(rig), rig, seed=args.seed).save(args.dataset)
     ds = Dataset.load(args.dataset)
     ds.check_rig(rig)
     tr, te = ds.split()

@@ -213,7 +213,8 @@ class LearningConfig:
     excitation_gain: float = _f(0.1, 0.0, 5.0, "while the model misses by more than "
                                 "excitation_above_mm, the desired point is swept across the "
                                 "path by up to this times the miss, so that the pool spans a "
-                                "band (controller.excitation); 0: no excitation, aim included")
+                                "band (controller.learning.excitation); 0: no excitation, aim "
+                                "included")
     excitation_above_mm: float = _f(4.0, 0.0, 1000.0, "the model's miss (mean of the last "
                                     "points, filtered tip against the setpoint) above which a "
                                     "learning loop is excited (an excited loop does not end "
@@ -239,7 +240,7 @@ class LearningConfig:
 
 @dataclass(frozen=True)
 class FeedbackConfig:
-    """Closed-loop mode (``tdcr run --closed-loop``, ``controller.feedback``): tracker feedback
+    """Closed-loop mode (``tdcr run --closed-loop``, ``controller.loop.feedback``): tracker feedback
     corrects the feed-forward cable lengths through the learned forward model's Jacobian.
     Corrections are cable lengths per antagonistic pair (mm, tendon i and i + 2 opposite)."""
 

@@ -18,7 +18,7 @@ is uniform on each side and differs between sides by a few percent (at 100 point
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -293,3 +293,17 @@ def workspace_ok(points: np.ndarray, max_radius_mm: float) -> bool:
     if not np.all(np.isfinite(pts)):
         return False
     return bool(np.all(np.hypot(pts[:, 0], pts[:, 1]) <= r_max))
+
+
+SIX_CIRCLE_SAMPLES = 4025  # the paper's count (sec. 2.2.2)
+
+
+def six_circle_counts(total: int = SIX_CIRCLE_SAMPLES,
+                      diameters: Sequence[float] = (36.0, 72.0, 108.0, 144.0, 180.0, 216.0)
+                      ) -> list[int]:
+    """Samples per circle, proportional to its perimeter (constant tip speed), summing to total."""
+    d = np.asarray(diameters, float)
+    raw = total * d / d.sum()
+    counts = np.floor(raw).astype(int)
+    counts[np.argsort(raw - counts)[::-1][: total - counts.sum()]] += 1
+    return [int(c) for c in counts]

@@ -5,7 +5,7 @@
 #   sudo deploy/can-up.sh --channel can0 --bitrate 1000000 --txqueuelen 24
 #   deploy/can-up.sh --dry-run RIG.toml         print the ip commands, change nothing
 #
-# The values come from `python -m controller.doctor --print-can-setup --rig RIG.toml`
+# The values come from `python -m tdcr.doctor --print-can-setup --rig RIG.toml`
 # (CHANNEL, KIND can|vcan, BITRATE, TXQUEUELEN); the project's .venv python is used unless
 # TDCR_PYTHON names another. A vcan interface is created when missing and gets no bit rate.
 set -euo pipefail
@@ -33,7 +33,7 @@ done
 
 if [ -n "$rig" ]; then
     setup=$(PYTHONPATH="$here${PYTHONPATH:+:$PYTHONPATH}" \
-            "$python" -m controller.doctor --print-can-setup --rig "$rig")
+            "$python" -m tdcr.doctor --print-can-setup --rig "$rig")
     for word in $setup; do
         case "$word" in
             CHANNEL=*) channel=${word#CHANNEL=} ;;

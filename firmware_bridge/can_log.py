@@ -39,7 +39,7 @@ from typing import Any
 
 import can
 
-from controller.file_writer import BackgroundFileWriter
+from firmware_bridge.file_writer import BackgroundFileWriter
 
 __all__ = [
     "CHUNK",

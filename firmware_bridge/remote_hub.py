@@ -28,7 +28,7 @@ import can
 from can_remote.server import ClientRequestHandler, RemoteServer, RemoteServerProtocol
 from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
-from firmware_bridge.transport import no_delay
+from firmware_bridge.tcp import no_delay
 
 __all__ = ["HubBus", "HubServer"]
 

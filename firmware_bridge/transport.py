@@ -35,6 +35,8 @@ from urllib.parse import urlsplit
 
 import can
 
+from firmware_bridge.tcp import no_delay
+
 __all__ = [
     "BadBusUrl",
     "NonLocalRemoteRefused",
@@ -155,13 +157,6 @@ def open_bus(interface: str, channel: str, bitrate: int = 1_000_000,
     if interface == "virtual":
         return can.Bus(interface="virtual", channel=channel, bitrate=bitrate, **kw)
     raise BadBusUrl(f"bus interface {interface!r} unknown; use one of {', '.join(INTERFACES)}")
-
-
-def no_delay(sock: socket.socket) -> None:
-    """Send each frame at once (TCP_NODELAY): Nagle's algorithm would hold a small write back
-    until the previous one is acknowledged, and a cycle is several small writes."""
-    with contextlib.suppress(OSError, AttributeError):
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
 def parse_bus_url(url: str, bitrate: int = 1_000_000) -> BusSpec:

@@ -303,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
 def _realtime_priority(priority: int) -> None:
     """SCHED_FIFO at ``priority`` for this (main) thread, before any other thread starts: the
     threads it starts inherit it. A refusal is printed to stderr; the simulator goes on."""
-    from controller.realtime import hold_cpu_wakeup_latency, realtime_setup
+    from controller.loop.realtime import hold_cpu_wakeup_latency, realtime_setup
 
     rep = realtime_setup(priority=priority, lock_memory=False, warn=False,
                          switch_interval_s=None)

@@ -6,7 +6,7 @@ file belongs to the simulator's process). A report joins it with a run log after
 the drives report them in their TPDOs, and the run log keeps them as ``act_p*_mm``.
 
 CSV columns (header row first; written through the ring of
-:class:`controller.file_writer.CsvRingWriter`, fsynced every 0.5 s, so a crash loses at most
+:class:`firmware_bridge.file_writer.CsvRingWriter`, fsynced every 0.5 s, so a crash loses at most
 the last second and the file never holds half a row):
 
 ==================================  ==========================================================
@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.file_writer import CsvRingWriter
+from controller.records.run_log import read_run_log
 from controller.rig_config import RigConfig
-from controller.run_log import read_run_log
 from controller.trajectories import summary_trajectory
+from firmware_bridge.file_writer import CsvRingWriter
 
 __all__ = ["COLUMNS", "TruthLog", "TruthLogError", "loop_errors_xy", "read_truth_log",
            "true_tips_for_run_log", "truth_figures"]

@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 
 from calibration.registration import axial_tip_error
-from calibration.sim_check import TIP_CHECK_BEND_RAD
 from simulator.sim_process import SimProcess
+from tdcr.sim_check import TIP_CHECK_BEND_RAD
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,7 +26,7 @@ def calibrate_on_sim(cwd: Path, rig_path: Path, *extra: str, timeout_s: float = 
     """``tdcr calibrate --rig RIG`` run in ``cwd`` as docs/deploy.md says (bundle root
     ``calibrations`` by default) against a fresh ``tdcr sim --lockstep`` on the same rig file."""
     with SimProcess("--lockstep", "--rig", str(rig_path)) as sp:
-        cmd = [sys.executable, "-m", "controller.cli", "calibrate", "--rig", str(rig_path),
+        cmd = [sys.executable, "-m", "tdcr.cli", "calibrate", "--rig", str(rig_path),
                "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep", "--no-progress", *extra]
         return subprocess.run(cmd, cwd=cwd, env=child_env(), capture_output=True, text=True,
                               timeout=timeout_s)
@@ -37,7 +37,7 @@ def start_run(sp: SimProcess, out: Path | None, *args: str, cwd: Path = ROOT
     """``tdcr run ARGS`` against the lockstep simulator ``sp``, output folder ``out`` (None: the
     default ``runs/<time>-<rig>-<trajectory>`` under ``cwd``), in its own process (stdout and
     stderr piped, text)."""
-    cmd = [sys.executable, "-m", "controller.cli", "run", *args, "--bus", sp.bus,
+    cmd = [sys.executable, "-m", "tdcr.cli", "run", *args, "--bus", sp.bus,
            "--tracker-port", sp.pty, "--lockstep", "--quiet"]
     if out is not None:
         cmd += ["--out", str(out)]

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from controller.cache_pool import CachePool, CachePoolError, PositionRing
-from controller.monitor import Mode
-from controller.tip_filter import FuseResult, TipFilter
+from controller.learning.cache_pool import CachePool, CachePoolError, PositionRing
+from controller.learning.monitor import Mode
+from controller.loop.tip_filter import FuseResult, TipFilter
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 
 DT = 0.004  # 250 Hz ticks

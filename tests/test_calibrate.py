@@ -22,12 +22,12 @@ from scipy.spatial.transform import Rotation
 
 from calibration.bundle import BundleError, load_bundle, write_bundle
 from calibration.collect import CollectionConfig, module_targets, plan, smooth_track
-from calibration.datasets import Dataset
 from calibration.registration import axial_tip_error
-from calibration.sim_check import TIP_CHECK_BEND_RAD, truth_errors
 from controller.kinematics import tip_from_cable_lengths
+from controller.records.dataset import Dataset
 from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
+from tdcr.sim_check import TIP_CHECK_BEND_RAD, truth_errors
 from tests._sim import assert_registration_of_the_built_robot
 
 # one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
@@ -60,7 +60,7 @@ def _rig_file(folder: Path) -> Path:
 
 
 def _calibrate_cmd(sp: SimProcess, rig: Path, out: Path, samples: int) -> list[str]:
-    return [sys.executable, "-m", "controller.cli", "calibrate", "--rig", str(rig),
+    return [sys.executable, "-m", "tdcr.cli", "calibrate", "--rig", str(rig),
             "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep", "--out", str(out),
             "--samples", str(samples), "--sample-period-s", SAMPLE_PERIOD_S, "--train", "pretrain",
             "--no-progress"]
@@ -185,7 +185,7 @@ def test_a_tampered_bundle_is_refused(calibrated, tmp_path, name):
 
 
 def test_tdcr_run_refuses_a_tampered_bundle(calibrated, tmp_path, capsys):
-    from controller.run import main as run_main
+    from tdcr.run import main as run_main
 
     copy = tmp_path / "bundle"
     shutil.copytree(load_bundle(calibrated["out"], calibrated["rig"]).path, copy)

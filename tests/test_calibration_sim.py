@@ -14,11 +14,11 @@ from scipy.spatial.transform import Rotation
 from calibration.pose_sweep import register
 from calibration.preflight import check_tracker, run_preflight
 from calibration.rig_io import RigIO
-from calibration.sim_check import truth_errors
 from calibration.zeroing import DEFAULT_PRETENSION_MM, zero_tendons
 from controller.rig_config import default_rig_path, load_rig
 from simulator.plant import Plant
 from simulator.sim_process import SimProcess, rig_on_sim
+from tdcr.sim_check import truth_errors
 from tests._sim import assert_registration_of_the_built_robot
 
 # one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)

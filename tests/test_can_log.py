@@ -172,7 +172,7 @@ def test_cob_ids_and_channel_names():
 
 
 def test_report_line_counts_the_log_and_flags_an_incomplete_capture(tmp_path):
-    from controller.records import can_log_line
+    from tdcr.runs import can_log_line
 
     assert can_log_line({}, tmp_path) is None  # an older run without a CAN log
     path = tmp_path / "can.log"

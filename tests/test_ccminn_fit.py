@@ -1,6 +1,6 @@
-"""The compiled full-batch update (controller.ccminn_fit) against the numpy gradient, autograd
-and FtrlProximal, what the update's momentum, averaging and fresh accumulator do in Trainer,
-and the L-BFGS refinement of its candidate."""
+"""The compiled full-batch update (controller.learning.ccminn_fit) against the numpy gradient,
+autograd and FtrlProximal, what the update's momentum, averaging and fresh accumulator do in
+Trainer, and the L-BFGS refinement of its candidate."""
 
 from __future__ import annotations
 
@@ -12,11 +12,16 @@ import pytest
 import torch
 
 from benchmarks.learner import distorted_cc_pool, pretrained_weights
-from controller.ccminn_fit import ccminn_mape_grad, ccminn_sq_grad, fit_full_batch, refine_lbfgs
-from controller.ccminn_grad import CCMINNGrad
-from controller.ftrl import FtrlParams, FtrlProximal
+from controller.learning.ccminn_fit import (
+    ccminn_mape_grad,
+    ccminn_sq_grad,
+    fit_full_batch,
+    refine_lbfgs,
+)
+from controller.learning.ccminn_grad import CCMINNGrad
+from controller.learning.ftrl import FtrlParams, FtrlProximal
+from controller.learning.online_training import Trainer, TrainerSpec
 from controller.models import make_inverse_model
-from controller.online_training import Trainer, TrainerSpec
 
 pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
 

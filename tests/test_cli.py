@@ -9,7 +9,7 @@ from importlib.metadata import version
 
 import pytest
 
-from controller.cli import COMMANDS, main
+from tdcr.cli import COMMANDS, main
 
 NINE = ("demo", "run", "calibrate", "sim", "doctor", "runs", "report", "experiment",
         "check-rig")
@@ -38,7 +38,7 @@ def test_an_unknown_command_names_all_of_them(capsys):
 
 
 def test_version_is_the_installed_package_version():
-    proc = subprocess.run([sys.executable, "-m", "controller.cli", "--version"],
+    proc = subprocess.run([sys.executable, "-m", "tdcr.cli", "--version"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"tdcr-control {version('tdcr-control')}"

@@ -18,11 +18,11 @@ import pytest
 import torch
 
 from benchmarks.feedback import SimBench, fit_fkm_on_six_circles, learned_ccminn, scripted_inverse
-from controller.feedback import FeedbackCorrector
-from controller.loop import ControlLoop
+from controller.loop.control_loop import ControlLoop
+from controller.loop.feedback import FeedbackCorrector
+from controller.loop.tip_filter import Registration
 from controller.modes import Mode
-from controller.run_log import RunLog, read_run_log
-from controller.tip_filter import Registration
+from controller.records.run_log import RunLog, read_run_log
 from controller.trajectories import make_trajectory
 from tests.test_feedback import ConstantJacobian
 
@@ -116,7 +116,7 @@ def test_feedback_reduces_the_error_of_the_learned_feed_forward(rig, learned):
 
 
 def test_closed_loop_needs_a_forward_model(tmp_path, capsys):
-    from controller.run import main
+    from tdcr.run import main
 
     code = main(["--calibrate", "--closed-loop", "--out", str(tmp_path / "a"), "--quiet"])
     assert code == 2

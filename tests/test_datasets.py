@@ -8,18 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from calibration.datasets import (
-    SIX_CIRCLE_SAMPLES,
-    CCPlant,
-    Dataset,
-    DatasetError,
-    cc_pretraining_set,
-    random_split,
-    record_trajectories,
-    six_circle_counts,
-    six_circles,
-)
+from calibration.train import cc_pretraining_set
 from controller.kinematics import cable_lengths_from_tip, tip_from_cable_lengths
+from controller.records.dataset import Dataset, DatasetError, random_split
+from controller.trajectories import SIX_CIRCLE_SAMPLES, six_circle_counts
+from simulator.datasets import CCPlant, record_trajectories, six_circles
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from controller.doctor_checks import COMMANDS
 from controller.rig_config import default_rig_path
+from tdcr.doctor_checks import COMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -119,7 +119,7 @@ def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     assert svc["KillMode"] == "mixed"  # the controller, not its learner, gets the SIGTERM
     assert float(svc["TimeoutStopSec"]) > rig.safety.stop_ramp_s + 5
     # a safety stop and bad input are not restarted, a crash (exit 1) is, like a killed process
-    from controller.run import EXIT_BAD_INPUT, EXIT_CRASH, EXIT_SAFETY_STOP
+    from tdcr.run import EXIT_BAD_INPUT, EXIT_CRASH, EXIT_SAFETY_STOP
 
     assert set(svc["RestartPreventExitStatus"].split()) == {str(EXIT_BAD_INPUT),
                                                            str(EXIT_SAFETY_STOP)}
@@ -130,7 +130,7 @@ def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     assert pre[0] == "+/opt/tdcr-control/deploy/can-up.sh" and pre[1] == argv[argv.index("--rig")
                                                                              + 1]
     # every option the unit passes is one tdcr run knows
-    helptext = subprocess.run([sys.executable, "-m", "controller.run", "--help"], cwd=ROOT,
+    helptext = subprocess.run([sys.executable, "-m", "tdcr.run", "--help"], cwd=ROOT,
                               env=_env(), capture_output=True, text=True, check=True).stdout
     for opt in (a for a in argv if a.startswith("--")):
         assert opt in helptext, opt
@@ -181,7 +181,7 @@ def test_udev_rule_names_ndi_converters_for_dialout():
 
 
 def test_udev_rule_lets_group_tdcr_hold_the_cpu_wakeup_latency():
-    from controller.realtime import CPU_LATENCY_DEVICE
+    from controller.loop.realtime import CPU_LATENCY_DEVICE
 
     [rule] = _udev_rules("99-tdcr-realtime.rules")
     assert rule["KERNEL"] == ("==", Path(CPU_LATENCY_DEVICE).name)
@@ -280,15 +280,15 @@ def test_every_guide_command_is_covered():
 
 def _make_shim(folder: Path) -> None:
     """``tdcr`` on PATH: the package's CLI, with the commands of this issue by module until
-    controller.cli dispatches them."""
+    tdcr.cli dispatches them."""
     shim = folder / "tdcr"
     py = sys.executable
     shim.write_text(
         "#!/usr/bin/env bash\n"
         'case "$1" in\n'
-        f'  doctor) shift; exec "{py}" -m controller.doctor "$@" ;;\n'
-        f'  runs|report) exec "{py}" -m controller.records "$@" ;;\n'
-        f'  *) exec "{py}" -m controller.cli "$@" ;;\n'
+        f'  doctor) shift; exec "{py}" -m tdcr.doctor "$@" ;;\n'
+        f'  runs|report) exec "{py}" -m tdcr.runs "$@" ;;\n'
+        f'  *) exec "{py}" -m tdcr.cli "$@" ;;\n'
         "esac\n")
     shim.chmod(0o755)
 

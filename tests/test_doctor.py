@@ -11,8 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from controller import doctor, doctor_checks
-from controller.doctor_checks import (
+from tdcr import doctor, doctor_checks
+from controller.rig_config import BusConfig, TrackerConfig, default_rig_path
+from firmware_bridge.transport import _socketcan_kernel_support, serve_remote_in_thread
+from simulator.sim_process import SimProcess
+from tdcr.doctor_checks import (
     COMMANDS,
     DEGRADED,
     MISSING,
@@ -27,9 +30,6 @@ from controller.doctor_checks import (
     parse_ip_details,
     tracker_checks,
 )
-from controller.rig_config import BusConfig, TrackerConfig, default_rig_path
-from firmware_bridge.transport import _socketcan_kernel_support, serve_remote_in_thread
-from simulator.sim_process import SimProcess
 
 RIG_PATH = "my_rig.toml"
 
@@ -294,8 +294,8 @@ def test_parse_cpu_list():
 
 
 def test_cpu_latency_check_says_whether_the_pm_qos_request_can_be_held(tmp_path, monkeypatch):
-    from controller import doctor_checks
-    from controller.doctor_checks import cpu_latency_check
+    from tdcr import doctor_checks
+    from tdcr.doctor_checks import cpu_latency_check
 
     c = cpu_latency_check(RIG_PATH, device=str(tmp_path / "absent"))
     assert c.status == DEGRADED and "absent" in c.detail and not c.commands

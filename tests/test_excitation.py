@@ -1,4 +1,4 @@
-"""Persistent excitation (controller.excitation) and the pool's pair lengths in the loop.
+"""Persistent excitation (controller.learning.excitation) and the pool's pair lengths in the loop.
 
 * The path normals of the trajectories are unit vectors across the path.
 * The amplitude follows the model's own miss: zero up to ``above_mm``, then gain x miss, capped;
@@ -21,16 +21,16 @@ import numpy as np
 import pytest
 import torch
 
-from controller.excitation import (
+from controller.learning.excitation import (
     AIM_JUDGED_AFTER,
     AIM_WORKS_BELOW,
     WINDOW,
     Excitation,
     path_normals,
 )
-from controller.loop import ControlLoop
+from controller.loop.control_loop import ControlLoop
+from controller.loop.tip_filter import Registration
 from controller.rig_config import load_rig
-from controller.tip_filter import Registration
 from controller.trajectories import make_trajectory
 
 

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from simulator.experiments import suite
-from simulator.experiments.controller_host import ControllerHost, ControllerHostError
-from simulator.experiments.protocol import SuiteOptions
-from simulator.experiments.sessions import Session, SessionResult, expected_loops, session_env
+from tdcr.experiments import suite
+from tdcr.experiments.controller_host import ControllerHost, ControllerHostError
+from tdcr.experiments.protocol import SuiteOptions
+from tdcr.experiments.sessions import Session, SessionResult, expected_loops, session_env
 
 # one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
 pytestmark = pytest.mark.xdist_group("experiment_controller_host")
@@ -79,7 +79,7 @@ def test_a_changed_source_file_makes_the_host_stale(tmp_path, monkeypatch):
     import time
     import types
 
-    from simulator.experiments.controller_host import _stale_modules
+    from tdcr.experiments.controller_host import _stale_modules
 
     src = tmp_path / "mod.py"
     src.write_text("x = 1\n")
@@ -94,7 +94,7 @@ def test_a_changed_source_file_makes_the_host_stale(tmp_path, monkeypatch):
 
 
 def test_sessions_start_longest_first(tmp_path, monkeypatch):
-    from simulator.experiments import sessions as mod
+    from tdcr.experiments import sessions as mod
 
     started: list[str] = []
     monkeypatch.setattr(mod, "run_session", lambda s, c, out, rig_path=None, host=None: (

@@ -9,17 +9,17 @@ import math
 import numpy as np
 import pytest
 
+from controller.loop.safety import SafetyFilter, Verdict
 from controller.rig_config import RigConfigError, load_rig, overrides_from_assignments
-from controller.safety import SafetyFilter, Verdict
-from simulator.experiments.protocol import (
+from tdcr.experiments.protocol import (
     SuiteOptions,
     free_space_sessions,
     resolve_names,
     transfer_sessions,
 )
-from simulator.experiments.report import goals, render_report
-from simulator.experiments.sessions import Session, SessionResult
-from simulator.experiments.tables import mean_cell, mean_over, session_row
+from tdcr.experiments.report import goals, render_report
+from tdcr.experiments.sessions import Session, SessionResult
+from tdcr.experiments.tables import mean_cell, mean_over, session_row
 
 
 def _loop(i: int, mvdpe: float, before: str, after: str) -> dict:
@@ -93,7 +93,7 @@ def test_true_columns_come_from_the_same_loops_as_the_trackers():
 
 
 def test_report_prints_the_true_figure_beside_the_trackers_or_n_a():
-    from simulator.experiments.report import TRANSFER
+    from tdcr.experiments.report import TRANSFER
 
     assert TRANSFER.index("true_mvdpe_mm") == TRANSFER.index("mvdpe_mm") + 1
     joined = {"mvdpe_mm": 1.25, "true_mvdpe_mm": 1.61, "maxvdpe_mm": 3.0,
@@ -201,7 +201,7 @@ def test_goals_and_report_say_what_was_missed():
 @pytest.mark.slow
 def test_short_free_space_experiment_end_to_end(tmp_path):
     """One short experiment through the real stack: the report, the JSON and the figures."""
-    from simulator.experiments.cli import run_and_report
+    from tdcr.experiments.cli import run_and_report
 
     out = tmp_path / "exp"
     opts = SuiteOptions(repeats=1, max_loops=2, fnn_loops=1, loop_period_s=3.0,
@@ -245,7 +245,7 @@ def test_short_free_space_experiment_end_to_end(tmp_path):
     # by the hidden marker offset (1.2 mm from the nominal along the tip's axis, 0.3-0.5 mm
     # in x-y at the circle's bend), the tracker's noise and, on these 3 s loops, the filter's
     # lag (median 1.27 mm here); a join to the wrong rows would be tens of mm off
-    from controller.run_log import read_run_log
+    from controller.records.run_log import read_run_log
     from simulator.truth_log import read_truth_log, true_tips_for_run_log
 
     log = read_run_log(run_dir / "run_log.csv")
@@ -258,7 +258,7 @@ def test_short_free_space_experiment_end_to_end(tmp_path):
 
 
 def test_session_result_names_a_failed_start(tmp_path):
-    from simulator.experiments.sessions import run_session
+    from tdcr.experiments.sessions import run_session
 
     s = Session("bad", "free-space", "circle", sim_set=("plant.payload_mode=sideways",))
     r = run_session(s, tmp_path / "none.json", tmp_path / "bad")
@@ -267,7 +267,7 @@ def test_session_result_names_a_failed_start(tmp_path):
 
 def test_sessions_of_two_experiments_with_one_key_stay_apart(tmp_path, monkeypatch):
     """constant-load and variable-load both have ``circle-ccminn-r0``: each keeps its own."""
-    from simulator.experiments import sessions as mod
+    from tdcr.experiments import sessions as mod
 
     monkeypatch.setattr(mod, "run_session", lambda s, c, out, rig_path=None, host=None:
                         SessionResult(s, out, summary={"condition": s.condition}))

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.feedback import FeedbackCorrector, FeedbackError
+from controller.loop.feedback import FeedbackCorrector, FeedbackError
 from controller.rig_config import FeedbackConfig
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 

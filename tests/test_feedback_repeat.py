@@ -15,8 +15,8 @@ import math
 import numpy as np
 import pytest
 
-from controller.feedback import FeedbackCorrector, FeedbackError
-from controller.repeat_memory import RepeatMemory, RepeatMemoryError
+from controller.loop.feedback import FeedbackCorrector, FeedbackError
+from controller.loop.repeat_memory import RepeatMemory, RepeatMemoryError
 from controller.rig_config import FeedbackConfig
 from tests.test_feedback import DT, RATE_HZ, ConstantJacobian, J, S
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes

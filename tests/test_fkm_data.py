@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from calibration.fkm_data import fit_fkm_from_run_log, fkm_pairs_from_run_log
 from controller.kinematics import cable_lengths_from_angles, forward_tip
 from controller.models.fkm import mean_errors
-from controller.models.fkm_data import fit_fkm_from_run_log, fkm_pairs_from_run_log
-from controller.run_log import RunLog, TickRecord
+from controller.records.run_log import RunLog, TickRecord
 
 S, D = 200.0, 8.0
 ZERO = np.array([0.3, -0.2, 0.1, 0.4])  # a calibration's straight pose on the drives' scale
@@ -67,8 +67,8 @@ def test_bad_input_is_refused(tmp_path):
 
 
 def test_cli_fits_from_a_dataset_and_saves_a_loadable_file(rig, tmp_path, capsys):
-    from calibration.datasets import cc_pretraining_set
-    from controller.models.fkm_data import main
+    from calibration.fkm_data import main
+    from calibration.train import cc_pretraining_set
     from controller.models.fkm_file import load_fkm
 
     ds_path = cc_pretraining_set(rig, n=120).save(tmp_path / "dataset.npz")

@@ -11,7 +11,7 @@ from controller.kinematics import cable_lengths_from_angles
 from controller.models import make_inverse_model
 from controller.models.fkm import MLPForward
 from controller.models.fkm_file import FKM_ARCHITECTURE, FkmFileError, load_fkm, save_fkm
-from controller.weights import WeightsError, model_from_file, read_weights, save_weights
+from controller.models.weights import WeightsError, model_from_file, read_weights, save_weights
 from tests._fkm import cc_fitted_mlp
 
 S, D = 200.0, 8.0

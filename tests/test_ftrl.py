@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.ftrl import FtrlParams, FtrlProximal
+from controller.learning.ftrl import FtrlParams, FtrlProximal
 
 pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
 

@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from benchmarks.learner import ALPHA, distorted_cc_pool, pretrained_weights
-from controller.ftrl import FtrlParams
-from controller.learner import LearnerHandle, LearnerOptions
+from controller.learning.ftrl import FtrlParams
+from controller.learning.learner import LearnerHandle, LearnerOptions
+from controller.learning.online_training import TrainerSpec, antagonist_targets, mape
 from controller.models import make_inverse_model
-from controller.online_training import TrainerSpec, antagonist_targets, mape
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float = 30.0, what: str = "condition") -> None:

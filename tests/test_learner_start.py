@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from benchmarks.learner import ALPHA, distorted_cc_pool, pretrained_weights
-from controller.ftrl import FtrlParams
-from controller.learner import PROCESS_NAME, LearnerHandle, LearnerOptions
-from controller.online_training import TrainerSpec
+from controller.learning.ftrl import FtrlParams
+from controller.learning.learner import PROCESS_NAME, LearnerHandle, LearnerOptions
+from controller.learning.online_training import TrainerSpec
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from benchmarks.learning_floor import session_floor
+from controller.learning.online_training import antagonist_targets, pulled_errors_mm
 from controller.models import make_inverse_model
 from controller.models.ccminn import set_cc_identity
-from controller.online_training import antagonist_targets, pulled_errors_mm
-from controller.run_log import COLUMNS
-from controller.weights import save_weights
+from controller.models.weights import save_weights
+from controller.records.run_log import COLUMNS
 
 pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from benchmarks import loop as bench
-from controller.latency_histogram import LatencyHistogram
+from controller.loop.latency_histogram import LatencyHistogram
 
 FIGURE_KEYS = {"lateness_us_p50", "lateness_us_p99", "lateness_us_max", "overruns"}
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import realtime
-from controller.clock import LockstepClock, RealClock
-from controller.latency_histogram import LatencyHistogram
-from controller.loop_timing import CyclicTimer, GcPause, realtime_setup
+from controller.loop import realtime
+from controller.loop.clock import LockstepClock, RealClock
+from controller.loop.latency_histogram import LatencyHistogram
+from controller.loop.timing import CyclicTimer, GcPause, realtime_setup
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 0.004  # 250 Hz
@@ -184,8 +184,8 @@ def test_prewarm_is_never_called_on_a_lockstep_clock_and_is_checked():
 
 
 def _traced_growth(run_ticks, warm: int, n: int) -> tuple[int, int]:
-    files = {str(ROOT / "controller" / f) for f in
-             ("loop_timing.py", "clock.py", "latency_histogram.py", "realtime.py")}
+    files = {str(ROOT / "controller" / "loop" / f) for f in
+             ("timing.py", "clock.py", "latency_histogram.py", "realtime.py")}
     filters = [tracemalloc.Filter(True, f) for f in files]
     run_ticks(warm)
     gc.collect()
@@ -288,7 +288,7 @@ _CHILD = """
 import json, logging, os, sys
 sys.path.insert(0, {root!r})
 logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(message)s")
-from controller.loop_timing import realtime_setup
+from controller.loop.timing import realtime_setup
 r = realtime_setup(cpu=0, priority=10)
 r = r.as_dict()
 r["policy_is_fifo"] = os.sched_getscheduler(0) == os.SCHED_FIFO
@@ -345,7 +345,7 @@ def test_realtime_setup_failures_are_warnings(monkeypatch, caplog):
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(realtime.ctypes, "CDLL", NoLibc)
     monkeypatch.setattr(os, "sched_setaffinity", einval)
-    with caplog.at_level("WARNING", logger="controller.realtime"):
+    with caplog.at_level("WARNING", logger="controller.loop.realtime"):
         r = realtime_setup(cpu=0, priority=50)
     assert not r.sched_fifo and not r.memory_locked and r.cpus is None and not r.complete
     assert len(r.problems) == 3 and len(caplog.records) == 3

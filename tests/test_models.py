@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from calibration.datasets import cc_pretraining_set
-from calibration.train import TrainConfig, evaluate, mape, pretrain_cc, train
+from calibration.train import TrainConfig, cc_pretraining_set, evaluate, mape, pretrain_cc, train
 from controller.kinematics import cable_lengths_from_tip, cc_factor
 from controller.models import (
     CCMINN,

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.monitor import Mode, MonitorError, QualityMonitor, next_mode
+from controller.learning.monitor import Mode, MonitorError, QualityMonitor, next_mode
 from controller.trajectories import circle
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from benchmarks.learner import ALPHA, distorted_cc_pool, pretrained_weights
-from controller.ccminn_grad import CCMINNGrad
-from controller.ftrl import FtrlParams
+from controller.learning.ccminn_grad import CCMINNGrad
+from controller.learning.ftrl import FtrlParams
+from controller.learning.online_training import Trainer, TrainerSpec, mape, validate_candidate
 from controller.models import make_inverse_model
-from controller.online_training import Trainer, TrainerSpec, mape, validate_candidate
 
 pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
 

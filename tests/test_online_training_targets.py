@@ -1,5 +1,6 @@
-"""Released-tendon targets of the online update (controller.online_training.antagonist_targets)
-and the replica of online learning on the plant that measures what they do."""
+"""Released-tendon targets of the online update
+(controller.learning.online_training.antagonist_targets) and the replica of online learning on the
+plant that measures what they do."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ import torch
 from benchmarks.online_replica import loops_to, run_replica
 from calibration.train import TrainConfig, pretrain_cc
 from controller.kinematics import cable_lengths_from_tip
+from controller.learning.online_training import Trainer, TrainerSpec, antagonist_targets, mape
 from controller.models import make_inverse_model
-from controller.online_training import Trainer, TrainerSpec, antagonist_targets, mape
 from controller.rig_config import RigConfigError, load_rig
 
 pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py

@@ -80,7 +80,7 @@ def test_run_calibrates_then_learns_in_real_time(tmp_path):
     out = tmp_path / "run"
     with SimProcess("--rig", str(rig_path)) as sp:
         proc = subprocess.run(
-            [sys.executable, "-m", "controller.cli", "run", "--rig", str(rig_path),
+            [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path),
              "--calibrate", "--trajectory", "circle", "--loops", "2", "--loop-period-s", "4",
              "--bus", sp.bus, "--tracker-port", sp.pty, "--quiet", "--out", str(out)],
             cwd=tmp_path, env=child_env(), capture_output=True, text=True, timeout=240)

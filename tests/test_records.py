@@ -10,11 +10,12 @@ import math
 import numpy as np
 import pytest
 
-from controller.atomic_io import atomic_write_json
+from controller.learning.monitor import LoopRecord
 from controller.metrics import trajectory_metrics
 from controller.modes import Mode
-from controller.monitor import LoopRecord
-from controller.records import (
+from controller.records.atomic_io import atomic_write_json
+from controller.records.run_log import RunLog, TickRecord
+from tdcr.runs import (
     RUN_DIR_RE,
     RecordsError,
     list_runs,
@@ -27,7 +28,6 @@ from controller.records import (
     runs_main,
     write_report,
 )
-from controller.run_log import RunLog, TickRecord
 
 LOOPS = 3
 ERR_MM = (3.0, 1.5, 0.5)  # radial error of the measured tip per loop
@@ -35,10 +35,10 @@ ERR_MM = (3.0, 1.5, 0.5)  # radial error of the measured tip per loop
 
 def _make_run(root, rig, name: str, loops: int = LOOPS) -> dict:
     """A run folder as tdcr run leaves it: run_log.csv and summary.json."""
-    from controller.loop import RunResult
-    from controller.run import RunOptions, _summary
-    from controller.safety import Stop, StopReason
+    from controller.loop.control_loop import RunResult
+    from controller.loop.safety import Stop, StopReason
     from controller.trajectories import make_trajectory
+    from tdcr.run import RunOptions, _summary
 
     out = root / name
     out.mkdir(parents=True)

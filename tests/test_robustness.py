@@ -29,8 +29,8 @@ from benchmarks.robustness import (
     write_rigs,
 )
 from controller.rig_config import PlantParams, load_rig
-from simulator.experiments.sessions import SessionResult
 from simulator.plant import Plant
+from tdcr.experiments.sessions import SessionResult
 
 RANGE = {r.key: r for r in RANGES}
 
@@ -266,7 +266,7 @@ def test_a_failed_commands_reason_is_its_last_lines_not_its_command(tmp_path):
     from benchmarks.robustness import _tail
 
     log = tmp_path / "calibrate.log"
-    log.write_text("python -m controller.cli calibrate --rig x\nINFO registration\n\n"
+    log.write_text("python -m tdcr.cli calibrate --rig x\nINFO registration\n\n"
                    "tdcr calibrate: failed: RegistrationError: residual 1.3 mm\n")
     assert _tail(log) == ("INFO registration | tdcr calibrate: failed: RegistrationError: "
                           "residual 1.3 mm")

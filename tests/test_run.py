@@ -17,9 +17,9 @@ import pytest
 from _sim import start_run
 
 from calibration.result import CalibrationResult
-from controller.learner import PROCESS_NAME
+from controller.learning.learner import PROCESS_NAME
+from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
-from controller.run_log import read_run_log
 from controller.trajectories import make_trajectory
 from simulator.sim_process import SimProcess, rig_on_sim
 
@@ -244,11 +244,11 @@ def test_non_finite_model_output_holds_then_stops(calibration_file, tmp_path):
     """The loop in this process against the simulator; the model turns to NaN after 2 s."""
     import torch
 
-    from controller.loop import ControlLoop
-    from controller.run import prepare_model
-    from controller.run_log import RunLog
-    from controller.tip_filter import Registration
+    from controller.loop.control_loop import ControlLoop
+    from controller.loop.tip_filter import Registration
+    from controller.records.run_log import RunLog
     from controller.trajectories import make_trajectory
+    from tdcr.run import prepare_model
 
     rig = load_rig()
     _, scripted, weights, _ = prepare_model(rig, None)

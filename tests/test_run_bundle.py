@@ -18,12 +18,12 @@ import pytest
 from _sim import child_env, start_run
 
 from calibration.bundle import load_bundle
-from controller.records import RUN_DIR_RE
+from controller.models.weights import model_from_file
+from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
-from controller.run_log import read_run_log
-from controller.weights import model_from_file
 from firmware_bridge.can_log import can_log_counts
 from simulator.sim_process import SimProcess
+from tdcr.runs import RUN_DIR_RE
 
 # one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
 pytestmark = pytest.mark.xdist_group("run_bundle")
@@ -51,7 +51,7 @@ def bundle_run(sim_bundle) -> dict:
 
 
 def _tdcr(cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "controller.cli", *args], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "tdcr.cli", *args], cwd=cwd,
                           env=child_env(), capture_output=True, text=True, timeout=120)
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from controller.rig_config import default_rig_path
-from controller.run import EXIT_CODES, main
+from tdcr.run import EXIT_CODES, main
 
 
 def test_exit_codes_are_documented_in_the_help(capsys):
@@ -53,7 +53,7 @@ def test_a_bad_trajectory_size_is_bad_input(tmp_path, capsys):
 
 
 def test_trajectory_size_parses_to_mm():
-    from controller.run import parse_trajectory_size
+    from tdcr.run import parse_trajectory_size
 
     assert parse_trajectory_size(["diameter_mm=90", " width_mm = 12.5"]) == {
         "diameter_mm": 90.0, "width_mm": 12.5}

@@ -9,8 +9,8 @@ import textwrap
 import numpy as np
 import pytest
 
-from controller.monitor import Mode
-from controller.run_log import COLUMNS, RunLog, RunLogError, TickRecord, read_run_log
+from controller.learning.monitor import Mode
+from controller.records.run_log import COLUMNS, RunLog, RunLogError, TickRecord, read_run_log
 from tests.conftest import ROOT
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 
@@ -60,7 +60,7 @@ def test_crash_leaves_file_readable_up_to_last_flush(tmp_path):
         import os, sys, time
         import numpy as np
         sys.path.insert(0, {str(ROOT)!r})
-        from controller.run_log import RunLog
+        from controller.records.run_log import RunLog
         log = RunLog({str(path)!r}, write_interval_s=0.05, fsync_interval_s=0.1)
         row = np.zeros({len(COLUMNS)})
         for k in range(200):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.run_log import COLUMNS, read_run_log
+from controller.records.run_log import COLUMNS, read_run_log
 
 
 def test_a_log_without_correction_columns_still_reads(tmp_path):

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.safety import (
+from controller.loop.safety import (
     MAX_HOLD_TICKS,
     STOP_ACTIONS,
     SafetyError,

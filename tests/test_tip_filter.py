@@ -11,7 +11,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.spatial.transform import Rotation
 
-from controller.tip_filter import (
+from controller.loop.tip_filter import (
     REINIT_AFTER_REJECTS,
     FuseResult,
     Registration,

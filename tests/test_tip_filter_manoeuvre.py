@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.tip_filter import (
+from controller.loop.tip_filter import (
     REINIT_AFTER_REJECTS,
     FuseResult,
     TipFilter,

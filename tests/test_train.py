@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from calibration.datasets import CCPlant, record_trajectories
 from calibration.train import TrainConfig, main
 from controller.models import CCMINN
-from controller.weights import load_weights
+from controller.models.weights import load_weights
+from simulator.datasets import CCPlant, record_trajectories
 
 
 @pytest.mark.learned
@@ -44,8 +44,7 @@ def test_schedule_is_warm_then_cosine():
 
 @pytest.mark.learned
 def test_fine_sampling_resolves_early_epochs_without_changing_training(rig):
-    from calibration.datasets import cc_pretraining_set
-    from calibration.train import train
+    from calibration.train import cc_pretraining_set, train
 
     data = cc_pretraining_set(rig, n=100, seed=1)
     cfg = TrainConfig(epochs=3, batch_size=10, lr=3e-3, seed=0)

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from controller.weight_share import (
+from controller.learning.weight_share import (
     HEADER_BYTES,
     SharedVector,
     adoption_cost_us,

@@ -11,7 +11,7 @@ import torch
 from safetensors.numpy import save_file
 
 from controller.models import CCMINN, FNN, script_and_warm
-from controller.weights import (
+from controller.models.weights import (
     FORMAT_VERSION,
     WeightsError,
     checksum,

@@ -1,13 +1,13 @@
 """A fitted :class:`~controller.models.fkm.MLPForward` on disk: a safetensors weights file.
 
-The file is a ``tdcr-weights`` file (``controller.weights``: one float32 tensor ``flat``,
+The file is a ``tdcr-weights`` file (``controller.models.weights``: one float32 tensor ``flat``,
 metadata with format, version, layout, geometry s and D, sha256 checksum; written atomically,
 never a pickle) whose architecture is :data:`FKM_ARCHITECTURE`. ``flat`` holds, in the order of
 the ``layout`` metadata, the three linear layers (weight, bias) and the two scalers (the input
 scaler on delta = l - s, the output scaler on the tip, mm). The inverse-model loader refuses
 it (unknown architecture), and :func:`load_fkm` refuses anything but it: another architecture,
 a layout that is not a 4 -> h -> h -> 3 MLP, other geometry, or a file that fails the checks of
-:func:`controller.weights.read_weights` (unreadable, corrupt, wrong checksum).
+:func:`controller.models.weights.read_weights` (unreadable, corrupt, wrong checksum).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from controller.models.fkm import MLPForward, _Scaler
-from controller.weights import GEOMETRY_RTOL, WeightsError, read_weights, save_weights
+from controller.models.weights import GEOMETRY_RTOL, WeightsError, read_weights, save_weights
 
 __all__ = ["FKM_ARCHITECTURE", "FkmFileError", "fkm_layout", "load_fkm", "save_fkm"]
 

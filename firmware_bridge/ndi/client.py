@@ -17,7 +17,7 @@ import select
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import serial
 
@@ -46,17 +46,36 @@ from firmware_bridge.ndi.protocol import (
     parse_phsr,
 )
 
-if TYPE_CHECKING:
-    from controller.rig_config import RigConfig
-
-__all__ = ["LOCKSTEP_REPLY_WAIT_S", "ClientStats", "NdiClient", "TrackingSample",
-           "connect_from_rig"]
+__all__ = [
+    "LOCKSTEP_REPLY_WAIT_S",
+    "ClientStats",
+    "NdiClient",
+    "RigWithTracker",
+    "TrackerSettings",
+    "TrackingSample",
+    "connect_from_rig",
+]
 
 TRACKING_OPTION = OPT_TRANSFORMS | OPT_ALL_HANDLES
 #: lockstep: longest wall-clock wait for a tracking reply before the next SYNC (s). Generous:
 #: on a loaded machine the emulator may be descheduled for tens of ms, and a reply taken a tick
 #: late makes a lockstep run differ from the last.
 LOCKSTEP_REPLY_WAIT_S = 1.0
+
+
+class TrackerSettings(Protocol):
+    """The tracker's settings :func:`connect_from_rig` reads (the rig file's ``[tracker]``)."""
+
+    port: str
+    baud: int
+    tool_rom: str
+
+
+class RigWithTracker(Protocol):
+    """A rig configuration with a ``tracker`` section (``controller.rig_config.RigConfig``)."""
+
+    @property
+    def tracker(self) -> TrackerSettings: ...
 
 
 @dataclass
@@ -419,7 +438,7 @@ class NdiClient:
                 raise err
 
 
-def connect_from_rig(rig: RigConfig, port: str | None = None, timeout_s: float = 1.0
+def connect_from_rig(rig: RigWithTracker, port: str | None = None, timeout_s: float = 1.0
                      ) -> tuple[NdiClient, int]:
     """Open ``rig.tracker.port`` (or ``port``), connect at ``rig.tracker.baud``, load the tool
     ROM (``rig.tracker.tool_rom``, or the placeholder when empty) and start tracking.

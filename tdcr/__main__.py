@@ -1,0 +1,7 @@
+"""``python -m tdcr``: the ``tdcr`` command."""
+
+import sys
+
+from tdcr.cli import main
+
+sys.exit(main())
