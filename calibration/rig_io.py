@@ -33,6 +33,7 @@ __all__ = [
     "DEFAULT_MOVE_SPEED_MM_S",
     "RigIO",
     "RigIOError",
+    "StopRequested",
     "TrackerFrameData",
 ]
 
@@ -45,6 +46,10 @@ TPDO_WAIT_S = 0.5  # lockstep: longest wait for the TPDOs of one SYNC
 
 
 T = TypeVar("T")
+
+
+class StopRequested(RuntimeError):
+    """A person asked the run to stop (a signal) while calibration was moving the robot."""
 
 
 class RigIOError(RuntimeError):
@@ -73,8 +78,11 @@ class RigIO:
 
     def __init__(self, drives: Any, tracker: Any | None, rig: Any, *, lockstep: bool,
                  handle: int | None = None, reply_mode: str | None = None,
-                 min_tick_wall_s: float | None = None) -> None:
+                 min_tick_wall_s: float | None = None,
+                 stop_requested: Callable[[], str] | None = None) -> None:
         self.drives = drives
+        # asked before every tick: a non-empty answer (why) ends the routine with StopRequested
+        self.stop_requested = stop_requested
         self.tracker = tracker
         self.rig = rig
         self.lockstep = bool(lockstep)
@@ -112,7 +120,12 @@ class RigIO:
     # ------------------------------------------------------------------ one cycle
 
     def tick(self, targets_mm: Sequence[float] | np.ndarray | None = None) -> None:
-        """One cycle: send ``targets_mm`` (4,) mm (None: hold), read drives and tracker."""
+        """One cycle: send ``targets_mm`` (4,) mm (None: hold), read drives and tracker.
+        Raises StopRequested when ``stop_requested`` says so (nothing is sent then)."""
+        if self.stop_requested is not None:
+            why = self.stop_requested()
+            if why:
+                raise StopRequested(why)
         if targets_mm is not None:
             t = self._checked(targets_mm)
             self.targets_mm[:] = t

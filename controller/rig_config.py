@@ -236,6 +236,12 @@ class LearningConfig:
                               "is trained towards: antagonist (2 s - its pulled partner's "
                               "length) | encoder (as measured)",
                               choices=("antagonist", "encoder"))
+    learner_hung_s: float = _f(10.0, 1.0, 600.0, "a learner whose loop has not gone round for "
+                               "this long (an update takes 0.1-1 s) counts as hung: it is "
+                               "killed and restarted (controller.learning.supervisor)")
+    max_learner_restarts: int = _f(3, 0, 100, "restarts of a dead or hung learner in one run; "
+                                   "after them learning is switched off and the run goes on "
+                                   "in application mode")
 
 
 @dataclass(frozen=True)

@@ -185,10 +185,15 @@ class TrackerState:
     """
 
     def __init__(self, source: FrameSource, clock: Callable[[], float],
-                 freeze_tag: str = DEFAULT_FREEZE_TAG) -> None:
+                 freeze_tag: str = DEFAULT_FREEZE_TAG,
+                 second_tool_mm: tuple[float, float, float] | None = None) -> None:
         self.source = source
         self.clock = clock
         self.freeze_tag = freeze_tag
+        #: a second tool in view (a tracked pointer on the bench, at this position in frame T):
+        #: a wired port on the first handle, enabled since power-up, reported before the tool a
+        #: client loads (whose handle comes after it)
+        self.second_tool_mm = second_tool_mm
         self.baud = 9600
         self.resets = 0
         self.reset()
@@ -199,8 +204,17 @@ class TrackerState:
         self.baud = 9600
         self.initialized = False
         self.tracking = False
-        self.ports: dict[int, _Port] = {}
+        self.ports: dict[int, _Port] = self._initial_ports()
         self.resets += 1
+
+    def _initial_ports(self) -> dict[int, _Port]:
+        """The ports after power-up or INIT: none, or the second tool's (kept through INIT, as
+        a wired tool is; a client's ROM then gets the next handle)."""
+        if self.second_tool_mm is None:
+            return {}
+        rom = bytearray(ROM_MAX_BYTES)
+        rom[:8] = b"POINTER1"
+        return {FIRST_HANDLE: _Port(FIRST_HANDLE, rom, 8, initialized=True, enabled=True)}
 
     # --- dispatch -------------------------------------------------------------------------
 
@@ -231,7 +245,7 @@ class TrackerState:
     def _cmd_init(self, args: str) -> bytes:
         self.initialized = True
         self.tracking = False
-        self.ports = {}  # INIT starts over: tools are loaded again after it
+        self.ports = self._initial_ports()  # INIT starts over: tools are loaded again after it
         return encode_text_reply("OKAY")
 
     def _cmd_reset(self, args: str) -> bytes:
@@ -415,6 +429,8 @@ class TrackerState:
             q = [float(v) for v in frame.quaternion]
             p = [float(v) for v in frame.position_mm]
             err = float(frame.error_mm)
+            if self.second_tool_mm is not None and port.handle == FIRST_HANDLE:
+                q, p = [1.0, 0.0, 0.0, 0.0], [float(v) for v in self.second_tool_mm]
             if not all(math.isfinite(v) for v in (*q, *p, err)):  # no pose: report it missing
                 handles.append(HandleState(port.handle, HandleStatus.MISSING,
                                            port_status=status_bits,
@@ -450,7 +466,8 @@ class NdiEmulator:
     def __init__(self, source: FrameSource | None = None, *,
                  clock: Callable[[], float] | None = None, freeze_tag: str = DEFAULT_FREEZE_TAG,
                  break_quiet_s: float = 0.15, line_rate: bool = False,
-                 corrupt_every: int = 0, truncate_every: int = 0) -> None:
+                 corrupt_every: int = 0, truncate_every: int = 0,
+                 second_tool_mm: tuple[float, float, float] | None = None) -> None:
         if break_quiet_s <= 0:
             raise ValueError(f"break_quiet_s must be > 0, got {break_quiet_s}")
         if corrupt_every < 0 or truncate_every < 0:
@@ -458,7 +475,8 @@ class NdiEmulator:
                              f"({truncate_every}) must be >= 0 (0: never)")
         t0 = time.monotonic()
         self.state = TrackerState(source or CircleSource(),
-                                  clock or (lambda: time.monotonic() - t0), freeze_tag)
+                                  clock or (lambda: time.monotonic() - t0), freeze_tag,
+                                  second_tool_mm)
         self.break_quiet_s = break_quiet_s
         self.line_rate = line_rate
         self.corrupt_every = corrupt_every

@@ -79,7 +79,9 @@ class FaultInjector:
 
     ``hide SECONDS`` (marker occluded), ``corrupt N`` (the next N tracking replies damaged),
     ``fault NODE CODE`` (drive NODE enters FAULT with EMCY CODE, hex), ``mute NODE`` (drive NODE
-    stops its heartbeat). Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on stdout.
+    stops its heartbeat), ``unplug`` (the tracker's serial line goes away, as when its USB cable
+    is pulled: the pty is closed). Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on
+    stdout.
     """
 
     def __init__(self, sim: SimulatedRig, group: Epos4EmulatorGroup, frames: _LockedFrames,
@@ -107,6 +109,8 @@ class FaultInjector:
                 self.group[int(words[1])].inject_fault(int(words[2], 16))
             elif cmd == "mute":
                 self.group[int(words[1])].heartbeat_muted = True
+            elif cmd == "unplug":
+                self.ndi.close()
             else:
                 raise ValueError(f"unknown command {cmd!r}")
         except (IndexError, ValueError, KeyError) as exc:
@@ -216,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="port of the served remote bus (default: any free port)")
     p.add_argument("--lockstep", action="store_true", help="advance time by one cycle per SYNC")
     p.add_argument("--pty-link", help="also make this symlink to the tracker's pty")
+    p.add_argument("--second-tool", action="store_true",
+                   help="a second tool in view: a tracked pointer on the bench, 150 mm beside "
+                        "the robot's base, on the tracker's first port handle")
     p.add_argument("--truth-log", type=Path, metavar="PATH",
                    help="write what only the simulator knows (true tip, marker, tensions, "
                         "encoder counts) per SYNC to this new CSV file (simulator.truth_log)")
@@ -255,7 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     bridge = SimBridge(rig, sim, group, args.lockstep, truth)
     group.on_sync = bridge.on_sync
     frames = _LockedFrames(sim, group.lock)
-    ndi = NdiEmulator(frames, clock=lambda: sim.t_s)
+    pointer = None
+    if args.second_tool:
+        b = rig.plant.tracker.base_in_tracker_mm
+        pointer = (b[0] + 150.0, b[1] + 80.0, b[2])
+    ndi = NdiEmulator(frames, clock=lambda: sim.t_s, second_tool_mm=pointer)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:

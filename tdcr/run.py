@@ -20,9 +20,10 @@ received, ``candump -L`` format: :mod:`firmware_bridge.can_log`), ``summary.json
 ``calibration.json`` (when made now), ``weights_final.safetensors``; ``tdcr runs`` lists them,
 ``tdcr report`` reports one.
 
-Exit status (:data:`EXIT_CODES`): 0 the run completed or was stopped by SIGINT / SIGTERM; 3 a
-safety stop (its reason on stderr and in summary.json); 2 bad input (rig file, arguments,
-bundle, calibration, weights, bus address); 1 a crash (an unexpected error, traceback on stderr).
+Exit status (:data:`EXIT_CODES`): 0 the run completed; 4 stopped by SIGINT / SIGTERM; 3 a safety
+stop (its reason on stderr and in summary.json); 2 bad input (rig file, arguments, bundle,
+calibration, weights, bus address); 1 a crash (an unexpected error: the robot is stopped the same
+way, the traceback is on stderr). Every one of them ends through the same stop path (``run``).
 """
 
 from __future__ import annotations
@@ -45,14 +46,15 @@ from calibration.calibrate import zero_and_register
 from calibration.latency import with_measured_latency
 from calibration.preflight import run_preflight
 from calibration.result import CalibrationError, CalibrationResult
-from calibration.rig_io import RigIO
+from calibration.rig_io import RigIO, StopRequested
 from calibration.train import pretrain_de_novo
 from controller.learning.learner import LearnerHandle, LearnerOptions
 from controller.learning.online_training import TrainerSpec
-from controller.loop.control_loop import ControlLoop
+from controller.learning.supervisor import LearnerSupervisor
+from controller.loop.control_loop import ControlLoop, RunResult
 from controller.loop.feedback import FeedbackCorrector
 from controller.loop.realtime import helper_priority, prepare_process
-from controller.loop.safety import StopReason
+from controller.loop.safety import Stop, StopReason
 from controller.loop.timing import GcPause, realtime_setup
 from controller.loop.tip_filter import Registration
 from controller.models import script_and_warm
@@ -74,22 +76,41 @@ from firmware_bridge.transport import (
 )
 from tdcr.runs import run_dir_name
 
-__all__ = ["EXIT_CODES", "RunInputError", "RunOptions", "main", "parse_trajectory_size",
-           "prepare_model", "run"]
+__all__ = ["EXIT_CODES", "RunInputError", "RunOptions", "StopRequests", "exit_code", "main",
+           "parse_trajectory_size", "prepare_model", "run"]
 
 log = logging.getLogger("tdcr.run")
 
-USER_STOPS = (StopReason.RUN_COMPLETE, StopReason.SIGINT, StopReason.SIGTERM)
-EXIT_OK, EXIT_CRASH, EXIT_BAD_INPUT, EXIT_SAFETY_STOP = 0, 1, 2, 3
-EXIT_CODES = {EXIT_OK: "run complete, or stopped by SIGINT / SIGTERM",
-              EXIT_CRASH: "crash: an unexpected error (traceback on stderr)",
+OPERATOR_STOPS = (StopReason.SIGINT, StopReason.SIGTERM)
+EXIT_OK, EXIT_CRASH, EXIT_BAD_INPUT, EXIT_SAFETY_STOP, EXIT_OPERATOR_STOP = 0, 1, 2, 3, 4
+EXIT_CODES = {EXIT_OK: "run complete",
+              EXIT_CRASH: "crash: an unexpected error, stopped safely (summary.json and the "
+                          "traceback on stderr say where)",
               EXIT_BAD_INPUT: "bad input: rig file, arguments, bundle, calibration, weights, bus",
               EXIT_SAFETY_STOP: "safety stop (drive fault, lost link, tracker lost, model "
-                                "output...): its reason on stderr and in summary.json"}
+                                "output...): its reason on stderr and in summary.json",
+              EXIT_OPERATOR_STOP: "stopped by a person: SIGINT (Ctrl-C) or SIGTERM (systemctl "
+                                  "stop)"}
+
+
+def exit_code(reason: StopReason) -> int:
+    """The exit status of a run that stopped for ``reason`` (:data:`EXIT_CODES`)."""
+    if reason is StopReason.RUN_COMPLETE:
+        return EXIT_OK
+    if reason in OPERATOR_STOPS:
+        return EXIT_OPERATOR_STOP
+    if reason is StopReason.CRASH:
+        return EXIT_CRASH
+    return EXIT_SAFETY_STOP
 
 
 class RunInputError(ValueError):
     """The options of a run contradict each other (the message says which)."""
+
+
+#: bad input: found before anything moves, reported with exit status 2 (after the summary)
+INPUT_ERRORS = (BundleError, CalibrationError, WeightsError, TrajectoryError, RunInputError,
+                BadBusUrl, NonLocalRemoteRefused)
 
 
 @dataclass
@@ -143,70 +164,160 @@ def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0,
     return model, scripted, model.flat.detach().numpy(), source
 
 
-def run(opts: RunOptions) -> dict[str, Any]:
-    """Run the controller; returns the summary (also written to ``out/summary.json``)."""
+class StopRequests:
+    """SIGINT / SIGTERM from the start of a run to its end: the first signal names the stop.
 
+    Before the loop runs, a request ends bring-up or calibration at their next tick
+    (``RigIO(stop_requested=...)``, :meth:`check` between the phases); once the loop runs it is
+    handed to ``ControlLoop.request_stop``. Installed from the main thread only (signals are
+    delivered there); elsewhere requests come from :meth:`request` alone.
+    """
+
+    def __init__(self) -> None:
+        self.stop: Stop | None = None
+        self._loop: ControlLoop | None = None
+        self._lock = threading.Lock()
+        self._old: dict[int, Any] = {}
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT,
+                                                                        signal.SIGTERM)}
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        reason = StopReason.SIGINT if signum == signal.SIGINT else StopReason.SIGTERM
+        self.request(reason, f"signal {signal.Signals(signum).name}")
+
+    def request(self, reason: StopReason, detail: str = "") -> None:
+        with self._lock:
+            if self.stop is None:
+                self.stop = Stop.of(reason, detail)
+            loop = self._loop
+        if loop is not None:
+            loop.request_stop(reason, detail)
+
+    def attach(self, loop: ControlLoop) -> None:
+        """From now on requests go to ``loop`` (one made before is handed over now)."""
+        with self._lock:
+            self._loop = loop
+            stop = self.stop
+        if stop is not None:
+            loop.request_stop(stop.reason, stop.detail)
+
+    def why(self) -> str:
+        """The stop requested so far ("" when none): RigIO's ``stop_requested``."""
+        return str(self.stop) if self.stop is not None else ""
+
+    def check(self) -> None:
+        """Raise StopRequested when a stop was requested (between the phases of a run)."""
+        if self.stop is not None:
+            raise StopRequested(str(self.stop))
+
+
+def run(opts: RunOptions) -> dict[str, Any]:
+    """Run the controller; returns the summary (also written to ``out/summary.json``).
+
+    Every way the run ends goes through one path: the loop's own stop (ramp or quick stop,
+    disable) when it ran; else the drives quick-stopped and disabled as soon as a signal or an
+    error ends bring-up or calibration; then the tracker, the bus, the CAN log and the learner
+    closed, and ``summary.json`` written with the stop's reason (an exception's type and text
+    included). Bad input found before anything moved is raised after the summary."""
+    requests = StopRequests()
+    requests.install()
+    try:
+        return _run(opts, requests)
+    finally:
+        requests.restore()
+
+
+def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     rig = opts.rig
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
     started_at = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    if rig.source and Path(rig.source).is_file():  # the configuration this run used
-
-        atomic_write_bytes(out / "rig.toml", Path(rig.source).read_bytes())
-    if opts.rig_overrides:
-        atomic_write_json(out / "rig_overrides.json", opts.rig_overrides)
-    given = [n for n, v in (("--bundle", opts.bundle), ("--calibration", opts.calibration),
-                            ("--calibrate", opts.calibrate)) if v]
-    if len(given) != 1:
-        raise RunInputError("give one of --bundle DIR or --calibration FILE (from tdcr calibrate) "
-                         f"or --calibrate, not {' and '.join(given) or 'none'}")
-    calib = CalibrationResult.load(opts.calibration, rig) if opts.calibration else None
-    weights_path = opts.weights
-    if opts.bundle is not None:
-
-        bundle = load_bundle(opts.bundle, rig)
-        calib = bundle.calibration
-        if weights_path is None:
-            weights_path = bundle.weights_path
-        log.info("bundle %s", bundle.path)
-    size: dict[str, float] = dict(opts.trajectory_size)
-    if opts.loop_period_s is not None:
-        size["loop_period_s"] = opts.loop_period_s
-    traj = make_trajectory(opts.trajectory, **size)
-
-    corrector = _prepare_corrector(opts)
-    model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed, opts.model)
-    log.info("model: %s", source)
-    learner = None
-    if opts.learning:
-        spec = TrainerSpec.from_rig(rig, model_name=type(model).__name__.lower(),
-                                    path_xy=tuple((float(x), float(y)) for x, y in traj.points))
-        learner = LearnerHandle(spec, weights.copy(),
-                                LearnerOptions(pool_capacity=rig.learning.pool_capacity))
-        learner.start(wait=True)
-    memory_locked = False
-    if not opts.lockstep:  # threads started from here on inherit it (the loop raises its own)
-
-        helper_priority()
-        memory_locked = prepare_process()  # the slow, process-wide part, before bring-up
-    bus = open_bus_from_url(opts.bus, rig.bus.bitrate) if opts.bus else open_bus_from_rig(rig.bus)
-    client = None
-    drives = None
-    can_log = None
+    phase = "set-up"
+    result: RunResult | None = None
+    stop: Stop | None = None
+    raised: BaseException | None = None
+    source = ""
+    traj = None
+    model = None
+    run_rig, latency_note = rig, ""
+    learner = client = drives = can_log = bus = supervisor = None
     try:
+        if rig.source and Path(rig.source).is_file():  # the configuration this run used
+            atomic_write_bytes(out / "rig.toml", Path(rig.source).read_bytes())
+        if opts.rig_overrides:
+            atomic_write_json(out / "rig_overrides.json", opts.rig_overrides)
+        given = [n for n, v in (("--bundle", opts.bundle), ("--calibration", opts.calibration),
+                                ("--calibrate", opts.calibrate)) if v]
+        if len(given) != 1:
+            raise RunInputError("give one of --bundle DIR or --calibration FILE (from tdcr "
+                                "calibrate) or --calibrate, not "
+                                f"{' and '.join(given) or 'none'}")
+        calib = CalibrationResult.load(opts.calibration, rig) if opts.calibration else None
+        weights_path = opts.weights
+        if opts.bundle is not None:
+            bundle = load_bundle(opts.bundle, rig)
+            calib = bundle.calibration
+            if weights_path is None:
+                weights_path = bundle.weights_path
+            log.info("bundle %s", bundle.path)
+        size: dict[str, float] = dict(opts.trajectory_size)
+        if opts.loop_period_s is not None:
+            size["loop_period_s"] = opts.loop_period_s
+        traj = make_trajectory(opts.trajectory, **size)
+        corrector = _prepare_corrector(opts)
+        model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed,
+                                                         opts.model)
+        log.info("model: %s", source)
+        requests.check()
+        if opts.learning:
+            phase = "learner start"
+            spec = TrainerSpec.from_rig(
+                rig, model_name=type(model).__name__.lower(),
+                path_xy=tuple((float(x), float(y)) for x, y in traj.points),
+                zero_mm=tuple(calib.zero_mm) if calib is not None else (0.0,) * 4)
+            learner = LearnerHandle(spec, weights.copy(),
+                                    LearnerOptions(pool_capacity=rig.learning.pool_capacity))
+            learner.start(wait=True)
+            supervisor = LearnerSupervisor(learner, hung_s=rig.learning.learner_hung_s,
+                                           max_restarts=rig.learning.max_learner_restarts)
+            supervisor.start()
+        memory_locked = False
+        if not opts.lockstep:  # threads started from here on inherit it (the loop raises its own)
+            helper_priority()
+            memory_locked = prepare_process()  # the slow, process-wide part, before bring-up
+        requests.check()
+        phase = "bring-up"
+        bus = open_bus_from_url(opts.bus, rig.bus.bitrate) if opts.bus \
+            else open_bus_from_rig(rig.bus)
         can_log = _open_can_log(out, opts)
         bus = LoggedBus(bus, can_log)  # every frame of the drives' bus into can.log
         drives = Epos4Drives(bus, rig, lockstep=opts.lockstep)
         drives.bring_up()
-        client, _ = connect_from_rig(rig, port=opts.tracker_port)
+        requests.check()
+        phase = "tracker start"
+        client, handle = connect_from_rig(rig, port=opts.tracker_port)
+        requests.check()
         if calib is None:
-            io = RigIO(drives, client, rig, lockstep=opts.lockstep)
+            phase = "calibration"
+            io = RigIO(drives, client, rig, lockstep=opts.lockstep, handle=handle,
+                       stop_requested=requests.why)
             run_preflight(io).raise_if_failed()
             zero, reg = zero_and_register(io, rig)
             calib = CalibrationResult.of(rig, zero, reg)
             calib.save(out / "calibration.json")
-            log.info("calibrated: registration residual %.3f mm",
-                     reg.residual_rms_mm)
+            log.info("calibrated: registration residual %.3f mm", reg.residual_rms_mm)
+            if learner is not None:
+                learner.set_zero_mm(calib.zero_mm)
+        requests.check()
+        phase = "loop"
         run_rig, latency_note = with_measured_latency(rig, calib.registration)
         log.info("%s", latency_note)
         run_log = RunLog(out / "run_log.csv")
@@ -215,36 +326,65 @@ def run(opts: RunOptions) -> dict[str, Any]:
                            learner=learner, learning=opts.learning, lockstep=opts.lockstep,
                            run_log=run_log,
                            stop_after_application_loops=opts.stop_after_application_loops,
-                           corrector=corrector)
+                           corrector=corrector, tool_handle=handle, supervisor=supervisor)
+        requests.attach(loop)
         result = _run_loop_thread(loop, opts, memory_locked)
+    except StopRequested:
+        stop = requests.stop
+        log.warning("stopped during %s: %s", phase, stop)
+    except Exception as exc:
+        raised = exc
+        stop = Stop.crash(exc, f"during {phase}")
+        if not isinstance(exc, INPUT_ERRORS):
+            log.exception("%s during %s", type(exc).__name__, phase)
     finally:
-        if client is not None:
-            client.close()
-        if drives is not None and not drives.safe_state:
-            try:
-                drives.shutdown()
-            except Exception as exc:  # already shut down by the loop, or the bus is gone
-                log.debug("shutdown: %s", exc)
-        if drives is not None:
-            drives.stop_heartbeat()  # shutdown() stopped it; a safe-state exit did not call it
-        bus.shutdown()
-        if can_log is not None:
-            try:
-                can_log.close()
-            except RuntimeError as exc:  # CanLogError: the summary says the log is incomplete
-                log.error("%s", exc)
-        if learner is not None:
-            learner.close()
-    save_weights(out / "weights_final.safetensors", model,
-                 extra={"source": source, "versions": str(len(result.weights_versions))})
+        if supervisor is not None:
+            supervisor.stop()
+        _close_all(client, drives, bus, can_log, learner)
+    loop_ran = result is not None
+    if result is None:  # the loop did not run: the drives were quick-stopped above
+        assert stop is not None
+        result = RunResult(stop=stop)
+    if model is not None and loop_ran:
+        save_weights(out / "weights_final.safetensors", model,
+                     extra={"source": source, "versions": str(len(result.weights_versions))})
     summary = _summary(opts, traj, result, source)
     summary["started_at"] = started_at
+    summary["phase"] = phase
     summary["length_mm"] = rig.robot.length_mm
     summary["tracker_latency_s"] = run_rig.tracker.latency_s
     summary["tracker_latency"] = latency_note
-    summary["can_log"] = can_log.stats()
+    summary["can_log"] = can_log.stats() if can_log is not None else None
+    summary["learner"] = supervisor.summary() if supervisor is not None else None
     atomic_write_json(out / "summary.json", summary)
+    if isinstance(raised, INPUT_ERRORS):
+        raise raised
     return summary
+
+
+def _close_all(client, drives, bus, can_log, learner) -> None:
+    """The end of every run: tracker closed, drives quick-stopped and disabled (the loop's
+    stop did it already when it ran), heartbeat stopped, bus shut down, CAN log flushed and
+    closed, learner stopped. Each step is tried whatever the one before did."""
+    steps = [
+        ("tracker", lambda: client.close() if client is not None else None),
+        ("drives", lambda: _disable(drives)),
+        ("heartbeat", lambda: drives.stop_heartbeat() if drives is not None else None),
+        ("bus", lambda: bus.shutdown() if bus is not None else None),
+        ("CAN log", lambda: can_log.close() if can_log is not None else None),
+        ("learner", lambda: learner.close() if learner is not None else None),
+    ]
+    for name, step in steps:
+        try:
+            step()
+        except Exception as exc:  # the summary is still written; it says what is incomplete
+            log.error("closing the %s: %s: %s", name, type(exc).__name__, exc)
+
+
+def _disable(drives) -> None:
+    if drives is not None and not drives.safe_state:
+        drives.shutdown()
+        log.warning("drives quick-stopped and disabled")
 
 
 def _open_can_log(out: Path, opts: RunOptions):
@@ -255,7 +395,8 @@ def _open_can_log(out: Path, opts: RunOptions):
 
 
 def _run_loop_thread(loop, opts: RunOptions, memory_locked: bool = False):
-    """The loop in its own thread; the main thread watches signals and shows the view.
+    """The loop in its own thread; the main thread shows the view (signals reach the loop
+    through ``StopRequests``).
     ``memory_locked``: mlockall was done already (prepare_process), not again in the loop."""
 
     box: dict[str, Any] = {}
@@ -272,19 +413,12 @@ def _run_loop_thread(loop, opts: RunOptions, memory_locked: bool = False):
             except BaseException as exc:  # the loop's own stop paths did not catch it
                 box["error"] = exc
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        reason = StopReason.SIGINT if signum == signal.SIGINT else StopReason.SIGTERM
-        loop.request_stop(reason, f"signal {signal.Signals(signum).name}")
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     thread = threading.Thread(target=body, name="control-loop")
     thread.start()
     try:
         _live_view(loop, thread, opts.quiet)
     finally:
         thread.join()
-        for s, h in old.items():
-            signal.signal(s, h)
     if "error" in box:
         raise box["error"]
     return box["result"]
@@ -311,6 +445,8 @@ def _live_view(loop, thread: threading.Thread, quiet: bool) -> None:
         t.add_row("tracker", "LOST" if st.tracker_lost else "ok")
         if st.learner_restarts:
             t.add_row("learner restarts", str(st.learner_restarts))
+        if st.learning_off:
+            t.add_row("learning", st.learning_off)
         if st.stopping:
             t.add_row("stopping", st.stopping)
         return t
@@ -351,8 +487,10 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
     reduction = (100.0 * (1.0 - last["rmvdpe_pct"] / first["rmvdpe_pct"])
                  if first and last and first["rmvdpe_pct"] > 0 else math.nan)
     return {
-        "rig": opts.rig.name, "trajectory": traj.name, "points_per_loop": traj.n_points,
-        "trajectory_size": dict(opts.trajectory_size), "loop_period_s": traj.loop_period_s,
+        "rig": opts.rig.name, "trajectory": traj.name if traj is not None else opts.trajectory,
+        "points_per_loop": traj.n_points if traj is not None else None,
+        "trajectory_size": dict(opts.trajectory_size),
+        "loop_period_s": traj.loop_period_s if traj is not None else None,
         "model": source, "learning": opts.learning, "lockstep": opts.lockstep,
         "closed_loop": opts.closed_loop, "fkm": str(opts.fkm) if opts.fkm else None,
         "feedback": result.feedback_counts,
@@ -364,7 +502,8 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "rmvdpe_reduction_pct": reduction,
         "application_mode_reached": any(r["mode_after"] == "APPLICATION" for r in loops),
         "weights_versions": [{"version": v, "t_s": t} for v, t in result.weights_versions],
-        "learner_restarts": result.learner_restarts, "ticks": result.ticks,
+        "learner_restarts": result.learner_restarts, "learning_off": result.learning_off,
+        "ticks": result.ticks,
         "overruns": result.overruns, "lateness_us": result.lateness_us,
         "compute_us": result.compute_us, "overrun_ticks": result.overrun_ticks,
         "safety": result.safety_counts, "filter": result.filter_counts,
@@ -472,7 +611,6 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     try:
-
         overrides = overrides_from_assignments(args.set)
         rig = load_rig(args.rig, overrides=overrides)
     except RigConfigError as exc:
@@ -499,17 +637,23 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         summary = run(opts)
-    except (BundleError, CalibrationError, WeightsError, TrajectoryError, RunInputError,
-            BadBusUrl, NonLocalRemoteRefused) as exc:
+    except INPUT_ERRORS as exc:
         print(f"tdcr run: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     _print_summary(summary)
     print(f"run folder: {out}")
-    if StopReason[summary["stop"]["reason"]] in USER_STOPS:
-        return EXIT_OK
-    print(f"tdcr run: safety stop: {summary['stop']['text']} (exit status {EXIT_SAFETY_STOP})",
-          file=sys.stderr)
-    return EXIT_SAFETY_STOP
+    reason = StopReason[summary["stop"]["reason"]]
+    code = exit_code(reason)
+    if code == EXIT_SAFETY_STOP:
+        print(f"tdcr run: safety stop: {summary['stop']['text']} (exit status {code})",
+              file=sys.stderr)
+    elif code == EXIT_CRASH:
+        print(f"tdcr run: {summary['stop']['text']} (exit status {code}; the robot was "
+              "stopped and disabled)", file=sys.stderr)
+    elif code == EXIT_OPERATOR_STOP:
+        print(f"tdcr run: stopped: {summary['stop']['text']} (exit status {code})",
+              file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

@@ -115,15 +115,15 @@ def _unit() -> configparser.ConfigParser:
 def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     svc = _unit()["Service"]
     assert set(svc["AmbientCapabilities"].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
-    assert svc["Restart"] == "on-failure" and svc["KillSignal"] == "SIGTERM"
+    # a robot never resumes motion unattended: no restart after a crash, a safety stop or a
+    # killed process; systemctl stop (SIGTERM, exit 4) is a success
+    assert svc["Restart"] == "no" and svc["KillSignal"] == "SIGTERM"
     assert svc["KillMode"] == "mixed"  # the controller, not its learner, gets the SIGTERM
     assert float(svc["TimeoutStopSec"]) > rig.safety.stop_ramp_s + 5
-    # a safety stop and bad input are not restarted, a crash (exit 1) is, like a killed process
-    from tdcr.run import EXIT_BAD_INPUT, EXIT_CRASH, EXIT_SAFETY_STOP
+    from tdcr.run import EXIT_OPERATOR_STOP
 
-    assert set(svc["RestartPreventExitStatus"].split()) == {str(EXIT_BAD_INPUT),
-                                                           str(EXIT_SAFETY_STOP)}
-    assert EXIT_CRASH == 1 and "SuccessExitStatus" not in svc  # only 0 is a success
+    assert svc["SuccessExitStatus"].split() == [str(EXIT_OPERATOR_STOP)]
+    assert "RestartPreventExitStatus" not in svc and "RestartSec" not in svc
     argv = svc["ExecStart"].split()
     assert argv[0].endswith("/.venv/bin/tdcr") and argv[1] == "run" and "--bundle" in argv
     pre = svc["ExecStartPre"].split()

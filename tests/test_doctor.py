@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from tdcr import doctor, doctor_checks
 from controller.rig_config import BusConfig, TrackerConfig, default_rig_path
 from firmware_bridge.transport import _socketcan_kernel_support, serve_remote_in_thread
 from simulator.sim_process import SimProcess
+from tdcr import doctor, doctor_checks
 from tdcr.doctor_checks import (
     COMMANDS,
     DEGRADED,

@@ -98,7 +98,9 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
     # its last pool made (the first application loop too), so a loop is measured on one model
     counts = s["learning_counts"]
     assert counts["holds"] == switched["loop"] and counts["held_s"] > 0  # and after the switch
-    assert log["t_s"][-1] - log["traj_t_s"][-1] == pytest.approx(counts["held_s"], abs=1e-3)
+    run = np.isfinite(log["traj_t_s"])  # the rows of the trajectory, not of the stop's ramp
+    assert log["t_s"][run][-1] - log["traj_t_s"][run][-1] == pytest.approx(counts["held_s"],
+                                                                           abs=1e-3)
     n, period = s["points_per_loop"], s["loop_period_s"]
     times = np.arange(len(loops) * n) * period / n
     rows = np.searchsorted(log["traj_t_s"], times + 1e-9) - 1
@@ -168,7 +170,8 @@ def test_killed_learner_is_restarted_and_the_loop_goes_on(calibration_file, tmp_
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
     assert s["learner_restarts"] >= 1
-    assert "learner died" in err
+    assert "the learner exited" in err  # the supervisor saw it, and restarted it
+    assert [e["kind"] for e in s["learner"]["events"]][:2] == ["died", "restarted"], s["learner"]
     _log_intact(out)
 
 
@@ -207,7 +210,11 @@ def test_hidden_marker_holds_then_resumes(calibration_file, tmp_path):
     assert "tracker back after" in err
     assert s["filter"]["missing"] > 60  # two seconds of 60 Hz frames, at least
     assert s["safety"]["HELD_TRACKER_LOST"] > 100  # held while lost
-    _log_intact(out)
+    data = _log_intact(out)
+    # the measured columns say the tool is missing (NaN), not the last frame over again
+    hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0)
+    assert hidden.sum() > 0.8 * 2.0 * load_rig().loop.rate_hz, hidden.sum()
+    assert np.all(np.isfinite(data["filtered_x_mm"][hidden]))  # the filter predicts on
 
 
 def test_corrupt_tracker_replies_are_rejected_and_counted(calibration_file, tmp_path):
@@ -231,13 +238,24 @@ def test_sigterm_ramps_to_straight_and_disables(calibration_file, tmp_path):
         _wait_run_time(out, proc, 3.0)
         proc.send_signal(signal.SIGTERM)
         code, _, err = _finish(proc)
-    assert code == 0, err[-3000:]
+    assert code == 4, err[-3000:]  # EXIT_OPERATOR_STOP
     s = _summary(out)
     assert s["stop"]["reason"] == "SIGTERM"
     assert s["stop"]["action"] == "RAMP"
     assert "disabled" in err  # the drives were shut down
     data = _log_intact(out)
     assert data["t_s"][-1] < 5 * LOOP_S
+    # the ramp is in the run log (its rows have no trajectory time) and it ended with the
+    # modules at the straight pose, before the drives were disabled
+    ramp = np.isnan(data["traj_t_s"])
+    assert ramp.sum() >= load_rig().safety.stop_ramp_s * load_rig().loop.rate_hz, ramp.sum()
+    assert ramp[-1] and not ramp[0]
+    zero = CalibrationResult.load(calibration_file, load_rig()).zero_mm
+    act = np.column_stack([data[f"act_p{i}_mm"] for i in range(1, 5)])
+    cmd = np.column_stack([data[f"cmd_p{i}_mm"] for i in range(1, 5)])
+    assert np.allclose(cmd[-1], zero, atol=1e-4), (cmd[-1], zero)  # the log keeps 0.1 um
+    assert np.allclose(act[-1], zero, atol=0.05), (act[-1], zero)
+    assert np.max(np.abs(act[~ramp][-1] - zero)) > 1.0  # it was bent when the ramp began
 
 
 def test_non_finite_model_output_holds_then_stops(calibration_file, tmp_path):
@@ -280,7 +298,9 @@ def test_non_finite_model_output_holds_then_stops(calibration_file, tmp_path):
     assert result.stop.reason.name == "NON_FINITE_OUTPUT"
     assert result.safety_counts["HELD_NON_FINITE"] >= 25
     data = read_run_log(tmp_path / "run_log.csv")
-    t = data["t_s"]
-    held = data["cmd_p1_mm"][t > 2.01]  # NaN from 2 s on (500 calls at 250 Hz)
+    run = np.isfinite(data["traj_t_s"])  # the trajectory's rows; the stop's ramp follows
+    t = data["t_s"][run]
+    held = data["cmd_p1_mm"][run][t > 2.01]  # NaN from 2 s on (500 calls at 250 Hz)
     assert held.size >= 20 and np.all(held == held[0])  # the last safe setpoint was held
     assert t[-1] < 2.5  # 25 held ticks (0.1 s), then the stop
+    assert not run[-1]  # and the ramp to straight after it is logged

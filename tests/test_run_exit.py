@@ -17,7 +17,7 @@ def test_exit_codes_are_documented_in_the_help(capsys):
     assert "exit status:" in text
     for code, meaning in EXIT_CODES.items():
         assert f"  {code}  {meaning.split()[0]}" in text
-    assert set(EXIT_CODES) == {0, 1, 2, 3}
+    assert set(EXIT_CODES) == {0, 1, 2, 3, 4}
 
 
 def test_contradicting_options_are_bad_input(tmp_path, capsys):

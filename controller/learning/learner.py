@@ -27,6 +27,8 @@ one from the last good weights: the last version the handle adopted, or the init
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -60,7 +62,13 @@ STATUS_FIELDS = (
     "accum_saturated", "accum_resets", "errors",
 )
 _S = {name: i for i, name in enumerate(STATUS_FIELDS)}
-_C_STOP, _C_RESET = 0, 1
+#: the status fields that count: a restarted learner's carry on from its predecessor's
+_COUNTERS = ("pools_received", "pools_superseded", "bad_pools", "updates", "published",
+             "rejected", "rejected_nonfinite", "rejected_limits", "rejected_loss",
+             "accum_resets", "errors")
+_C_STOP, _C_RESET, _C_ZERO_VERSION = 0, 1, 2
+_C_ZERO = slice(3, 7)  # the calibration's zero (4 module positions, mm), see set_zero_mm
+_C_LEN = 7
 #: niceness of the learner process: its updates (~150 ms of CPU each) yield to the control loop,
 #: the drives (or the emulated rig) and the bus server on a 2-core machine
 LEARNER_NICE = 10
@@ -115,8 +123,9 @@ def _lower_priority() -> None:
 
 
 def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inbox_name: str,
-                  poll_s: float, status: Any, control: Any) -> None:
-    """Body of the learner process."""
+                  poll_s: float, status: Any, control: Any, skip_through: int = 0) -> None:
+    """Body of the learner process. Pools of inbox version <= ``skip_through`` are not
+    trained (the one a learner died on twice)."""
     # Ctrl-C reaches the whole process group; the controller stops the learner itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     set_process_name(PROCESS_NAME)
@@ -139,7 +148,8 @@ def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inb
         buf = np.empty(in_sv.capacity, dtype=np.float32)
         trainer = Trainer(spec, weights)
         resets_seen = control[_C_RESET]
-        last_pool_version = 0
+        zero_seen = 0.0
+        last_pool_version = skip_through
         status[_S["pid"]] = os.getpid()
         status[_S["ready"]] = 1.0
         while control[_C_STOP] == 0.0 and os.getppid() == parent:  # orphaned: quit
@@ -148,8 +158,11 @@ def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inb
                 resets_seen = control[_C_RESET]
                 trainer.reset_accumulator()
                 status[_S["accum_resets"]] += 1
+            if control[_C_ZERO_VERSION] != zero_seen:
+                zero_seen = control[_C_ZERO_VERSION]
+                trainer.set_zero_mm(tuple(control[_C_ZERO]))
             v = inbox.try_read(buf)
-            if v is None:
+            if v is None or v <= skip_through:
                 time.sleep(poll_s)
                 continue
             status[_S["pools_received"]] += 1
@@ -221,7 +234,7 @@ class LearnerHandle:
         self._stage = np.empty((options.pool_capacity, POOL_COLUMNS), dtype=np.float32)
         self._stage_flat = self._stage.reshape(-1)
         self._status = self._ctx.RawArray("d", len(STATUS_FIELDS))
-        self._control = self._ctx.RawArray("d", 2)
+        self._control = self._ctx.RawArray("d", _C_LEN)
         self._proc: Any = None
         self.version = 0  # last adopted weights version (0: the initial weights)
         self.starts = 0
@@ -229,6 +242,11 @@ class LearnerHandle:
         self.deaths = 0  # learner exits noticed while it should have been running
         self.last_exitcode: int | None = None
         self._dead_noted = False
+        self._carried = dict.fromkeys(_COUNTERS, 0.0)  # counts of the learners before this one
+        self._submits = 0  # pools submitted
+        self.started_s = 0.0  # time.monotonic() when the current learner was started
+        self.submitted_version = 0  # inbox version of the last pool submitted
+        self._retry_of = 0  # the pool version a restart already retried (0: none)
 
     # ------------------------------------------------------------------ names (for tests)
     @property
@@ -246,6 +264,21 @@ class LearnerHandle:
         """Spawn the learner from the last good weights; ``wait``: until it is ready."""
         if self._proc is not None and self._proc.is_alive():
             raise LearnerError("the learner is already running; stop() or restart() it")
+        # a restart: the counts go on, the pool the learner had not finished is retried once
+        skip = self.submitted_version  # pools trained before are not trained again
+        unfinished = self._submits - self.finished() - int(
+            self._carried["pools_superseded"] + self._status[_S["pools_superseded"]])
+        if self.starts:
+            for name in _COUNTERS:
+                self._carried[name] += self._status[_S[name]]
+        if self.starts and unfinished > 0:
+            # latest wins: only the last pool is still in the inbox; older ones are lost
+            self._carried["pools_superseded"] += unfinished - 1
+            if self._retry_of != self.submitted_version:
+                skip = self.submitted_version - 1  # the last pool is retried, once
+                self._retry_of = self.submitted_version
+            else:  # it died on this pool again: not a third time, counted as a failed pool
+                self._carried["errors"] += 1
         for i in range(len(STATUS_FIELDS)):
             self._status[i] = 0.0
         self._control[_C_STOP] = 0.0
@@ -254,8 +287,9 @@ class LearnerHandle:
         self._proc = ctx.Process(
             target=_learner_main, name="tdcr-learner", daemon=True,
             args=(self.spec, self._last_good.copy(), self._weights_sv.name, self._inbox_sv.name,
-                  self.options.poll_interval_s, self._status, self._control))
+                  self.options.poll_interval_s, self._status, self._control, skip))
         self._proc.start()
+        self.started_s = time.monotonic()
         self.starts += 1
         self._dead_noted = False
         if wait:
@@ -286,9 +320,10 @@ class LearnerHandle:
                 self.deaths += 1
         return False
 
-    def restart(self, wait: bool = True) -> None:
-        """Stop the learner if it runs, then start a new one from the last good weights."""
-        self.stop()
+    def restart(self, wait: bool = True, stop_timeout_s: float = 5.0) -> None:
+        """Stop the learner if it runs (killed after ``stop_timeout_s``), then start a new one
+        from the last good weights; its counters carry on from this one's."""
+        self.stop(stop_timeout_s)
         self.start(wait=wait)
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -344,7 +379,9 @@ class LearnerHandle:
         stage = self._stage
         np.copyto(stage[:n, :2], tips_mm[:, :2], casting="same_kind")
         np.copyto(stage[:n, 2:], lengths_mm, casting="same_kind")
-        return self._inbox.publish(self._stage_flat[:n * POOL_COLUMNS])
+        self.submitted_version = self._inbox.publish(self._stage_flat[:n * POOL_COLUMNS])
+        self._submits += 1
+        return self.submitted_version
 
     def poll_new_weights(self, into: np.ndarray) -> int | None:
         """If the learner published a new intact version, copy it into ``into`` (the live
@@ -357,8 +394,9 @@ class LearnerHandle:
 
     def finished(self) -> int:
         """Pools the learner has finished with: trained (published or refused), bad or failed."""
-        st = self._status
-        return int(st[_S["updates"]] + st[_S["bad_pools"]] + st[_S["errors"]])
+        st, c = self._status, self._carried
+        return int(st[_S["updates"]] + st[_S["bad_pools"]] + st[_S["errors"]]
+                   + c["updates"] + c["bad_pools"] + c["errors"])
 
     def wait_finished(self, count: int, timeout_s: float) -> bool:
         """Block up to ``timeout_s`` until :meth:`finished` reaches ``count`` (lockstep
@@ -374,11 +412,27 @@ class LearnerHandle:
         """Ask the learner to restart its FTRL accumulator (e.g. the plant changed)."""
         self._control[_C_RESET] += 1.0
 
+    def set_zero_mm(self, zero_mm) -> None:
+        """Tell the learner the calibration's zero (4 module positions, mm), for its travel
+        check of candidates (``online_training.travel_violation``), when it was not known at
+        the start (``tdcr run --calibrate``); a restarted learner is told it again."""
+        z = [float(v) for v in zero_mm]
+        if len(z) != 4 or not all(math.isfinite(v) for v in z):
+            raise ValueError(f"zero_mm = {zero_mm!r} must be 4 finite module positions (mm)")
+        self.spec = dataclasses.replace(self.spec, zero_mm=tuple(z))
+        self._control[_C_ZERO] = z
+        self._control[_C_ZERO_VERSION] += 1.0
+
     # ------------------------------------------------------------------ supervision
     @property
     def last_good(self) -> np.ndarray:
         """Copy of the weights a restart begins from."""
         return self._last_good.copy()
+
+    @property
+    def ready(self) -> bool:
+        """True once the current learner has built its trainer and polls its inbox."""
+        return self._status[_S["ready"]] == 1.0
 
     def heartbeat_age_s(self) -> float:
         """Seconds since the learner's loop last went round (inf before it first did). It
@@ -388,7 +442,8 @@ class LearnerHandle:
 
     def stats(self) -> dict[str, float]:
         """The learner's counters and the handle's read counters."""
-        out = {name: float(self._status[i]) for i, name in enumerate(STATUS_FIELDS)}
+        out = {name: float(self._status[i]) + self._carried.get(name, 0.0)
+               for i, name in enumerate(STATUS_FIELDS)}
         r = self._reader
         out.update({"adopted_version": float(self.version), "starts": float(self.starts),
                     "deaths": float(self.deaths), "reads_torn": float(r.torn),

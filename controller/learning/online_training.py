@@ -22,6 +22,7 @@ from the kept weights.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -127,8 +128,10 @@ def mape(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
 class TrainerSpec:
     """What an online update needs; picklable (it is handed to the spawned learner).
 
-    Lengths in mm; tendon limits on the module position p = s - l (+ = pulled in), as
-    ``SafetyConfig.tendon_min_mm`` / ``tendon_max_mm``.
+    Lengths in mm; travel limits on the module position the loop commands,
+    p = zero + s - l (+ = pulled in; ``controller.loop.control_loop.positions_from_lengths``),
+    as the drives' ``position_min_mm`` / ``position_max_mm``; ``zero_mm`` the calibration's
+    zero (the learner is told it with ``LearnerHandle.set_zero_mm`` when it comes later).
     """
 
     model_name: str
@@ -150,8 +153,11 @@ class TrainerSpec:
     #: a refined candidate whose outputs there leave the modules' travel is not taken
     path_xy: tuple[tuple[float, float], ...] = ()
     seed: int = 0
+    zero_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        if len(self.zero_mm) != 4 or not all(math.isfinite(z) for z in self.zero_mm):
+            raise ValueError(f"zero_mm = {self.zero_mm!r} must be 4 finite module positions (mm)")
         if self.epochs_per_update < 1:
             raise ValueError(f"epochs_per_update = {self.epochs_per_update} must be >= 1")
         if self.refine_iterations < 0:
@@ -224,8 +230,9 @@ class UpdateResult:
 
 def travel_violation(pred_mm: np.ndarray, spec: TrainerSpec) -> str:
     """Why cable lengths ``pred_mm`` (n, 4, finite) leave the modules' travel ("" if they do
-    not): a module position s - l beyond the tendon limits by more than ``limit_margin_mm``."""
-    p = spec.s_mm - pred_mm
+    not): a module position zero + s - l (what the loop would command) beyond the limits by
+    more than ``limit_margin_mm``."""
+    p = np.asarray(spec.zero_mm) + (spec.s_mm - pred_mm)
     lo, hi = float(p.min()), float(p.max())
     m = spec.limit_margin_mm
     if lo < spec.tendon_min_mm - m or hi > spec.tendon_max_mm + m:
@@ -295,6 +302,10 @@ class Trainer:
         set from outside, e.g. an experiment's refinement of an update's result)."""
         self._flat[:] = weights
         self.ftrl.warm_start(self._flat)
+
+    def set_zero_mm(self, zero_mm: tuple[float, ...]) -> None:
+        """The calibration's zero (mm) for the travel check of later candidates."""
+        self.spec = dataclasses.replace(self.spec, zero_mm=tuple(float(z) for z in zero_mm))
 
     def reset_accumulator(self) -> None:
         """Restart FTRL's accumulator (bigger steps again, e.g. after the plant changed)."""

@@ -90,6 +90,7 @@ class LoopStatus:
     overruns: int = 0
     lateness_p99_us: float = math.nan
     learner_restarts: int = 0
+    learning_off: str = ""  # why learning was switched off mid-run ("" while it is on)
     tracker_lost: bool = False
     stopping: str = ""
 
@@ -107,6 +108,7 @@ class RunResult:
     overrun_ticks: list[dict[str, float]] = field(default_factory=list)
     weights_versions: list[tuple[int, float]] = field(default_factory=list)
     learner_restarts: int = 0
+    learning_off: str = ""  # why learning was switched off mid-run ("" if it was not)
     safety_counts: dict[str, int] = field(default_factory=dict)
     filter_counts: dict[str, int] = field(default_factory=dict)
     tracker_counts: dict[str, int] = field(default_factory=dict)
@@ -131,7 +133,8 @@ class ControlLoop:
                  trajectory: Trajectory, loops: int, *, learner=None, learning: bool = True,
                  lockstep: bool = False, run_log: RunLog | None = None,
                  stop_after_application_loops: int = 0,
-                 corrector: FeedbackCorrector | None = None) -> None:
+                 corrector: FeedbackCorrector | None = None,
+                 tool_handle: int | None = None, supervisor=None) -> None:
         if loops < 1:
             raise ValueError(f"loops = {loops}: must be >= 1")
         if stop_after_application_loops < 0:
@@ -140,6 +143,9 @@ class ControlLoop:
         self.rig = rig
         self.drives = drives
         self.tracker = tracker
+        # the tip tool's port handle (from loading its ROM): the frame of that tool, whatever
+        # else is in view; None takes the first tool of each reply (one tool in view)
+        self.tool_handle = tool_handle
         self.model = model
         self.weights = weights
         self.zero_mm = np.asarray(zero_mm, dtype=float).copy()
@@ -147,6 +153,10 @@ class ControlLoop:
         self.traj = trajectory
         self.loops = int(loops)
         self.learner = learner
+        # the learner's supervisor (controller.learning.supervisor, its own thread): restarts
+        # a dead or hung learner; the loop only reads whether learning was switched off
+        self.supervisor = supervisor
+        self._learning_off = ""
         self._learner_goal = 0  # lockstep: the learner's finished count the next update makes
         self._submitted_goal = 0  # the learner's finished count once it has the last pool
         self._learner_due_s = 0.0  # lockstep: when (simulated s) its weights are adopted
@@ -157,6 +167,7 @@ class ControlLoop:
         if corrector is not None:  # it learns the error that repeats every loop
             corrector.repeat_every(trajectory.loop_period_s)
         self._traj_t_s = math.nan  # trajectory time of this tick (s; NaN before it starts)
+        self._last_log_t = 0.0  # run time of the last run-log row (s)
         # the paper's protocol: learn until the threshold, then this many open-loop loops
         self.stop_after_application_loops = int(stop_after_application_loops)
         self._application_loops = 0
@@ -202,10 +213,9 @@ class ControlLoop:
         self._zero_plus_s = self.zero_mm + self.s
         self._zs = tuple(float(v) for v in self._zero_plus_s)
         self._lengths_now = np.empty(4)
-        self._p_B = np.empty(3)
+        self._p_B = np.full(3, math.nan)  # the newest frame's tip in B (NaN: tool missing)
         self._rec = TickRecord()
         self._versions: list[tuple[int, float]] = []
-        self._learner_restarts = 0
         self._tracker_lost_since: float | None = None
         self._preroll_ticks = 0
         self.gc: GcPause | None = None  # set by the runner around run()
@@ -227,6 +237,23 @@ class ControlLoop:
             return self._run()
 
     def _run(self) -> RunResult:
+        """The cycle, and the one way out of it: whatever ends it (the run's end, a safety
+        stop, a requested stop or any exception raised in it) goes through ``_finish``."""
+        k = 0
+        try:
+            stop, k = self._cycle()
+        except Exception as exc:  # the cycle's own stops did not catch it: stop safely, say why
+            log.exception("exception in the cycle")
+            stop = Stop.crash(exc, "in the cycle")
+            k = self.status.tick
+        self.status.stopping = str(stop)
+        log.warning("stopping: %s", stop)
+        self._finish(stop, k)
+        assert self.result is not None
+        return self.result
+
+    def _cycle(self) -> tuple[Stop, int]:
+        """Pre-roll, approach, then the trajectory's ticks until a stop; (the stop, ticks)."""
         points = 0
         last_learner_check = 0.0
         self.timer.start()
@@ -284,11 +311,7 @@ class ControlLoop:
             self.status.tick = k
             self.status.t_s = t
             self.status.overruns = self.timer.overruns
-        self.status.stopping = str(stop)
-        log.warning("stopping: %s", stop)
-        self._finish(stop, k)
-        assert self.result is not None
-        return self.result
+        return stop, k
 
     def _preroll(self) -> Stop | None:
         """Hold the pose, ticking, until the tip filter has its first frame (at most
@@ -375,9 +398,15 @@ class ControlLoop:
             return _drive_stop(d)
         sample = self.tracker.poll()
         if sample is not None:
-            h = sample.reply.handles[0]
-            if h.missing or not math.isfinite(h.position_mm[0]):
-                self.filter.fuse(h.frame_number, None, now)
+            hs = sample.reply.handles
+            h = (hs[0] if hs else None) if self.tool_handle is None \
+                else sample.reply.handle(self.tool_handle)
+            # (a reply that does not list the tool has no frame of it to date: nothing fused,
+            # and the filter goes stale as when the marker is hidden)
+            if h is None or h.missing or not math.isfinite(h.position_mm[0]):
+                self._p_B.fill(math.nan)  # the run log's measured columns say it is missing
+                if h is not None:
+                    self.filter.fuse(h.frame_number, None, now)
             else:
                 self.registration.tracker_to_base(h.position_mm, h.quaternion, out=self._p_B)
                 self.filter.fuse(h.frame_number, self._p_B, now)
@@ -557,17 +586,29 @@ class ControlLoop:
             log.info("adopted weights version %d at t = %.3f s", v, t)
 
     def _check_learner(self) -> None:
-        if not self.learner.is_alive():
-            log.error("the learner died (exit code %s); restarting it from the last good "
-                      "weights", self.learner.last_exitcode)
-            self._learner_restarts += 1
-            self.status.learner_restarts = self._learner_restarts
-            try:
-                self.learner.restart(wait=False)
-            except Exception as exc:  # the loop goes on with its weights
-                log.error("learner restart failed: %s", exc)
+        """Follow the supervisor: its restart count, and learning switched off for good."""
+        sup = self.supervisor
+        if sup is None:
+            return
+        self.status.learner_restarts = sup.restarts
+        if sup.disabled_reason and self.learning:
+            self._switch_learning_off(sup.disabled_reason)
 
-    def _log(self, t: float, lateness_us: float, traj_t: float | None = None) -> None:
+    def _switch_learning_off(self, reason: str) -> None:
+        """The rest of the run in application mode with the weights it has."""
+        self.learning = False
+        self._hold = False
+        self._learner_goal = 0
+        self.monitor.learning_enabled = False
+        self.monitor.mode = Mode.APPLICATION
+        self.mode = self.status.mode = Mode.APPLICATION
+        self.pool.clear()
+        self.excitation.reset()
+        self._learning_off = self.status.learning_off = reason
+        log.error("%s", reason)
+
+    def _log(self, t: float, lateness_us: float, traj_t: float | None = None,
+             commanded: np.ndarray | None = None) -> None:
         if self.run_log is None:
             return
         rec = self._rec
@@ -575,13 +616,22 @@ class ControlLoop:
         f = self.filter
         rec.filtered[:] = f.position
         rec.measured[:] = self._p_B
-        rec.commanded[:] = self.safety.setpoint
+        rec.commanded[:] = self.safety.setpoint if commanded is None else commanded
         rec.actual[:] = self.drives.position_mm
         if self.corrector is not None:
             rec.correction[:] = self.corrector.correction_mm
         rec.set_scalars(t, int(self.mode.value), self.status.weights_version, lateness_us,
                         traj_t)
         self.run_log.put(rec)
+        self._last_log_t = t
+
+    def _log_stopping(self, lateness_us: float, sent: np.ndarray) -> None:
+        """A tick of the stop's ramp in the run log: the setpoint ``sent`` and the encoders
+        (the desired tip and the trajectory clock NaN: the trajectory is over)."""
+        if self.run_log is None:
+            return
+        self._xy.fill(math.nan)
+        self._log(self._last_log_t + self.cycle_s, lateness_us, math.nan, sent)
 
     # ------------------------------------------------------------------ stopping
 
@@ -590,14 +640,21 @@ class ControlLoop:
         action = STOP_ACTIONS.get(stop.reason, StopAction.QUICK_STOP)
         d = self.drives
         if action in (StopAction.RAMP, StopAction.HOLD) and not d.safe_state:
-            self._ramp_to_straight()
+            try:
+                self._ramp_to_straight()
+            except Exception as exc:  # the drives or the bus failed under the ramp
+                log.error("ramp to straight failed (%s: %s): quick stop instead",
+                          type(exc).__name__, exc)
         try:
             d.shutdown()
             log.warning("drives quick-stopped and disabled")
         except Exception as exc:
             log.error("drive shutdown: %s", exc)
         if self.run_log is not None:
-            self.run_log.close()
+            try:
+                self.run_log.close()
+            except Exception as exc:  # the summary still gets written; it says the log's state
+                log.error("run log: %s", exc)
         lat, work = self.timer.lateness, self.timer.compute
         self.result = RunResult(
             stop=stop, loops=list(self.monitor.history), ticks=ticks,
@@ -607,7 +664,9 @@ class ControlLoop:
             compute_us={"p50": work.percentile(50), "p99": work.percentile(99),
                         "max": work.max_us} if work.count else {},
             overrun_ticks=self.timer.overrun_ticks(),
-            weights_versions=list(self._versions), learner_restarts=self._learner_restarts,
+            weights_versions=list(self._versions),
+            learner_restarts=self.supervisor.restarts if self.supervisor is not None else 0,
+            learning_off=self._learning_off,
             safety_counts={v.name: self.safety.count(v) for v in Verdict},
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
                            "stale": self.filter.stale, "missing": self.filter.missing},
@@ -626,19 +685,21 @@ class ControlLoop:
         k = 0
         while True:
             done = ramp.step(out)
-            self._wait(k + 1)
+            lateness = self._wait(k + 1)
             self.drives.poll()
             if self.drives.safe_state:
                 return
             self.drives.tick(out)
+            self._log_stopping(lateness, out)
             self._done()
             k += 1
             if done:
                 break
         for _ in range(round(0.2 * self.rate_hz)):  # let the modules arrive
-            self._wait(k + 1)
+            lateness = self._wait(k + 1)
             self.drives.poll()
             self.drives.tick(out)
+            self._log_stopping(lateness, out)
             self._done()
             k += 1
 

@@ -94,6 +94,7 @@ class StopReason(Enum):
     SIGINT = "SIGINT"
     SIGTERM = "SIGTERM"
     RUN_COMPLETE = "run complete"
+    CRASH = "unexpected error"  # an exception the run did not expect; its type and text follow
 
 
 #: The documented action for each reason (issue 5, item 3).
@@ -111,6 +112,8 @@ STOP_ACTIONS: dict[StopReason, StopAction] = {
     StopReason.SIGINT: StopAction.RAMP,
     StopReason.SIGTERM: StopAction.RAMP,
     StopReason.RUN_COMPLETE: StopAction.RAMP,
+    # ramp where the drives and the bus still allow it, else quick stop and disable
+    StopReason.CRASH: StopAction.RAMP,
 }
 
 _HOLD_REASON = {
@@ -147,6 +150,11 @@ class Stop:
         reason = StopReason.FOLLOWING_ERROR if code == 0x8611 else StopReason.EMCY
         return cls(reason, STOP_ACTIONS[reason], f"0x{code:04X} {emcy_name(code)}", node_id,
                    code)
+
+    @classmethod
+    def crash(cls, exc: BaseException, where: str) -> Stop:
+        """A stop for an exception ``exc`` raised ``where`` (e.g. "in the cycle")."""
+        return cls.of(StopReason.CRASH, f"{type(exc).__name__} {where}: {exc}")
 
     def __str__(self) -> str:
         where = f" on node {self.node_id}" if self.node_id is not None else ""

@@ -1,0 +1,169 @@
+"""Every way a run ends goes through the one stop path (issue 19, defects 1-5): an exception in
+the cycle, a signal before the loop runs, a second tool in view, a hung learner, and the
+learner's travel check against the zero the loop commands from. End to end against
+``tdcr sim --lockstep`` unless the defect is one function's."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _sim import start_run
+from test_run import LOOP_S, _finish, _log_intact, _start_run, _summary, _wait_run_time
+from test_run import calibration_file as calibration_file
+
+from controller.learning.learner import PROCESS_NAME
+from controller.learning.online_training import TrainerSpec, travel_violation
+from controller.rig_config import load_rig
+from simulator.sim_process import SimProcess
+from simulator.truth_log import truth_figures
+from tdcr.run import EXIT_CRASH, EXIT_OK, EXIT_OPERATOR_STOP
+
+pytestmark = pytest.mark.slow
+
+
+def _learner_pid(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = subprocess.run(["pgrep", "-x", "-P", str(proc.pid), PROCESS_NAME],
+                               capture_output=True, text=True).stdout.split()
+        if found:
+            return int(found[0])
+        time.sleep(0.1)
+    raise AssertionError("no learner process found")
+
+
+def test_an_exception_in_the_cycle_stops_safely_and_writes_the_summary(calibration_file,
+                                                                         tmp_path):
+    """Defect 1: the tracker's serial line goes away mid-run (``unplug``: its pty closed, as a
+    pulled USB cable does); the read raises in the cycle. The run still ramps and disables,
+    flushes its logs, writes summary.json naming the error, and exits 1."""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
+        _wait_run_time(out, proc, 2.0)
+        assert sp.command("unplug").startswith("OK")
+        code, _, err = _finish(proc)
+    assert code == EXIT_CRASH, err[-3000:]
+    assert "Traceback" in err  # the traceback is logged ...
+    s = _summary(out)  # ... and the run still ended through its stop path
+    assert s["stop"]["reason"] == "CRASH", s["stop"]
+    assert s["phase"] == "loop" and "in the cycle" in s["stop"]["detail"], s["stop"]
+    assert "disabled" in err
+    data = _log_intact(out)
+    assert data["t_s"][-1] > 2.0
+    assert s["can_log"] and s["can_log"]["dropped"] == 0, s["can_log"]
+
+
+def test_sigterm_during_calibration_disables_the_drives_and_writes_the_summary(tmp_path):
+    """Defect 2: the signal handlers are there from the start of the run: a SIGTERM while
+    ``--calibrate`` zeroes the tendons stops it, disables the drives, and says so (exit 4)."""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = start_run(sp, out, "--calibrate", "--loops", "2", "--loop-period-s", str(LOOP_S))
+        can_log = out / "can.log"
+        deadline = time.monotonic() + 120.0
+        # bring-up is a few hundred frames; zeroing sends a SYNC and RPDOs every tick
+        while not (can_log.exists() and can_log.stat().st_size > 400_000):
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            assert time.monotonic() < deadline, "the calibration did not start"
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        code, _, err = _finish(proc)
+    assert code == EXIT_OPERATOR_STOP, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "SIGTERM" and s["phase"] == "calibration", s
+    assert "disabled" in err
+    assert not (out / "calibration.json").exists()
+    assert not (out / "run_log.csv").exists()  # the loop never ran
+
+
+def test_a_second_tool_in_view_is_not_followed(calibration_file, tmp_path):
+    """Defect 3: a tracked pointer on the bench, on the tracker's first port handle, is in every
+    reply before the tip tool; the loop follows the tool whose ROM it loaded (the truth log
+    says the estimate is on the robot's tip, not on the pointer 150 mm away)."""
+    out = tmp_path / "run"
+    truth = tmp_path / "truth.csv"
+    with SimProcess("--lockstep", "--second-tool", "--truth-log", str(truth)) as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "2", "--no-learning")
+        code, _, err = _finish(proc)
+    assert code == EXIT_OK, err[-3000:]
+    assert _summary(out)["stop"]["reason"] == "RUN_COMPLETE"
+    fig = truth_figures(out, truth, load_rig())
+    assert fig["loops"]
+    for loop in fig["loops"]:  # tracker noise and the marker offset: a few mm at most
+        assert abs(loop["true_mvdpe_mm"] - loop["mvdpe_mm"]) < 3.0, fig["loops"]
+
+
+def test_a_hung_learner_is_killed_and_restarted(calibration_file, tmp_path):
+    """Defect 4: a learner stopped by SIGSTOP keeps its process but its heartbeat stops; the
+    supervisor (not the cycle) kills it and starts another, and the run learns on."""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "4",
+                          "--set", "learning.learner_hung_s=1.0")
+        _wait_run_time(out, proc, LOOP_S * 0.5)
+        os.kill(_learner_pid(proc), signal.SIGSTOP)
+        code, _, err = _finish(proc)
+    assert code == EXIT_OK, err[-3000:]
+    s = _summary(out)
+    kinds = [e["kind"] for e in s["learner"]["events"]]
+    assert "hung" in kinds and "restarted" in kinds, s["learner"]
+    assert s["learner_restarts"] >= 1 and not s["learning_off"]
+    assert s["weights_versions"], "no update was adopted after the restart"
+
+
+def test_the_restart_budget_switches_learning_off_and_the_run_goes_on(calibration_file,
+                                                                      tmp_path):
+    """Defect 4: with no restart allowed, a hung learner switches learning off; the run goes
+    on to its end in application mode, and the summary says why."""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "3",
+                          "--set", "learning.learner_hung_s=1.0",
+                          "--set", "learning.max_learner_restarts=0")
+        _wait_run_time(out, proc, LOOP_S * 0.5)
+        os.kill(_learner_pid(proc), signal.SIGSTOP)
+        code, _, err = _finish(proc)
+    assert code == EXIT_OK, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    assert "learning off" in s["learning_off"], s["learner"]
+    assert s["learner_restarts"] == 0
+    assert s["loops"][-1]["mode_after"] == "APPLICATION"
+
+
+def test_the_travel_check_counts_the_zero_the_loop_commands_from():
+    """Defect 5: the loop commands p = zero + s - l; a candidate whose lengths are inside the
+    travel as s - l but outside it once the zero is added is refused."""
+    rig = load_rig()
+    s = rig.robot.length_mm
+    hi = rig.drives.position_max_mm
+    zero = (6.0, 6.0, 6.0, 6.0)
+    lengths = np.full((3, 4), s - (hi - 3.0))  # s - l = hi - 3 mm: inside without the zero
+    assert travel_violation(lengths, TrainerSpec.from_rig(rig)) == ""
+    why = travel_violation(lengths, TrainerSpec.from_rig(rig, zero_mm=zero))
+    assert "outside the tendon limits" in why, why
+    with pytest.raises(ValueError, match="zero_mm"):
+        TrainerSpec.from_rig(rig, zero_mm=(0.0, float("nan"), 0.0, 0.0))
+
+
+@pytest.fixture(autouse=True)
+def _no_leftover_learners():
+    yield
+    # a SIGSTOPped learner its run failed to kill would linger, orphaned (other tests' learners
+    # running alongside have their run as parent): make the failure visible
+    left = subprocess.run(["pgrep", "-x", PROCESS_NAME], capture_output=True, text=True)
+    for pid in left.stdout.split():
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] == "T" and fields[1] == "1":  # stopped, and its parent gone
+            os.kill(int(pid), signal.SIGKILL)
+            raise AssertionError(f"a stopped learner (pid {pid}) was left behind")
