@@ -38,6 +38,21 @@ def _learner_pid(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
     raise AssertionError("no learner process found")
 
 
+def _run_with_a_stopped_learner(calibration_file: Path, tmp_path: Path, loops: int,
+                                *extra: str) -> dict:
+    """A learning run whose learner gets SIGSTOP half a loop in (hung after 1 s); its
+    summary, once it exited 0."""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", str(loops),
+                          "--set", "learning.learner_hung_s=1.0", *extra)
+        _wait_run_time(out, proc, LOOP_S * 0.5)
+        os.kill(_learner_pid(proc), signal.SIGSTOP)
+        code, _, err = _finish(proc)
+    assert code == EXIT_OK, err[-3000:]
+    return _summary(out)
+
+
 def test_an_exception_in_the_cycle_stops_safely_and_writes_the_summary(calibration_file,
                                                                          tmp_path):
     """Defect 1: the tracker's serial line goes away mid-run (``unplug``: its pty closed, as a
@@ -103,15 +118,7 @@ def test_a_second_tool_in_view_is_not_followed(calibration_file, tmp_path):
 def test_a_hung_learner_is_killed_and_restarted(calibration_file, tmp_path):
     """Defect 4: a learner stopped by SIGSTOP keeps its process but its heartbeat stops; the
     supervisor (not the cycle) kills it and starts another, and the run learns on."""
-    out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "4",
-                          "--set", "learning.learner_hung_s=1.0")
-        _wait_run_time(out, proc, LOOP_S * 0.5)
-        os.kill(_learner_pid(proc), signal.SIGSTOP)
-        code, _, err = _finish(proc)
-    assert code == EXIT_OK, err[-3000:]
-    s = _summary(out)
+    s = _run_with_a_stopped_learner(calibration_file, tmp_path, 4)
     kinds = [e["kind"] for e in s["learner"]["events"]]
     assert "hung" in kinds and "restarted" in kinds, s["learner"]
     assert s["learner_restarts"] >= 1 and not s["learning_off"]
@@ -122,16 +129,8 @@ def test_the_restart_budget_switches_learning_off_and_the_run_goes_on(calibratio
                                                                       tmp_path):
     """Defect 4: with no restart allowed, a hung learner switches learning off; the run goes
     on to its end in application mode, and the summary says why."""
-    out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "3",
-                          "--set", "learning.learner_hung_s=1.0",
-                          "--set", "learning.max_learner_restarts=0")
-        _wait_run_time(out, proc, LOOP_S * 0.5)
-        os.kill(_learner_pid(proc), signal.SIGSTOP)
-        code, _, err = _finish(proc)
-    assert code == EXIT_OK, err[-3000:]
-    s = _summary(out)
+    s = _run_with_a_stopped_learner(calibration_file, tmp_path, 3,
+                                    "--set", "learning.max_learner_restarts=0")
     assert s["stop"]["reason"] == "RUN_COMPLETE"
     assert "learning off" in s["learning_off"], s["learner"]
     assert s["learner_restarts"] == 0
