@@ -56,13 +56,17 @@ SIM_RT_PRIORITY = 40
 class _LockedFrames:
     """The tracker model as the NDI emulator's frame source, read under the rig's lock.
 
-    ``hide_until_s``: until this simulated time the marker is reported missing (occluded).
+    ``hide_until_s``: until this simulated time the marker is reported missing (occluded);
+    ``outliers_until_s``: until then every frame is displaced by ``outlier_mm`` in a direction
+    of its own (a burst of reflections: the frame number seeds it, so lockstep runs repeat).
     """
 
     def __init__(self, sim: SimulatedRig, lock: threading.RLock) -> None:
         self._sim = sim
         self._lock = lock
         self.hide_until_s = -1.0
+        self.outliers_until_s = -1.0
+        self.outlier_mm = 0.0
 
     def latest(self, t_s: float) -> TrackerFrame | None:
         with self._lock:
@@ -71,6 +75,10 @@ class _LockedFrames:
             nan = np.full(3, np.nan)
             frame = dataclasses.replace(frame, visible=False, position_mm=nan,
                                         quaternion=np.full(4, np.nan), error_mm=math.nan)
+        elif frame is not None and frame.t_s < self.outliers_until_s and frame.visible:
+            u = np.random.default_rng(int(frame.frame_number)).normal(size=3)
+            frame = dataclasses.replace(
+                frame, position_mm=frame.position_mm + self.outlier_mm * u / np.linalg.norm(u))
         return frame
 
 
@@ -80,7 +88,8 @@ class FaultInjector:
     ``hide SECONDS`` (marker occluded), ``corrupt N`` (the next N tracking replies damaged),
     ``fault NODE CODE`` (drive NODE enters FAULT with EMCY CODE, hex), ``mute NODE`` (drive NODE
     stops its heartbeat), ``unplug`` (the tracker's serial line goes away, as when its USB cable
-    is pulled: the pty is closed). Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on
+    is pulled: the pty is closed), ``outliers SECONDS MM`` (for SECONDS every frame is off by MM
+    in a direction of its own). Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on
     stdout.
     """
 
@@ -111,6 +120,12 @@ class FaultInjector:
                 self.group[int(words[1])].heartbeat_muted = True
             elif cmd == "unplug":
                 self.ndi.close()
+            elif cmd == "outliers":
+                seconds, mm = float(words[1]), float(words[2])
+                if not (seconds > 0 and mm > 0):
+                    raise ValueError("SECONDS and MM must be > 0")
+                self.frames.outlier_mm = mm
+                self.frames.outliers_until_s = self.sim.t_s + seconds
             else:
                 raise ValueError(f"unknown command {cmd!r}")
         except (IndexError, ValueError, KeyError) as exc:

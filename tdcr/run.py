@@ -249,6 +249,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     model = None
     run_rig, latency_note = rig, ""
     learner = client = drives = can_log = bus = supervisor = None
+    learner_counts: dict[str, float] = {}
     try:
         if rig.source and Path(rig.source).is_file():  # the configuration this run used
             atomic_write_bytes(out / "rig.toml", Path(rig.source).read_bytes())
@@ -340,6 +341,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     finally:
         if supervisor is not None:
             supervisor.stop()
+        learner_counts = _learner_counts(learner)
         _close_all(client, drives, bus, can_log, learner)
     loop_ran = result is not None
     if result is None:  # the loop did not run: the drives were quick-stopped above
@@ -355,11 +357,53 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     summary["tracker_latency_s"] = run_rig.tracker.latency_s
     summary["tracker_latency"] = latency_note
     summary["can_log"] = can_log.stats() if can_log is not None else None
-    summary["learner"] = supervisor.summary() if supervisor is not None else None
+    summary["learner"] = ({**supervisor.summary(), "counts": learner_counts}
+                          if supervisor is not None else None)
+    summary["problems"] = _problems(summary)
     atomic_write_json(out / "summary.json", summary)
     if isinstance(raised, INPUT_ERRORS):
         raise raised
     return summary
+
+
+def _learner_counts(learner) -> dict[str, float]:
+    try:
+        return learner.stats() if learner is not None else {}
+    except Exception as exc:  # a learner segment already gone: the summary says nothing
+        log.error("the learner's counters: %s", exc)
+        return {}
+
+
+#: counters that mean something was lost or refused on the way: (summary section, key, what)
+_PROBLEM_COUNTERS = (
+    ("records", "run_log_dropped", "run-log rows dropped"),
+    ("records", "drives_tx_dropped", "CAN frames the drives' driver could not send"),
+    ("records", "drives_rx_bad", "CAN frames on the drives' COB-IDs that did not parse"),
+    ("tracker", "crc_errors", "tracker replies with a CRC error"),
+    ("tracker", "framing_errors", "tracker replies that did not parse"),
+    ("tracker", "timeouts", "tracker requests unanswered"),
+    ("tracker", "write_blocked", "tracker requests the line could not take"),
+)
+
+
+def _problems(summary: dict[str, Any]) -> list[str]:
+    """What was lost or refused during the run, in words (none: an empty list)."""
+    out = []
+    for section, key, what in _PROBLEM_COUNTERS:
+        n = (summary.get(section) or {}).get(key, 0)
+        if n:
+            out.append(f"{int(n)} {what}")
+    can = summary.get("can_log") or {}
+    if can.get("dropped"):
+        out.append(f"{int(can['dropped'])} CAN frames not written to can.log")
+    counts = (summary.get("learner") or {}).get("counts") or {}
+    for key, what in (("rejected", "learner candidates refused"),
+                      ("bad_pools", "pools the learner refused as malformed"),
+                      ("errors", "pools whose update failed"),
+                      ("pools_superseded", "pools superseded before the learner took them")):
+        if counts.get(key):
+            out.append(f"{int(counts[key])} {what}")
+    return out
 
 
 def _close_all(client, drives, bus, can_log, learner) -> None:
@@ -447,6 +491,11 @@ def _live_view(loop, thread: threading.Thread, quiet: bool) -> None:
             t.add_row("learner restarts", str(st.learner_restarts))
         if st.learning_off:
             t.add_row("learning", st.learning_off)
+        lost = [f"{n} {what}" for n, what in ((st.run_log_dropped, "run-log rows dropped"),
+                                               (st.tx_dropped, "CAN frames not sent"),
+                                               (st.rx_bad, "bad CAN frames")) if n]
+        if lost:
+            t.add_row("lost", ", ".join(lost))
         if st.stopping:
             t.add_row("stopping", st.stopping)
         return t
@@ -506,6 +555,7 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "ticks": result.ticks,
         "overruns": result.overruns, "lateness_us": result.lateness_us,
         "compute_us": result.compute_us, "overrun_ticks": result.overrun_ticks,
+        "records": result.record_counts,
         "safety": result.safety_counts, "filter": result.filter_counts,
         "tracker": result.tracker_counts, "learning_counts": result.learning_counts,
     }
@@ -536,6 +586,10 @@ def _print_summary(summary: dict[str, Any]) -> None:
                 f"{summary['rmvdpe_reduction_pct']:.1f} %; weights versions adopted: "
                 f"{len(summary['weights_versions'])}")
     c.print(f"stopped: {summary['stop']['text']}; overruns {summary['overruns']}")
+    if summary.get("learning_off"):
+        c.print(f"[bold]{summary['learning_off']}[/bold]")
+    if summary.get("problems"):
+        c.print("lost or refused on the way: " + "; ".join(summary["problems"]))
 
 
 def parse_trajectory_size(items: list[str] | tuple[str, ...]) -> dict[str, float]:

@@ -185,3 +185,38 @@ def test_connect_from_rig_uses_the_rig_file(emulator, rig):
         client.stop_tracking()
     finally:
         client.close()
+
+
+def test_connect_from_rig_resends_tracking_requests_after_the_rig_files_timeout(emulator, rig):
+    """Defect 6: set-up commands may wait (INIT takes seconds on a Polaris), the loop's
+    tracking requests may not: they are counted and resent after tracker.request_timeout_s."""
+    client, _ = connect_from_rig(rig, port=emulator.path)
+    try:
+        assert client.request_timeout_s == rig.tracker.request_timeout_s < client.timeout_s
+        client.stop_tracking()
+    finally:
+        client.close()
+
+
+def test_a_tracking_request_never_blocks_on_a_full_line():
+    """Defect 6: nobody reads the line (a tracker that stopped taking bytes): the requests
+    fill its buffer, and from then on request() returns at once, counting what it did not
+    send, instead of waiting for the port's write timeout."""
+    import os
+
+    master, slave = os.openpty()
+    try:
+        client = NdiClient(os.ttyname(slave), request_timeout_s=1e-6)
+        slowest = 0.0
+        for _ in range(3000):
+            t0 = time.perf_counter()
+            client.request("BX")
+            slowest = max(slowest, time.perf_counter() - t0)
+            if client.stats.write_blocked > 3:
+                break
+        assert client.stats.write_blocked > 3, client.stats
+        assert slowest < 0.05  # a blocking write would have waited its 1 s write timeout
+        client.close()
+    finally:
+        os.close(master)
+        os.close(slave)

@@ -6,7 +6,6 @@ starts in the same state every time, so its zero and registration stay valid.
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import time
@@ -17,7 +16,6 @@ import pytest
 from _sim import start_run
 
 from calibration.result import CalibrationResult
-from controller.learning.learner import PROCESS_NAME
 from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
 from controller.trajectories import make_trajectory
@@ -156,25 +154,6 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
         assert abs(got["true_mvdpe_mm"] - got["mvdpe_mm"]) < 3.0
 
 
-def test_killed_learner_is_restarted_and_the_loop_goes_on(calibration_file, tmp_path):
-    out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "4")
-        _wait_run_time(out, proc, LOOP_S * 1.5)
-        children = subprocess.run(["pgrep", "-x", "-P", str(proc.pid), PROCESS_NAME],
-                                  capture_output=True, text=True).stdout.split()
-        assert children, "no learner process found"
-        os.kill(int(children[0]), signal.SIGKILL)
-        code, _, err = _finish(proc)
-    assert code == 0, err[-3000:]
-    s = _summary(out)
-    assert s["stop"]["reason"] == "RUN_COMPLETE"
-    assert s["learner_restarts"] >= 1
-    assert "the learner exited" in err  # the supervisor saw it, and restarted it
-    assert [e["kind"] for e in s["learner"]["events"]][:2] == ["died", "restarted"], s["learner"]
-    _log_intact(out)
-
-
 @pytest.mark.parametrize("command, reason, text", [
     ("fault 2 2310", "EMCY", "overcurrent"),
     ("mute 3", "HEARTBEAT_LOST", "heartbeat"),
@@ -223,11 +202,15 @@ def test_corrupt_tracker_replies_are_rejected_and_counted(calibration_file, tmp_
         proc = _start_run(sp, calibration_file, out, "--loops", "2", "--no-learning")
         _wait_run_time(out, proc, 2.0)
         assert sp.command("corrupt 30").startswith("OK")
-        code, _, err = _finish(proc)
+        code, _out, err = _finish(proc)
     assert code == 0, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
     assert s["tracker"]["crc_errors"] + s["tracker"]["framing_errors"] >= 20
+    # and a person is told: in the summary's problems and at the end of the output
+    said = [p for p in s["problems"] if "tracker replies" in p]
+    assert said and any(p in out_text for p in said for out_text in (err, _out))
+    assert s["records"] == {"run_log_dropped": 0, "drives_tx_dropped": 0, "drives_rx_bad": 0}
     _log_intact(out)
 
 

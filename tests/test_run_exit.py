@@ -58,3 +58,17 @@ def test_trajectory_size_parses_to_mm():
     assert parse_trajectory_size(["diameter_mm=90", " width_mm = 12.5"]) == {
         "diameter_mm": 90.0, "width_mm": 12.5}
     assert parse_trajectory_size([]) == {}
+
+
+def test_what_was_lost_is_said_in_words():
+    """Defect 7: counters of lost or refused things reach the summary's ``problems``."""
+    from tdcr.run import _problems
+
+    summary = {"records": {"run_log_dropped": 0, "drives_tx_dropped": 3, "drives_rx_bad": 0},
+               "tracker": {"crc_errors": 2, "timeouts": 0}, "can_log": {"dropped": 1},
+               "learner": {"counts": {"rejected": 4.0, "errors": 0.0}}}
+    said = _problems(summary)
+    assert said == ["3 CAN frames the drives' driver could not send",
+                    "2 tracker replies with a CRC error", "1 CAN frames not written to can.log",
+                    "4 learner candidates refused"]
+    assert _problems({"records": {}, "tracker": {}}) == []

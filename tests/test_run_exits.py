@@ -19,6 +19,7 @@ from test_run import calibration_file as calibration_file
 
 from controller.learning.learner import PROCESS_NAME
 from controller.learning.online_training import TrainerSpec, travel_violation
+from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
 from simulator.sim_process import SimProcess
 from simulator.truth_log import truth_figures
@@ -38,21 +39,6 @@ def _learner_pid(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
     raise AssertionError("no learner process found")
 
 
-def _run_with_a_stopped_learner(calibration_file: Path, tmp_path: Path, loops: int,
-                                *extra: str) -> dict:
-    """A learning run whose learner gets SIGSTOP half a loop in (hung after 1 s); its
-    summary, once it exited 0."""
-    out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", str(loops),
-                          "--set", "learning.learner_hung_s=1.0", *extra)
-        _wait_run_time(out, proc, LOOP_S * 0.5)
-        os.kill(_learner_pid(proc), signal.SIGSTOP)
-        code, _, err = _finish(proc)
-    assert code == EXIT_OK, err[-3000:]
-    return _summary(out)
-
-
 def test_an_exception_in_the_cycle_stops_safely_and_writes_the_summary(calibration_file,
                                                                          tmp_path):
     """Defect 1: the tracker's serial line goes away mid-run (``unplug``: its pty closed, as a
@@ -60,7 +46,7 @@ def test_an_exception_in_the_cycle_stops_safely_and_writes_the_summary(calibrati
     flushes its logs, writes summary.json naming the error, and exits 1."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
+        proc = _start_run(sp, calibration_file, out, "--loops", "4", "--no-learning")
         _wait_run_time(out, proc, 2.0)
         assert sp.command("unplug").startswith("OK")
         code, _, err = _finish(proc)
@@ -115,26 +101,42 @@ def test_a_second_tool_in_view_is_not_followed(calibration_file, tmp_path):
         assert abs(loop["true_mvdpe_mm"] - loop["mvdpe_mm"]) < 3.0, fig["loops"]
 
 
-def test_a_hung_learner_is_killed_and_restarted(calibration_file, tmp_path):
-    """Defect 4: a learner stopped by SIGSTOP keeps its process but its heartbeat stops; the
-    supervisor (not the cycle) kills it and starts another, and the run learns on."""
-    s = _run_with_a_stopped_learner(calibration_file, tmp_path, 4)
+def test_the_supervisor_restarts_a_dead_learner_then_kills_a_hung_one_within_its_budget(
+        calibration_file, tmp_path):
+    """Defect 4: the learner supervised from outside the cycle. Killed, it is restarted (the
+    run learns on); the restarted one stopped by SIGSTOP keeps its process but not its
+    heartbeat: hung, and with the budget of one restart spent, learning is switched off and the
+    run goes on to its end in application mode, saying why."""
+    out = tmp_path / "run"
+    with SimProcess("--lockstep") as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "4",
+                          "--set", "learning.learner_hung_s=1.0",
+                          "--set", "learning.max_learner_restarts=1")
+        _wait_run_time(out, proc, LOOP_S * 0.5)
+        first = _learner_pid(proc)
+        os.kill(first, signal.SIGKILL)
+        deadline = time.monotonic() + 60.0
+        second = first
+        while second == first:  # the supervisor's restart
+            assert time.monotonic() < deadline, "the learner was not restarted"
+            time.sleep(0.2)
+            second = _learner_pid(proc)
+        # once the new learner's weights are in use it is running (not starting): stop it
+        version = read_run_log(out / "run_log.csv")["weights_version"][-1]
+        while read_run_log(out / "run_log.csv")["weights_version"][-1] <= version:
+            assert time.monotonic() < deadline and proc.poll() is None, "no update came"
+            time.sleep(0.2)
+        os.kill(second, signal.SIGSTOP)
+        code, _, err = _finish(proc)
+    assert code == EXIT_OK, err[-3000:]
+    s = _summary(out)
     kinds = [e["kind"] for e in s["learner"]["events"]]
-    assert "hung" in kinds and "restarted" in kinds, s["learner"]
-    assert s["learner_restarts"] >= 1 and not s["learning_off"]
-    assert s["weights_versions"], "no update was adopted after the restart"
-
-
-def test_the_restart_budget_switches_learning_off_and_the_run_goes_on(calibration_file,
-                                                                      tmp_path):
-    """Defect 4: with no restart allowed, a hung learner switches learning off; the run goes
-    on to its end in application mode, and the summary says why."""
-    s = _run_with_a_stopped_learner(calibration_file, tmp_path, 3,
-                                    "--set", "learning.max_learner_restarts=0")
+    assert kinds == ["died", "restarted", "hung", "learning off"], s["learner"]
+    assert "the learner exited" in err
+    assert s["learner_restarts"] == 1 and "learning off" in s["learning_off"], s["learner"]
     assert s["stop"]["reason"] == "RUN_COMPLETE"
-    assert "learning off" in s["learning_off"], s["learner"]
-    assert s["learner_restarts"] == 0
     assert s["loops"][-1]["mode_after"] == "APPLICATION"
+    _log_intact(out)
 
 
 def test_the_travel_check_counts_the_zero_the_loop_commands_from():
@@ -166,3 +168,4 @@ def _no_leftover_learners():
         if fields[0] == "T" and fields[1] == "1":  # stopped, and its parent gone
             os.kill(int(pid), signal.SIGKILL)
             raise AssertionError(f"a stopped learner (pid {pid}) was left behind")
+

@@ -91,6 +91,9 @@ class LoopStatus:
     lateness_p99_us: float = math.nan
     learner_restarts: int = 0
     learning_off: str = ""  # why learning was switched off mid-run ("" while it is on)
+    run_log_dropped: int = 0  # rows the run log could not take (a stop)
+    tx_dropped: int = 0  # CAN frames the drives' driver could not send
+    rx_bad: int = 0  # CAN frames on the drives' COB-IDs that did not parse
     tracker_lost: bool = False
     stopping: str = ""
 
@@ -109,6 +112,8 @@ class RunResult:
     weights_versions: list[tuple[int, float]] = field(default_factory=list)
     learner_restarts: int = 0
     learning_off: str = ""  # why learning was switched off mid-run ("" if it was not)
+    #: what was lost on the way: run-log rows dropped, CAN frames not sent or not parsed
+    record_counts: dict[str, int] = field(default_factory=dict)
     safety_counts: dict[str, int] = field(default_factory=dict)
     filter_counts: dict[str, int] = field(default_factory=dict)
     tracker_counts: dict[str, int] = field(default_factory=dict)
@@ -298,9 +303,11 @@ class ControlLoop:
             self._send(now)
             self._log(t_tick, lateness, t)
             self._adopt_weights(t)
-            if self.learner is not None and now - last_learner_check > LEARNER_CHECK_EVERY_S:
+            if now - last_learner_check > LEARNER_CHECK_EVERY_S:
                 last_learner_check = now
-                self._check_learner()
+                if self.learner is not None:
+                    self._check_learner()
+                self._check_counters()
             with self._stop_lock:
                 if self._stop is not None:
                     stop = self._stop
@@ -585,6 +592,18 @@ class ControlLoop:
             self.status.weights_version = v
             log.info("adopted weights version %d at t = %.3f s", v, t)
 
+    def _check_counters(self) -> None:
+        """What is being lost, for the live view; a run log that drops rows stops the run
+        (recorded data is never lost: the robot is not driven without its record)."""
+        st = self.status
+        st.run_log_dropped = self.run_log.dropped if self.run_log is not None else 0
+        st.tx_dropped = int(getattr(self.drives, "tx_dropped", 0))
+        st.rx_bad = int(getattr(self.drives, "rx_bad", 0))
+        if st.run_log_dropped:
+            self.request_stop(StopReason.RECORD_LOST,
+                              f"the run log dropped {st.run_log_dropped} row(s): its writer "
+                              "cannot keep up with the disk")
+
     def _check_learner(self) -> None:
         """Follow the supervisor: its restart count, and learning switched off for good."""
         sup = self.supervisor
@@ -667,6 +686,10 @@ class ControlLoop:
             weights_versions=list(self._versions),
             learner_restarts=self.supervisor.restarts if self.supervisor is not None else 0,
             learning_off=self._learning_off,
+            record_counts={"run_log_dropped": (self.run_log.dropped if self.run_log is not None
+                                               else 0),
+                           "drives_tx_dropped": int(getattr(d, "tx_dropped", 0)),
+                           "drives_rx_bad": int(getattr(d, "rx_bad", 0))},
             safety_counts={v.name: self.safety.count(v) for v in Verdict},
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
                            "stale": self.filter.stale, "missing": self.filter.missing},

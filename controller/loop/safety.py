@@ -94,6 +94,7 @@ class StopReason(Enum):
     SIGINT = "SIGINT"
     SIGTERM = "SIGTERM"
     RUN_COMPLETE = "run complete"
+    RECORD_LOST = "run log losing rows"
     CRASH = "unexpected error"  # an exception the run did not expect; its type and text follow
 
 
@@ -112,6 +113,7 @@ STOP_ACTIONS: dict[StopReason, StopAction] = {
     StopReason.SIGINT: StopAction.RAMP,
     StopReason.SIGTERM: StopAction.RAMP,
     StopReason.RUN_COMPLETE: StopAction.RAMP,
+    StopReason.RECORD_LOST: StopAction.RAMP,
     # ramp where the drives and the bus still allow it, else quick stop and disable
     StopReason.CRASH: StopAction.RAMP,
 }

@@ -69,6 +69,7 @@ class TrackerSettings(Protocol):
     port: str
     baud: int
     tool_rom: str
+    request_timeout_s: float
 
 
 class RigWithTracker(Protocol):
@@ -90,6 +91,7 @@ class ClientStats:
     error_replies: int = 0
     timeouts: int = 0
     unexpected: int = 0
+    write_blocked: int = 0  # tracking requests not sent: the line's output buffer was full
 
     def count(self, err: NdiProtocolError) -> None:
         """Count one protocol error by kind."""
@@ -124,17 +126,24 @@ class _Pending:
 class NdiClient:
     """Client of one tracker on a serial port (a real one, or the emulator's pty).
 
-    ``timeout_s`` bounds a blocking command and how long a pipelined request may stay
-    unanswered before it is counted as a timeout and sent again; ``reset_timeout_s`` bounds
-    the wait for RESETBE6F after a break. The port opens at 9600 baud, the tracker's default.
+    ``timeout_s`` bounds a blocking command (set-up: INIT, tool loading); ``request_timeout_s``
+    (default ``timeout_s``) how long a pipelined tracking request may stay unanswered before it
+    is counted as a timeout and sent again; ``reset_timeout_s`` bounds the wait for RESETBE6F
+    after a break. The port opens at 9600 baud, the tracker's default. The pipelined calls the
+    control loop makes (:meth:`request`, :meth:`poll`) never block: a request the line cannot
+    take at once is not sent (``stats.write_blocked``) and goes at the next call.
     """
 
-    def __init__(self, port: str, timeout_s: float = 1.0, reset_timeout_s: float = 5.0) -> None:
-        if timeout_s <= 0 or reset_timeout_s <= 0:
+    def __init__(self, port: str, timeout_s: float = 1.0, reset_timeout_s: float = 5.0,
+                 request_timeout_s: float | None = None) -> None:
+        request_timeout_s = timeout_s if request_timeout_s is None else request_timeout_s
+        if timeout_s <= 0 or reset_timeout_s <= 0 or request_timeout_s <= 0:
             raise ValueError(f"timeouts must be > 0 (timeout_s={timeout_s}, "
-                             f"reset_timeout_s={reset_timeout_s})")
+                             f"reset_timeout_s={reset_timeout_s}, "
+                             f"request_timeout_s={request_timeout_s})")
         self.port = port
         self.timeout_s = timeout_s
+        self.request_timeout_s = request_timeout_s
         self.reset_timeout_s = reset_timeout_s
         self.stats = ClientStats()
         self.last_error: NdiProtocolError | None = None
@@ -361,15 +370,18 @@ class NdiClient:
     def request(self, mode: str = "BX", option: int = TRACKING_OPTION) -> bool:
         """Write a tracking request unless one is outstanding; return True if written.
 
-        An outstanding request older than ``timeout_s`` is counted as a timeout and replaced.
+        An outstanding request older than ``request_timeout_s`` is counted as a timeout and
+        replaced. Never blocks: when the line's output buffer is full the request is not
+        written (counted in ``stats.write_blocked``; False). OSError when the port is gone.
         """
         if mode not in ("BX", "TX"):
             raise ValueError(f"tracking mode {mode!r} must be 'BX' or 'TX'")
         now = time.monotonic()
         if self._pending is not None:
-            if now - self._pending.sent_s < self.timeout_s:
+            if now - self._pending.sent_s < self.request_timeout_s:
                 return False
-            self._note(NdiTimeout(f"no reply to {self._pending.mode} within {self.timeout_s} s"))
+            self._note(NdiTimeout(f"no reply to {self._pending.mode} within "
+                                  f"{self.request_timeout_s} s"))
             self._pending = None
         if self._stream.pending:  # bytes of no complete reply: stale now, like ndicapi's flush
             self._read_now()
@@ -377,7 +389,16 @@ class NdiClient:
         frame = self._requests.get((mode, option))
         if frame is None:
             frame = self._requests[(mode, option)] = encode_command(mode, f"{option:04X}")
-        self._ser.write(frame)
+        # the fd is non-blocking (pyserial's write would wait up to its write timeout)
+        try:
+            n = os.write(self._fd, frame)
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            raise OSError(f"NDI serial port {self.port!r} write failed: {exc}") from exc
+        if n < len(frame):  # a request cut short is answered with an error reply, if at all
+            self.stats.write_blocked += 1
+            return False
         self._pending = _Pending(mode, option, now)
         return True
 
@@ -441,14 +462,17 @@ class NdiClient:
 def connect_from_rig(rig: RigWithTracker, port: str | None = None, timeout_s: float = 1.0
                      ) -> tuple[NdiClient, int]:
     """Open ``rig.tracker.port`` (or ``port``), connect at ``rig.tracker.baud``, load the tool
-    ROM (``rig.tracker.tool_rom``, or the placeholder when empty) and start tracking.
+    ROM (``rig.tracker.tool_rom``, or the placeholder when empty) and start tracking. Set-up
+    commands wait up to ``timeout_s``; tracking requests are resent after
+    ``rig.tracker.request_timeout_s``.
 
-    Returns the client and the tool's port handle.
+    Returns the client and the tool's port handle (the loop reads that tool's frames).
     """
     from firmware_bridge.ndi import default_rom_path
 
     tracker = rig.tracker
-    client = NdiClient(port or tracker.port, timeout_s=timeout_s)
+    client = NdiClient(port or tracker.port, timeout_s=timeout_s,
+                       request_timeout_s=float(tracker.request_timeout_s))
     try:
         client.connect(int(tracker.baud))
         handle = client.load_tool(tracker.tool_rom or default_rom_path())
