@@ -123,6 +123,11 @@ def one_run(out: Path, loops: int, extra: list[str]) -> dict[str, Any]:
         "compute_p50_us": round(s.get("compute_us", {}).get("p50", float("nan")), 1),
         "compute_p99_us": round(s.get("compute_us", {}).get("p99", float("nan")), 1),
         "first_overruns": s.get("overrun_ticks", [])[:5],
+        # what the filter ran with (the sweep's measurement) and what the tracker line saw
+        "tracker_latency_s": s.get("tracker_latency_s"),
+        "tracker_latency": s.get("tracker_latency"),
+        "tracker": s.get("tracker", {}),
+        "problems": s.get("problems", []),
     })
     return res
 

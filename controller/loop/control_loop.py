@@ -67,6 +67,9 @@ LEARNER_CHECK_EVERY_S = 0.5  # how often the loop looks at the learner's health
 #: trains (an update, FTRL and the L-BFGS refinement, takes ~110-160 ms median, 180 ms p90 on
 #: this machine kind: benchmarks.learner's learner_update_ms)
 LOCKSTEP_LEARNER_S = 0.2
+#: a point is due this much before its trajectory time (s): lockstep's clock adds cycles in
+#: floating point, so the tick of a point's time may read a hair before it
+POINT_DUE_SLACK_S = 1e-6
 LOCKSTEP_LEARNER_WAIT_S = 20.0  # lockstep: longest wall wait for an update to finish
 PREROLL_S = 2.0  # longest hold at the start waiting for the first tracker frame (loop time)
 APPROACH_MAX_S = 5.0  # longest move to the first trajectory point before the clock starts
@@ -206,7 +209,6 @@ class ControlLoop:
         self._holds = 0  # loop starts held for an update
         self._hold_start = 0  # tick the current hold began
         self._settle = -1  # in a hold: ticks left to hold once the weights are in; -1: none
-        self.ticks_per_point = trajectory.sample_period_s * self.rate_hz
         self.total_points = self.loops * n
         self.desired_z = _desired_z(trajectory, self.s)
         self.status = LoopStatus(mode=Mode.LEARNING if self.learning else Mode.APPLICATION)
@@ -268,7 +270,7 @@ class ControlLoop:
         # the trajectory's clock starts with the first tick after the pre-roll
         k = self._preroll_ticks
         t_start = self.clock.now_s() + (self.cycle_s if self.lockstep else 0.0)
-        next_point_tick = float(k)
+        next_point_t = 0.0
         while stop is None:
             lateness = self._wait(k)
             now = self.clock.now_s()
@@ -276,12 +278,16 @@ class ControlLoop:
             if stop is not None:
                 self._done()
                 break
-            due = k - self._held_ticks >= next_point_tick
+            t_tick = now - t_start
+            t = t_tick - self._held_ticks * self.cycle_s
+            # a point is due by the trajectory's clock, not by counting ticks: in real time a
+            # late tick is not caught up, and counted ticks fall behind the clock the setpoints
+            # follow, so the tip would be measured further along the path than its point
+            due = t >= next_point_t - POINT_DUE_SLACK_S
             if due and self._holding(k, points):
                 due = False
                 self._held_ticks += 1  # the trajectory clock stands still this tick
-            t_tick = now - t_start
-            t = t_tick - self._held_ticks * self.cycle_s
+                t -= self.cycle_s
             # trajectory point boundary: monitor, pool, mode
             if due:
                 self._settle = -1
@@ -292,7 +298,7 @@ class ControlLoop:
                 # point ``points`` is due now: the setpoint is on it, measure the tip there
                 self._point_done(points, now)
                 points += 1
-                next_point_tick = self._preroll_ticks + points * self.ticks_per_point
+                next_point_t = points * self.traj.sample_period_s
             self.traj.position_at(t, out=self._xy)
             self._excited = self.mode is Mode.LEARNING and self.excitation.amplitude_mm > 0.0
             if self._excited:
