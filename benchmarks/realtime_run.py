@@ -106,6 +106,10 @@ def one_run(out: Path, loops: int, extra: list[str]) -> dict[str, Any]:
         res["error"] = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "?"
         return res
     s = json.loads(summary_path.read_text())
+    if not (out / "run_log.csv").exists():  # it stopped before its loop ran
+        res.update({"stop": s["stop"]["text"], "phase": s.get("phase"),
+                    "error": s["stop"]["text"]})
+        return res
     true = truth_figures(out, truth, load_rig())
     res.update({
         "stop": s["stop"]["text"],

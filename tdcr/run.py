@@ -51,7 +51,7 @@ from calibration.train import pretrain_de_novo
 from controller.learning.learner import LearnerHandle, LearnerOptions
 from controller.learning.online_training import TrainerSpec
 from controller.learning.supervisor import LearnerSupervisor
-from controller.loop.control_loop import ControlLoop, RunResult
+from controller.loop.control_loop import ControlLoop, RunResult, drive_stop
 from controller.loop.feedback import FeedbackCorrector
 from controller.loop.realtime import helper_priority, prepare_process
 from controller.loop.safety import Stop, StopReason
@@ -335,9 +335,14 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
         log.warning("stopped during %s: %s", phase, stop)
     except Exception as exc:
         raised = exc
-        stop = Stop.crash(exc, f"during {phase}")
-        if not isinstance(exc, INPUT_ERRORS):
-            log.exception("%s during %s", type(exc).__name__, phase)
+        if drives is not None and drives.safe_state and not isinstance(exc, INPUT_ERRORS):
+            # a drive fault or a lost link that ended bring-up or calibration: a safety stop
+            stop = drive_stop(drives)
+            log.error("%s during %s: %s", type(exc).__name__, phase, exc)
+        else:
+            stop = Stop.crash(exc, f"during {phase}")
+            if not isinstance(exc, INPUT_ERRORS):
+                log.exception("%s during %s", type(exc).__name__, phase)
     finally:
         if supervisor is not None:
             supervisor.stop()

@@ -408,7 +408,7 @@ class ControlLoop:
         d = self.drives
         d.poll()
         if d.safe_state:
-            return _drive_stop(d)
+            return drive_stop(d)
         sample = self.tracker.poll()
         if sample is not None:
             hs = sample.reply.handles
@@ -772,8 +772,9 @@ def _desired_z(traj: Trajectory, s: float) -> np.ndarray:
     return z_exact(traj.points[:, 0], traj.points[:, 1], s)
 
 
-def _drive_stop(drives) -> Stop:
-    """The stop a drive's safe state stands for, named."""
+def drive_stop(drives) -> Stop:
+    """The stop a drive's safe state stands for, named (``drives``: an ``Epos4Drives`` in
+    its safe state)."""
     reason_text = drives.safe_reason or "drive safe state"
     for i, fault in enumerate(drives.fault):
         if fault is not None:
