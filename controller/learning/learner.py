@@ -14,7 +14,8 @@ Processes and channels (all shared memory, created and owned by the handle):
   published with a version (monotonic over the segment's life, also across learner restarts).
   ``poll_new_weights(into)`` copies a new intact version into the live model's flat buffer.
 * **status / control**: two small ``multiprocessing`` raw double arrays (no lock): the learner's
-  counters and heartbeat; the handle's stop and accumulator-reset requests.
+  counters and heartbeat; the handle's stop and accumulator-reset requests and the
+  calibration's zero (``set_zero_mm``).
 
 The learner is forked when the controller has no other thread yet (the first start, before the bus
 is opened: a fork starts in tens of ms, a spawned interpreter importing torch takes ~2.5 s of CPU),
@@ -22,7 +23,9 @@ else spawned (a restart while the loop runs: forking a process whose other threa
 can deadlock the child). It runs torch with one thread, polls the inbox every ``poll_interval_s``,
 trains each new pool with :class:`~controller.learning.online_training.Trainer` (FTRL, validation)
 and publishes accepted candidates. If it dies, ``is_alive()`` says so and ``restart()`` starts a new
-one from the last good weights: the last version the handle adopted, or the initial weights.
+one from the last good weights: the last version the handle adopted, or the initial weights; the
+counters carry on and an unfinished pool is retried once. Who decides to restart it is
+``controller.learning.supervisor``, a thread of the run, never the control cycle.
 """
 
 from __future__ import annotations
