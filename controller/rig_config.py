@@ -164,6 +164,8 @@ class SafetyConfig:
     tendon_rate_mm_s: float = _f(15.0, 0.01, 500.0, "setpoint rate limit")
     workspace_radius_mm: float = _f(130.0, 1.0, 2000.0, "largest desired tip distance from axis")
     tracker_lost_s: float = _f(0.5, 0.01, 60.0, "tracker outage before hold and stop learning")
+    tracker_lost_stop_s: float = _f(10.0, 0.1, 3600.0, "held this long without the tracker "
+                                    "(marker hidden, serial line gone), the run stops")
     stop_ramp_s: float = _f(2.0, 0.1, 60.0, "ramp time to the straight pose on stop")
     out_of_travel: str = _f("hold", doc="a model output beyond the modules' travel: hold (the "
                             "last safe setpoint; a run stops when it lasts) | clamp (to the "

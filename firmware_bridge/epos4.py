@@ -191,6 +191,7 @@ class Epos4Drives:
         self.goal = State.SWITCH_ON_DISABLED
         self.safe_state = False
         self.safe_reason = ""
+        self.bus_failed = ""  # why the transport itself failed ("" while it works)
         self.cycle = 0
         self.tx_dropped = 0
         self.rx_frames = 0
@@ -251,6 +252,12 @@ class Epos4Drives:
         if th is not None and th is not threading.current_thread():
             th.join(timeout)
         self._hb_thread = None
+
+    @property
+    def cyclic(self) -> bool:
+        """True from :meth:`bring_up` to :meth:`shutdown`: the drives are in cyclic operation
+        (enabled, or meant to be) and :meth:`shutdown` has work to do."""
+        return self._cyclic
 
     @property
     def heartbeat_thread_alive(self) -> bool:
@@ -519,6 +526,8 @@ class Epos4Drives:
     def poll(self) -> int:
         """Drain received frames without blocking; returns how many were read."""
         count = 0
+        if self.bus_failed:
+            return count
         recv = self.bus.recv
         route = self.router.table.get
         while True:
@@ -529,10 +538,14 @@ class Epos4Drives:
                 log.debug("bus receive error: %s", exc)
                 break
             except Exception as exc:  # the transport itself failed (server gone, socket reset)
+                self.bus_failed = f"CAN bus receive failed: {exc!r}"
                 for i in range(len(self.node_ids)):
-                    self.lost[i] = f"bus receive failed: {exc!r}"
-                self._enter_safe_state(f"bus receive failed: {exc!r}")
-                raise Epos4Error(f"CAN bus receive failed: {exc!r}") from exc
+                    self.lost[i] = self.bus_failed
+                self._enter_safe_state(self.bus_failed)
+                if not self._armed:  # bring-up or a set-up step: it cannot go on
+                    raise Epos4Error(self.bus_failed) from exc
+                # in operation the safe state says it: the caller stops on it
+                return count
             if msg is None:
                 break
             count += 1
@@ -568,6 +581,8 @@ class Epos4Drives:
 
     def _tpdo_late(self, i: int) -> bool:
         """Drive i's TPDO1 of the last SYNC, or its TPDO2 due with that SYNC, is missing."""
+        if self._cyclic and self.nmt_state[i] not in (None, 0x05) and self.lost[i]:
+            return False  # it left operational (a reset, a stop): it sends no TPDO to wait for
         return bool(self.tpdo_age[i]) or (self._current_seen[i]
                                           and self.current_age[i] == pf.CURRENT_EVERY_N_SYNC)
 
@@ -588,6 +603,8 @@ class Epos4Drives:
             self.poll()
             if self.tpdos_fresh():
                 return True
+            if self.bus_failed:
+                return False
             left = deadline - time.monotonic()
             if left <= 0:
                 return False
@@ -626,6 +643,8 @@ class Epos4Drives:
             self.hb_age[i] = 0
             prev = self.nmt_state[i]
             self.nmt_state[i] = state
+            if state == 0x00:  # boot-up: it was reset, and a drive that boots is disabled
+                self.state[i] = State.SWITCH_ON_DISABLED
             if self._cyclic and state != 0x05 and prev == 0x05:
                 self.lost[i] = f"NMT state {NMT_NAMES.get(state, hex(state))}"
                 self._enter_safe_state(f"node {self.node_ids[i]} left operational "
@@ -663,6 +682,12 @@ class Epos4Drives:
         """Quick stop, then disable voltage; switch the heartbeat consumers off; pre-op; then
         stop the master-heartbeat thread."""
         if not self._cyclic:
+            self.stop_heartbeat()
+            return
+        if self.bus_failed:  # nothing reaches them: their heartbeat consumers stop them
+            log.warning("shutdown: %s; the drives' heartbeat consumers stop them",
+                        self.bus_failed)
+            self._cyclic = False
             self.stop_heartbeat()
             return
         self.goal = State.QUICK_STOP_ACTIVE

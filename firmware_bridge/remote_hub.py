@@ -17,8 +17,10 @@ fewer per frame.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -90,6 +92,7 @@ class _HubHandler(ClientRequestHandler):
         no_delay(self.request)
         hub: HubServer = self.server  # type: ignore[assignment]
         protocol = _HubProtocol(hub.config, WebSocket(None, chosen, sock=self.request), hub)
+        protocol.sock = self.request
         try:
             protocol.run()
         finally:
@@ -117,6 +120,18 @@ class HubServer(RemoteServer):
     def peers(self) -> tuple[Any, ...]:
         """The connected clients (a snapshot; safe to iterate while others connect)."""
         return self._peers
+
+    def drop_clients(self) -> int:
+        """Disconnect every websocket client at once (their sockets shut down, as when the
+        server's process dies); returns how many. In-process clients stay."""
+        n = 0
+        for peer in self.peers():
+            sock = getattr(peer, "sock", None)
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.shutdown(socket.SHUT_RDWR)
+                n += 1
+        return n
 
     def local_bus(self) -> HubBus:
         """A client of this hub inside this process (see :class:`HubBus`)."""

@@ -88,17 +88,29 @@ class FaultInjector:
     ``hide SECONDS`` (marker occluded), ``corrupt N`` (the next N tracking replies damaged),
     ``fault NODE CODE`` (drive NODE enters FAULT with EMCY CODE, hex), ``mute NODE`` (drive NODE
     stops its heartbeat), ``unplug`` (the tracker's serial line goes away, as when its USB cable
-    is pulled: the pty is closed), ``outliers SECONDS MM`` (for SECONDS every frame is off by MM
-    in a direction of its own). Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on
-    stdout.
+    is pulled: the pty is closed), ``replug`` (it comes back: a new pty, the ``--pty-link``
+    moved to it, as udev moves ``/dev/serial/by-id``; the tracker itself kept tracking),
+    ``outliers SECONDS MM`` (for SECONDS every frame is off by MM in a direction of its own),
+    ``kill-bus`` (the CAN transport goes away: every client of the served bus disconnected and
+    the server closed; in lockstep the rig's clock then runs on in real time, as hardware does,
+    so the drives' heartbeat consumers notice), ``reboot NODE`` (drive NODE resets: boot-up
+    message, pre-operational, its PDO mapping back to the defaults), ``jam NODE`` (module NODE
+    stops following its target, as a blocked spindle: the drive's following-error check
+    trips), ``stall MS`` (the whole rig freezes for MS ms: no frame, no SYNC answered) and
+    ``status`` (each drive's CiA 402 state and NMT state, ``OK status 1:STATE/NMT ...``).
+    Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on stdout.
     """
 
     def __init__(self, sim: SimulatedRig, group: Epos4EmulatorGroup, frames: _LockedFrames,
-                 ndi: NdiEmulator) -> None:
+                 ndi: NdiEmulator, bridge: SimBridge | None = None, server: object = None,
+                 pty_link: str | None = None) -> None:
         self.sim = sim
         self.group = group
         self.frames = frames
         self.ndi = ndi
+        self.bridge = bridge
+        self.server = server
+        self.pty_link = pty_link
         self._corrupt_left = 0
 
     def handle(self, line: str) -> str:
@@ -120,6 +132,30 @@ class FaultInjector:
                 self.group[int(words[1])].heartbeat_muted = True
             elif cmd == "unplug":
                 self.ndi.close()
+            elif cmd == "replug":
+                pty = self.ndi.start()
+                if self.pty_link:
+                    _link(pty, self.pty_link)
+                return f"OK replug pty={pty}"
+            elif cmd == "kill-bus":
+                self._kill_bus()
+            elif cmd == "reboot":
+                with self.group.lock:
+                    self.group[int(words[1])].boot()
+            elif cmd == "jam":
+                node = self.group[int(words[1])]
+                if self.bridge is None:
+                    raise ValueError("no rig bridge to jam")
+                self.bridge.jammed.add(self.group.nodes.index(node))
+            elif cmd == "stall":
+                ms = float(words[1])
+                if not 0 < ms <= 60_000:
+                    raise ValueError("MS must be in (0, 60000]")
+                with self.group.lock:  # the drives, the plant and the tracker's frames
+                    time.sleep(ms / 1000.0)
+            elif cmd == "status":
+                return "OK status " + " ".join(
+                    f"{n.id}:{n.state.name}/{n.nmt_state:#04x}" for n in self.group.nodes)
             elif cmd == "outliers":
                 seconds, mm = float(words[1]), float(words[2])
                 if not (seconds > 0 and mm > 0):
@@ -131,6 +167,17 @@ class FaultInjector:
         except (IndexError, ValueError, KeyError) as exc:
             return f"ERR {line.strip()}: {exc}"
         return f"OK {line.strip()}"
+
+    def _kill_bus(self) -> None:
+        server = self.server
+        if server is None:
+            raise ValueError("the bus is not served by this simulator (--bus given)")
+        server.drop_clients()
+        server.shutdown()
+        server.server_close()
+        if self.bridge is not None and self.bridge.lockstep:
+            self.bridge.lockstep = False  # no SYNC will come: time runs on for the hardware
+            self.bridge.start_realtime()
 
     def poll(self) -> None:
         """End a burst of corrupted replies once it has been served."""
@@ -159,6 +206,7 @@ class SimBridge:
         self.cycle_s = 1.0 / rig.loop.rate_hz
         self.counts_per_mm = rig.drives.counts_per_mm
         self._targets = np.zeros(4)
+        self.jammed: set[int] = set()  # modules (0-3) whose spindle no longer turns
         self.syncs = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -184,8 +232,8 @@ class SimBridge:
     def take_targets(self) -> None:
         pos = self.sim.actuators.positions_mm
         for i, node in enumerate(self.group.nodes):
-            self._targets[i] = (node.target_counts / self.counts_per_mm if node.enabled
-                                else pos[i])
+            self._targets[i] = (node.target_counts / self.counts_per_mm
+                                if node.enabled and i not in self.jammed else pos[i])
         self.sim.set_targets_mm(self._targets)
 
     def publish(self) -> None:
@@ -288,9 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         group.start()
         pty = ndi.start()
         if args.pty_link:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(args.pty_link)
-            os.symlink(pty, args.pty_link)
+            _link(pty, args.pty_link)
         # Everything the simulator keeps exists now (its modules, the plant, the emulators,
         # the served bus): move it out of the collector's reach. Left in, a full collection
         # walks ~120k objects, holding the GIL for 30-75 ms (measured), and no TPDO goes out
@@ -300,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         gc.enable()
         if not args.lockstep:
             bridge.start_realtime()
-        injector = FaultInjector(sim, group, frames, ndi)
+        injector = FaultInjector(sim, group, frames, ndi, bridge, server, args.pty_link)
         threading.Thread(target=injector.serve_stdin, args=(stop,), name="sim-commands",
                          daemon=True).start()
         print(f"READY bus={url} pty={pty} lockstep={int(args.lockstep)}", flush=True)
@@ -324,6 +370,15 @@ def main(argv: list[str] | None = None) -> int:
                 server.shutdown()
     print(f"STOPPED t={sim.t_s:.3f} syncs={bridge.syncs}", file=sys.stderr, flush=True)
     return 0
+
+
+def _link(target: str, link: str) -> None:
+    """Point the symlink ``link`` at ``target`` (replaced in one rename: never missing)."""
+    tmp = f"{link}.new"
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+    os.symlink(target, tmp)
+    os.replace(tmp, link)
 
 
 def _realtime_priority(priority: int) -> None:

@@ -57,6 +57,7 @@ from controller.loop.realtime import helper_priority, prepare_process
 from controller.loop.safety import Stop, StopReason
 from controller.loop.timing import GcPause, realtime_setup
 from controller.loop.tip_filter import Registration
+from controller.loop.tracker_link import TrackerLink
 from controller.models import script_and_warm
 from controller.models.fkm_file import load_fkm
 from controller.models.weights import WeightsError, model_from_file, save_weights
@@ -101,7 +102,22 @@ def exit_code(reason: StopReason) -> int:
         return EXIT_OPERATOR_STOP
     if reason is StopReason.CRASH:
         return EXIT_CRASH
+    if reason is StopReason.BAD_INPUT:
+        return EXIT_BAD_INPUT
     return EXIT_SAFETY_STOP
+
+
+def write_refusal(out: Path | None, text: str) -> None:
+    """``summary.json`` of a run refused before it began (a bad rig file or argument) in
+    ``out``, when a folder was named: a record of what was refused and why."""
+    if out is None:
+        return
+    stop = Stop.of(StopReason.BAD_INPUT, text)
+    atomic_write_json(out / "summary.json", {
+        "stop": {"reason": stop.reason.name, "action": stop.action.name,
+                 "detail": stop.detail, "text": str(stop)},
+        "phase": "set-up", "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "problems": [text]})
 
 
 class RunInputError(ValueError):
@@ -327,9 +343,15 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
                            learner=learner, learning=opts.learning, lockstep=opts.lockstep,
                            run_log=run_log,
                            stop_after_application_loops=opts.stop_after_application_loops,
-                           corrector=corrector, tool_handle=handle, supervisor=supervisor)
+                           corrector=corrector, tool_handle=handle, supervisor=supervisor,
+                           tracker_link=TrackerLink(
+                               lambda: connect_from_rig(rig, port=opts.tracker_port)))
         requests.attach(loop)
-        result = _run_loop_thread(loop, opts, memory_locked)
+        try:
+            result = _run_loop_thread(loop, opts, memory_locked)
+        finally:  # a line that failed and was re-opened: the loop's client is the new one
+            loop.link.close()
+            client = loop.tracker
     except StopRequested:
         stop = requests.stop
         log.warning("stopped during %s: %s", phase, stop)
@@ -339,10 +361,11 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             # a drive fault or a lost link that ended bring-up or calibration: a safety stop
             stop = drive_stop(drives)
             log.error("%s during %s: %s", type(exc).__name__, phase, exc)
+        elif isinstance(exc, INPUT_ERRORS):
+            stop = Stop.of(StopReason.BAD_INPUT, f"{type(exc).__name__} during {phase}: {exc}")
         else:
             stop = Stop.crash(exc, f"during {phase}")
-            if not isinstance(exc, INPUT_ERRORS):
-                log.exception("%s during %s", type(exc).__name__, phase)
+            log.exception("%s during %s", type(exc).__name__, phase)
     finally:
         if supervisor is not None:
             supervisor.stop()
@@ -431,7 +454,7 @@ def _close_all(client, drives, bus, can_log, learner) -> None:
 
 
 def _disable(drives) -> None:
-    if drives is not None and not drives.safe_state:
+    if drives is not None and drives.cyclic and not drives.safe_state:
         drives.shutdown()
         log.warning("drives quick-stopped and disabled")
 
@@ -674,12 +697,14 @@ def main(argv: list[str] | None = None) -> int:
         rig = load_rig(args.rig, overrides=overrides)
     except RigConfigError as exc:
         print(f"tdcr run: bad rig file: {exc}", file=sys.stderr)
+        write_refusal(args.out, f"bad rig file: {exc}")
         return EXIT_BAD_INPUT
 
     try:
         size = parse_trajectory_size(args.trajectory_size)
     except ValueError as exc:
         print(f"tdcr run: {exc}", file=sys.stderr)
+        write_refusal(args.out, str(exc))
         return EXIT_BAD_INPUT
     out = args.out or _unique(Path("runs") / run_dir_name(rig.name, args.trajectory))
     opts = RunOptions(rig=rig, out=out, trajectory=args.trajectory, trajectory_size=size,

@@ -268,9 +268,22 @@ def test_dead_bus_latches_safe_state_with_clear_error(rig):
     drv._armed = True  # as after a successful enable
     drv.tick([0, 0, 0, 0])
     assert drv.tx_dropped == 6
+    # in operation it latches the safe state and says why (the loop stops on it, as a
+    # BUS_ERROR), without raising out of the tick; the dead bus is not read again
+    assert drv.poll() == 0
+    assert drv.safe_state and drv.bus_failed.startswith("CAN bus receive failed: "
+                                                        "ConnectionResetError")
+    assert all(lost == drv.bus_failed for lost in drv.lost)
+    assert drv.poll() == 0
+    drv.shutdown()  # nothing reaches the drives: it says so and returns, no timeouts
+    assert not drv.cyclic
+
+
+def test_dead_bus_during_bring_up_raises_with_clear_error(rig):
+    drv = Epos4Drives(DeadBus(), rig)
+    drv._cyclic = True  # configured, not yet enabled (not armed): bring-up cannot go on
     with pytest.raises(Epos4Error, match="CAN bus receive failed: ConnectionResetError"):
         drv.poll()
-    assert drv.safe_state and all(lost.startswith("bus receive failed") for lost in drv.lost)
 
 
 class ErrorBus(FullQueueBus):

@@ -8,12 +8,13 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _sim import start_run
+from _sim import ROOT, child_env, start_run
 from test_run import LOOP_S, _finish, _log_intact, _start_run, _summary, _wait_run_time
 from test_run import calibration_file as calibration_file
 
@@ -39,25 +40,44 @@ def _learner_pid(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
     raise AssertionError("no learner process found")
 
 
-def test_an_exception_in_the_cycle_stops_safely_and_writes_the_summary(calibration_file,
-                                                                         tmp_path):
-    """Defect 1: the tracker's serial line goes away mid-run (``unplug``: its pty closed, as a
-    pulled USB cable does); the read raises in the cycle. The run still ramps and disables,
-    flushes its logs, writes summary.json naming the error, and exits 1."""
+def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibration_file,
+                                                                           tmp_path):
+    """The tracker's serial line goes away (``unplug``: its pty closed, as a pulled USB cable
+    does) and comes back at a new pty behind the same link (``replug``, as udev's by-id link):
+    the loop holds, re-opens it off the cycle and tracks on. Then defect 1: an exception raised
+    in the cycle (a bug planted by benchmarks.fault_hooks) still ramps and disables, flushes
+    the logs, writes summary.json naming the error, and exits 1."""
     out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "4", "--no-learning")
+    link = tmp_path / "tracker"
+    with SimProcess("--lockstep", "--pty-link", str(link)) as sp:
+        # lockstep runs several times faster than real time: the planted bug comes late
+        # enough in the run that the re-opening (about a second of wall time) is done
+        cmd = [sys.executable, "-m", "benchmarks.fault_hooks", "raise-in-cycle", "30.0", "--",
+               "--calibration", str(calibration_file), "--loop-period-s", str(LOOP_S),
+               "--loops", "9", "--no-learning", "--bus", sp.bus, "--tracker-port", str(link),
+               "--lockstep", "--quiet", "--out", str(out)]
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
         _wait_run_time(out, proc, 2.0)
         assert sp.command("unplug").startswith("OK")
+        time.sleep(0.3)
+        assert sp.command("replug").startswith("OK replug pty=")
         code, _, err = _finish(proc)
     assert code == EXIT_CRASH, err[-3000:]
+    assert "tracker line lost" in err and "tracker line back" in err
+    s = _summary(out)
+    assert s["tracker"]["line_lost"] == 1 and s["tracker"]["reopened"] == 1, s["tracker"]
     assert "Traceback" in err  # the traceback is logged ...
-    s = _summary(out)  # ... and the run still ended through its stop path
-    assert s["stop"]["reason"] == "CRASH", s["stop"]
+    assert s["stop"]["reason"] == "CRASH", s["stop"]  # ... and the run ended through its stop
     assert s["phase"] == "loop" and "in the cycle" in s["stop"]["detail"], s["stop"]
-    assert "disabled" in err
+    assert "planted" in s["stop"]["detail"]
+    assert "ramp to straight failed" not in err  # the tick it broke off was closed first
     data = _log_intact(out)
-    assert data["t_s"][-1] > 2.0
+    # tracked again after the re-opening: frames measured between the replug and the crash
+    back = np.isfinite(data["measured_x_mm"]) & (data["traj_t_s"] > 28.0)
+    assert back.sum() > 100, back.sum()
+    ramp = np.isnan(data["traj_t_s"]) & (data["t_s"] > 5.0)
+    assert ramp.sum() >= load_rig().safety.stop_ramp_s * load_rig().loop.rate_hz
     assert s["can_log"] and s["can_log"]["dropped"] == 0, s["can_log"]
 
 

@@ -12,6 +12,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.spatial.transform import Rotation
 
 from controller.loop.tip_filter import (
+    CONFIRM_FRAMES,
     REINIT_AFTER_REJECTS,
     FuseResult,
     Registration,
@@ -223,10 +224,14 @@ def test_lost_after_outage_then_restart(rig):
     f.predict(29 / RATE + rig.safety.tracker_lost_s + 0.01)
     assert f.lost
     k = 30 + int(RATE * (rig.safety.tracker_lost_s + 0.1))
-    assert f.fuse(N0 + k, np.array([5.0, 0.0, 200.0]), k / RATE) is FuseResult.INITIALISED
-    f.predict(k / RATE)
+    # back: it restarts once CONFIRM_FRAMES frames in a row agree (one frame could be an
+    # outlier of a burst that outlasted the outage)
+    res = [f.fuse(N0 + k + j, np.array([5.0, 0.0, 200.0]), (k + j) / RATE)
+           for j in range(CONFIRM_FRAMES)]
+    assert res == [FuseResult.GATED] * (CONFIRM_FRAMES - 1) + [FuseResult.INITIALISED]
+    f.predict((k + CONFIRM_FRAMES - 1) / RATE)
     assert not f.lost
-    assert f.reinitialised == 1
+    assert (f.reinitialised, f.gated, f.jumps) == (1, 0, 0)
 
 
 def test_registration_recovers_tip_from_tracker_model(rig):
@@ -301,14 +306,14 @@ def test_filter_copes_with_the_simulated_polaris(rig):
             else:
                 assert prev_missing, f"an outlier at {t:.3f} s was fused: {res!r}"
                 after_gap += 1
-                recovering = 3
+                recovering = CONFIRM_FRAMES + 1
         else:
             gated_inliers += res is FuseResult.GATED and not recovering
         prev_missing = False
         time_err.append(f.frame_time(frame.frame_number) - frame.t_s)
         if recovering:
             recovering -= 1
-            if not recovering:  # back on the tip two frames after the fused outlier
+            if not recovering:  # back on the tip once CONFIRM_FRAMES good ones agree
                 assert np.linalg.norm(f.fused_position - truth) < 0.5
             continue
         if t > 2.0 and not is_outlier:

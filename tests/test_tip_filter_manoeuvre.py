@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from controller.loop.tip_filter import (
+    CONFIRM_FRAMES,
     REINIT_AFTER_REJECTS,
     FuseResult,
     TipFilter,
@@ -125,12 +126,13 @@ def test_two_frame_jump_is_a_manoeuvre(rig):
     corner = 119 / RATE * np.array([40.0, 0.0, 0.0])
     vy = 150.0  # mm/s: 2.5 mm a frame, far outside the gate of the old direction
     res = []
-    for j in range(1, 4):
+    for j in range(1, CONFIRM_FRAMES + 2):
         z = corner + np.array([0.0, vy * j / RATE, 200.0])
         res.append(f.fuse(N0 + 119 + j, z, (119 + j) / RATE + lat))
-    assert res == [FuseResult.GATED, FuseResult.INITIALISED, FuseResult.ACCEPTED]
+    assert res == [FuseResult.GATED] * (CONFIRM_FRAMES - 1) + [FuseResult.INITIALISED,
+                                                                FuseResult.ACCEPTED]
     assert (f.jumps, f.reinitialised, f.gated) == (1, 1, 0)
-    f.predict((119 + 3) / RATE + lat)
+    f.predict((119 + CONFIRM_FRAMES + 1) / RATE + lat)
     assert f.velocity[1] > 0.7 * vy  # the restart kept the motion (a zero-velocity one: 0)
     assert abs(f.velocity[0]) < 0.3 * vy
 
@@ -141,23 +143,52 @@ def test_jump_to_rest_restarts_without_ringing(rig):
     for k in range(100):
         f.fuse(N0 + k, np.array([0.0, 0.0, 200.0]), k / RATE)
     moved = np.array([30.0, 0.0, 200.0])
-    assert f.fuse(N0 + 100, moved, 100 / RATE) is FuseResult.GATED
-    assert f.fuse(N0 + 101, moved, 101 / RATE) is FuseResult.INITIALISED
-    f.predict(101 / RATE + 0.02)
+    for j in range(CONFIRM_FRAMES - 1):
+        assert f.fuse(N0 + 100 + j, moved, (100 + j) / RATE) is FuseResult.GATED
+    last = 100 + CONFIRM_FRAMES - 1
+    assert f.fuse(N0 + last, moved, last / RATE) is FuseResult.INITIALISED
+    f.predict(last / RATE + 0.02)
     np.testing.assert_allclose(f.position, moved, atol=1e-9)
 
 
-def test_run_of_scattered_outliers_reinitialises_at_rest(rig):
-    """Gated frames that never agree with each other: the backstop restart after
-    REINIT_AFTER_REJECTS of them still comes."""
+def test_a_burst_of_scattered_outliers_is_never_followed(rig):
+    """Two seconds of frames each 40 mm off the tip in a direction of its own (reflections; the
+    simulator's ``outliers 2 40``): no restart at an outlier, the estimate stays near the tip,
+    and the first good frames after the burst bring the filter back."""
+    f = TipFilter.from_rig(rig)
+    tip = np.array([0.0, 0.0, 200.0])
+    for k in range(60):
+        f.fuse(N0 + k, tip, k / RATE)
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for k in range(60, 180):
+        u = rng.normal(size=3)
+        assert f.fuse(N0 + k, tip + 40.0 * u / np.linalg.norm(u), k / RATE) is FuseResult.GATED
+        f.predict(k / RATE)
+        worst = max(worst, float(np.linalg.norm(f.position - tip)))
+    assert worst < 1.0, worst
+    assert (f.reinitialised, f.jumps, f.gated) == (0, 0, 120)
+    assert f.lost  # no frame accepted for 2 s: the loop holds meanwhile
+    for k in range(180, 180 + CONFIRM_FRAMES):
+        f.fuse(N0 + k, tip, k / RATE)
+    f.predict((180 + CONFIRM_FRAMES - 1) / RATE)
+    assert not f.lost and f.reinitialised == 1
+    np.testing.assert_allclose(f.position, tip, atol=1e-6)
+
+
+def test_clustered_gated_frames_restart_at_the_newest(rig):
+    """Gated frames that never agree in pairs but sit in one place (noise far above the
+    filter's, round a point the filter does not reach): the backstop restart after
+    REINIT_AFTER_REJECTS of them comes."""
     f = TipFilter.from_rig(rig)
     for k in range(50):
         f.fuse(N0 + k, np.array([0.0, 0.0, 200.0]), k / RATE)
+    step = 1.5 * (f.max_speed / RATE + f.jump_tol)  # beyond reach of the frame before
     res = []
-    for j in range(REINIT_AFTER_REJECTS + 1):
-        off = 30.0 if j % 2 == 0 else -30.0
-        res.append(f.fuse(N0 + 50 + j, np.array([off, 0.0, 200.0]), (50 + j) / RATE))
-    assert res[:-1] == [FuseResult.GATED] * REINIT_AFTER_REJECTS
+    for j in range(REINIT_AFTER_REJECTS):
+        off = step / 2 if j % 2 == 0 else -step / 2
+        res.append(f.fuse(N0 + 50 + j, np.array([30.0 + off, 0.0, 200.0]), (50 + j) / RATE))
+    assert res[:-1] == [FuseResult.GATED] * (REINIT_AFTER_REJECTS - 1)
     assert res[-1] is FuseResult.INITIALISED
     assert (f.reinitialised, f.jumps) == (1, 0)
 

@@ -46,6 +46,7 @@ from controller.loop.safety import (
 )
 from controller.loop.timing import CyclicTimer, GcPause
 from controller.loop.tip_filter import Registration, TipFilter
+from controller.loop.tracker_link import TrackerLink
 from controller.modes import Mode
 from controller.records.run_log import RunLog, TickRecord
 from controller.rig_config import RigConfig
@@ -142,7 +143,8 @@ class ControlLoop:
                  lockstep: bool = False, run_log: RunLog | None = None,
                  stop_after_application_loops: int = 0,
                  corrector: FeedbackCorrector | None = None,
-                 tool_handle: int | None = None, supervisor=None) -> None:
+                 tool_handle: int | None = None, supervisor=None,
+                 tracker_link: TrackerLink | None = None) -> None:
         if loops < 1:
             raise ValueError(f"loops = {loops}: must be >= 1")
         if stop_after_application_loops < 0:
@@ -154,6 +156,12 @@ class ControlLoop:
         # the tip tool's port handle (from loading its ROM): the frame of that tool, whatever
         # else is in view; None takes the first tool of each reply (one tool in view)
         self.tool_handle = tool_handle
+        # a tracker line that fails is re-opened by the link, off the cycle thread
+        self.link = tracker_link if tracker_link is not None else TrackerLink(None)
+        self._tracker_up = True
+        self._lost_stop_s = float(rig.safety.tracker_lost_stop_s)
+        self._tracker_bad_said = 0  # damaged tracker replies already reported
+        self._tracker_counts_before: dict[str, int] = {}  # of clients whose line failed
         self.model = model
         self.weights = weights
         self.zero_mm = np.asarray(zero_mm, dtype=float).copy()
@@ -253,6 +261,8 @@ class ControlLoop:
             log.exception("exception in the cycle")
             stop = Stop.crash(exc, "in the cycle")
             k = self.status.tick
+            if self.timer.in_tick:  # it broke off mid-tick: close that tick, then ramp
+                self._done()
         self.status.stopping = str(stop)
         log.warning("stopping: %s", stop)
         self._finish(stop, k)
@@ -409,7 +419,7 @@ class ControlLoop:
         d.poll()
         if d.safe_state:
             return drive_stop(d)
-        sample = self.tracker.poll()
+        sample = self._poll_tracker()
         if sample is not None:
             hs = sample.reply.handles
             h = (hs[0] if hs else None) if self.tool_handle is None \
@@ -423,15 +433,7 @@ class ControlLoop:
             else:
                 self.registration.tracker_to_base(h.position_mm, h.quaternion, out=self._p_B)
                 self.filter.fuse(h.frame_number, self._p_B, now)
-        self.tracker.request(self.rig.tracker.reply_mode)
-        if self.lockstep:
-            # simulated time only moves with our SYNCs: the tracker answers this request
-            # before the next SYNC goes out, so its frame is of this tick's simulated time
-            # whatever the machine's speed (and a loaded machine cannot starve the filter)
-            if not self.tracker.wait_reply() and \
-                    self.tracker.outstanding:
-                log.warning("lockstep: the tracker's reply did not come before the next SYNC "
-                            "(this run is not repeatable)")
+        self._request_frame()
         self.filter.predict(now)
         if not self._pair_commands:
             self.pool.push_positions(now, d.position_mm)
@@ -446,7 +448,49 @@ class ControlLoop:
             self._tracker_lost_since = None
             self.monitor.discard_loop()  # a loop with a gap says nothing about the model
         self.status.tracker_lost = lost
+        if lost and now - self._tracker_lost_since > self._lost_stop_s:
+            line = "" if self._tracker_up else f"; its line: {self.link.last_error}"
+            return Stop.of(StopReason.TRACKER_GONE, f"no tracker frame for "
+                           f"{now - self._tracker_lost_since:.1f} s{line}")
         return None
+
+    def _poll_tracker(self):
+        """The tracker's newest sample, or None; a failed line is handed to the link (which
+        re-opens it off this thread) and its re-opened client taken up here when it is up."""
+        if not self._tracker_up:
+            new = self.link.take()
+            if new is None:
+                return None
+            self.tracker, self.tool_handle = new
+            self._tracker_up = True
+            log.warning("tracker line back: tracking again")
+        try:
+            return self.tracker.poll()
+        except OSError as exc:
+            self._tracker_line_lost(exc)
+            return None
+
+    def _request_frame(self) -> None:
+        if not self._tracker_up:
+            return
+        try:
+            self.tracker.request(self.rig.tracker.reply_mode)
+            # lockstep: simulated time only moves with our SYNCs: the tracker answers this
+            # request before the next SYNC goes out, so its frame is of this tick's simulated
+            # time whatever the machine's speed (and a loaded machine cannot starve the filter)
+            if self.lockstep and not self.tracker.wait_reply() and self.tracker.outstanding:
+                log.warning("lockstep: the tracker's reply did not come before the next SYNC "
+                            "(this run is not repeatable)")
+        except OSError as exc:
+            self._tracker_line_lost(exc)
+
+    def _tracker_line_lost(self, exc: OSError) -> None:
+        self._tracker_up = False
+        self._tracker_bad_said = 0  # the next client counts from zero
+        for key, value in dataclasses.asdict(self.tracker.stats).items():
+            if isinstance(value, int):
+                self._tracker_counts_before[key] = self._tracker_counts_before.get(key, 0) + value
+        self.link.lost(self.tracker, exc)
 
     def _command(self, now: float) -> None:
         """Model and safety: fills ``safety.setpoint`` for this tick."""
@@ -605,6 +649,13 @@ class ControlLoop:
         st.run_log_dropped = self.run_log.dropped if self.run_log is not None else 0
         st.tx_dropped = int(getattr(self.drives, "tx_dropped", 0))
         st.rx_bad = int(getattr(self.drives, "rx_bad", 0))
+        ts = self.tracker.stats
+        bad = ts.crc_errors + ts.framing_errors + ts.error_replies
+        if bad > self._tracker_bad_said:  # said when it happens, not only in the summary
+            log.warning("tracker: %d damaged or refused repl%s so far (CRC %d, framing %d, "
+                        "error replies %d), skipped", bad, "y" if bad == 1 else "ies",
+                        ts.crc_errors, ts.framing_errors, ts.error_replies)
+            self._tracker_bad_said = bad
         if st.run_log_dropped:
             self.request_stop(StopReason.RECORD_LOST,
                               f"the run log dropped {st.run_log_dropped} row(s): its writer "
@@ -698,14 +749,26 @@ class ControlLoop:
                            "drives_rx_bad": int(getattr(d, "rx_bad", 0))},
             safety_counts={v.name: self.safety.count(v) for v in Verdict},
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
-                           "stale": self.filter.stale, "missing": self.filter.missing},
-            tracker_counts=dataclasses.asdict(self.tracker.stats),
+                           "stale": self.filter.stale, "missing": self.filter.missing,
+                           "reinitialised": self.filter.reinitialised,
+                           "jumps": self.filter.jumps},
+            tracker_counts=self._tracker_counts(),
             feedback_counts=dict(self.corrector.counts) if self.corrector is not None else {},
             learning_counts={"holds": self._holds,
                              "held_s": round(self._held_ticks * self.cycle_s, 6),
                              "excited_points": self.excitation.excited_points,
                              "excitation_dropped_ticks": self.excitation.dropped_ticks,
                              "aim_stops": self.excitation.aim_stops})
+
+    def _tracker_counts(self) -> dict[str, int]:
+        """The tracker client's counters, summed over the clients of a line that failed and
+        was re-opened; with ``line_lost`` and ``reopened``."""
+        counts = dataclasses.asdict(self.tracker.stats)
+        for key, value in self._tracker_counts_before.items():
+            counts[key] = counts.get(key, 0) + value
+        counts["line_lost"] = self.link.losses
+        counts["reopened"] = self.link.reconnects
+        return counts
 
     def _ramp_to_straight(self) -> None:
         """Ramp the setpoint to the straight pose at the rate limit, ticking as usual."""
@@ -779,7 +842,11 @@ def drive_stop(drives) -> Stop:
     for i, fault in enumerate(drives.fault):
         if fault is not None:
             return Stop.emcy(drives.node_ids[i], fault.code)
+    if getattr(drives, "bus_failed", ""):
+        return Stop.of(StopReason.BUS_ERROR, drives.bus_failed)
     text = reason_text.lower()
+    if "boot-up" in text:
+        return Stop.of(StopReason.DRIVE_REBOOTED, reason_text)
     if "heartbeat" in text:
         return Stop.of(StopReason.HEARTBEAT_LOST, reason_text)
     if "tpdo" in text:

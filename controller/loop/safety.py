@@ -84,10 +84,12 @@ class StopReason(Enum):
     FOLLOWING_ERROR = "following error"
     EMCY = "drive emergency (EMCY)"
     DRIVE_FAULT = "drive fault state"
+    DRIVE_REBOOTED = "drive rebooted"  # boot-up message mid-run: its PDO set-up is gone
     HEARTBEAT_LOST = "heartbeat lost"
     TPDO_LOST = "TPDO lost"
     BUS_ERROR = "CAN bus error"
     TRACKER_LOST = "tracker lost"
+    TRACKER_GONE = "tracker lost too long"
     NON_FINITE_OUTPUT = "non-finite model output"
     OUT_OF_RANGE_OUTPUT = "model output out of range"
     DESIRED_OUTSIDE = "desired tip outside the workspace"
@@ -96,6 +98,7 @@ class StopReason(Enum):
     RUN_COMPLETE = "run complete"
     RECORD_LOST = "run log losing rows"
     CRASH = "unexpected error"  # an exception the run did not expect; its type and text follow
+    BAD_INPUT = "bad input"  # rig file, arguments, bundle, weights refused before any motion
 
 
 #: The documented action for each reason (issue 5, item 3).
@@ -103,10 +106,12 @@ STOP_ACTIONS: dict[StopReason, StopAction] = {
     StopReason.FOLLOWING_ERROR: StopAction.QUICK_STOP,
     StopReason.EMCY: StopAction.QUICK_STOP,
     StopReason.DRIVE_FAULT: StopAction.QUICK_STOP,
+    StopReason.DRIVE_REBOOTED: StopAction.QUICK_STOP,
     StopReason.HEARTBEAT_LOST: StopAction.STOP,
     StopReason.TPDO_LOST: StopAction.STOP,
     StopReason.BUS_ERROR: StopAction.STOP,
     StopReason.TRACKER_LOST: StopAction.HOLD,
+    StopReason.TRACKER_GONE: StopAction.RAMP,
     StopReason.NON_FINITE_OUTPUT: StopAction.RAMP,
     StopReason.OUT_OF_RANGE_OUTPUT: StopAction.RAMP,
     StopReason.DESIRED_OUTSIDE: StopAction.RAMP,
@@ -116,6 +121,7 @@ STOP_ACTIONS: dict[StopReason, StopAction] = {
     StopReason.RECORD_LOST: StopAction.RAMP,
     # ramp where the drives and the bus still allow it, else quick stop and disable
     StopReason.CRASH: StopAction.RAMP,
+    StopReason.BAD_INPUT: StopAction.STOP,  # found before the drives were enabled
 }
 
 _HOLD_REASON = {

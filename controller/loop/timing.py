@@ -116,6 +116,11 @@ class CyclicTimer:
         return not math.isnan(self._first)
 
     @property
+    def in_tick(self) -> bool:
+        """True between :meth:`wait` and :meth:`done` (a tick is open)."""
+        return self._in_tick
+
+    @property
     def index(self) -> int:
         """Grid index of the current (or next) tick; skipped ticks advance it too."""
         return self._index

@@ -30,23 +30,30 @@ or two and a constant-velocity prediction runs on along the old side):
 * the gate is taken against the innovation covariance of the sharpest turn, S + q_m dt^3/3
   with q_m = ``manoeuvre_accel_mm_s2`` (0: S alone): a turn a little past the plain gate is
   fused as above, an outlier beyond what the tip can do is not;
-* a frame outside the gate is held as pending; if the next frame is outside the gate too and
-  within ``max_tip_speed_mm_s`` * dt + gate * sqrt(2) * sigma of the pending one, the two are a
-  jump of the tip, not outliers: the filter restarts at the newer frame with their velocity
-  (their difference / dt, not zero) and the covariance of a two-point difference (counted in
-  ``jumps`` and ``reinitialised``; the pending frame is then no longer counted as gated). A
-  single outlier stays rejected: the frame after it is near the prediction again.
+* a frame outside the gate is held as pending; when ``CONFIRM_FRAMES`` (3) gated frames in a
+  row each lie within ``max_tip_speed_mm_s`` * dt + gate * sqrt(2) * sigma of the one before,
+  they are a jump of the tip, not outliers: the filter restarts at the newest with the last
+  step's velocity (not zero) and the covariance of a two-point difference (counted in
+  ``jumps`` and ``reinitialised``; the chain's frames are then no longer counted as gated).
+  A single outlier stays rejected (the frame after it is near the prediction again), and so
+  does a burst of outliers scattered round the tip (reflections: two or three of them in a
+  row rarely agree); while frames are being gated the manoeuvre widening of the gate is that
+  of one frame, not of the time since the last accepted one.
 
 Rules: a frame whose number is not newer than the last one seen is ignored (counted as
 duplicate when equal, stale when older); a frame with the tool missing or a non-finite position
 only counts as missing (prediction goes on); a frame whose Mahalanobis distance
 d = sqrt(nu^T S^-1 nu) exceeds ``gate_sigma`` (against the widened S above) is rejected and
-counted as gated, unless the next frame confirms it; after ``REINIT_AFTER_REJECTS``
-consecutive gated frames, or when the filter is lost, the next frame re-initialises the filter
-at the measurement with zero velocity (counted), so it cannot lock itself out. ``lost`` is true
-when no frame has been accepted for more than ``tracker_lost_s`` of frame time before "now"
-(and before the first frame). With ``manoeuvre_sigma = inf``, ``manoeuvre_accel_mm_s2 = 0`` and
-``max_tip_speed_mm_s = 0`` the filter is the plain constant-velocity one (the filterpy test's).
+counted as gated, unless frames after it confirm it; when the last ``REINIT_AFTER_REJECTS``
+gated frames cluster (all within half the tip's reach over their span, plus the tolerance
+above, of their centroid: the filter, not the frames, is off) the filter restarts at the
+newest with zero velocity (counted), so it cannot lock itself out. After a loss the first
+frames must confirm each other the same way before the filter restarts on them. ``lost`` is
+true when no frame has been accepted for more than ``tracker_lost_s`` of frame time before
+"now" (and before the first frame). With ``manoeuvre_sigma = inf``,
+``manoeuvre_accel_mm_s2 = 0`` and ``max_tip_speed_mm_s = 0`` (no chains: after a loss or
+``REINIT_AFTER_REJECTS`` gated frames it restarts at the next frame) the filter is the plain
+constant-velocity one (the filterpy test's).
 """
 
 from __future__ import annotations
@@ -61,6 +68,7 @@ from controller.rig_config import LoopConfig, RigConfig, SafetyConfig, TrackerCo
 
 __all__ = [
     "CLOCK_DRIFT_MAX",
+    "CONFIRM_FRAMES",
     "INITIAL_VELOCITY_SIGMA_MM_S",
     "REINIT_AFTER_REJECTS",
     "FuseResult",
@@ -72,7 +80,8 @@ __all__ = [
 
 CLOCK_DRIFT_MAX = 1e-3  # s/s the frame-time offset may rise per second (crystals: ~5e-5)
 INITIAL_VELOCITY_SIGMA_MM_S = 50.0  # velocity uncertainty when the filter (re)starts
-REINIT_AFTER_REJECTS = 6  # consecutive gated frames (0.1 s at 60 Hz) before re-initialising
+REINIT_AFTER_REJECTS = 6  # gated frames in a row (0.1 s at 60 Hz) that, clustered, restart it
+CONFIRM_FRAMES = 3  # gated frames in a row, each within reach of the last, that restart it
 _WRAP = 1 << 32  # NDI frame numbers are 32-bit counters
 _HALF_WRAP = 1 << 31
 
@@ -255,6 +264,8 @@ class TipFilter:
         self._v = [0.0, 0.0, 0.0]
         self._nu = [0.0, 0.0, 0.0]
         self._pend = [0.0, 0.0, 0.0]  # the last gated frame (mm, B)
+        # the last REINIT_AFTER_REJECTS gated frames (mm, B), round robin
+        self._ring = [[0.0, 0.0, 0.0] for _ in range(REINIT_AFTER_REJECTS)]
         self.reset()
 
     @classmethod
@@ -273,6 +284,7 @@ class TipFilter:
         self.last_distance = math.nan  # Mahalanobis distance of the last fused or gated frame
         self._pa = self._pb = self._pc = 0.0  # 2x2 covariance block [[a, b], [b, c]]
         self._rejects = 0
+        self._chain = 0  # gated frames in a row, each within reach of the one before
         self._pend_t = -math.inf  # frame time of the pending (gated) frame; -inf: none
         self._k_seen: float | None = None  # unwrapped number of the newest frame seen
         self._raw_seen = 0
@@ -335,15 +347,23 @@ class TipFilter:
         self._k_seen = k
         self._track_offset(k, received_s)
         t_m = self._offset_s + k * self.frame_period_s
-        if (not self.initialised or self._rejects >= REINIT_AFTER_REJECTS
-                or t_m - self.last_accepted_s > self.lost_after_s):
-            if self.initialised:
-                self.reinitialised += 1
+        if not self.initialised:
             self._init_at(t_m, px, py, pz)
             return FuseResult.INITIALISED
-        if self._update(t_m, px, py, pz):
+        lost = t_m - self.last_accepted_s > self.lost_after_s
+        if self.max_speed <= 0.0:  # the plain filter: restart at the measurement
+            if lost or self._rejects >= REINIT_AFTER_REJECTS:
+                self.reinitialised += 1
+                self._init_at(t_m, px, py, pz)
+                return FuseResult.INITIALISED
+            if self._update(t_m, px, py, pz):
+                return FuseResult.ACCEPTED
+            self.gated += 1
+            self._rejects += 1
+            return FuseResult.GATED
+        if not lost and self._update(t_m, px, py, pz):
             return FuseResult.ACCEPTED
-        return self._reject(t_m, px, py, pz)
+        return self._reject(t_m, px, py, pz, lost)
 
     def _update(self, t_m: float, px: float, py: float, pz: float) -> bool:
         """Kalman update with the frame at ``t_m`` (> the fused time); False (nothing changed)
@@ -359,7 +379,10 @@ class TipFilter:
         self.last_distance = math.sqrt(d2)
         # the gate holds for the largest manoeuvre: a turn a little past the plain gate is fused
         # (inflated below), an outlier beyond what the tip can do is not
-        if d2 * s > self.gate2 * (s + self.q_man_max * dt * dt * dt / 3.0):
+        # (over a gap of missing frames the tip may have turned all along; over frames this
+        # filter gated, one frame's turn: a burst of outliers must not widen the gate)
+        dtw = dt if self._rejects == 0 else min(dt, 2.0 * self.frame_period_s)
+        if d2 * s > self.gate2 * (s + self.q_man_max * dtw * dtw * dtw / 3.0):
             return False
         if d2 > self.man2 and dt > 0.0:
             # manoeuvre: more white acceleration over this step, just enough to bring the
@@ -386,32 +409,56 @@ class TipFilter:
         self.accepted += 1
         return True
 
-    def _reject(self, t_m: float, px: float, py: float, pz: float) -> FuseResult:
-        """A frame outside the gate: held as pending; if the frame before was pending too and
-        the two agree, they are a jump of the tip (a sharp manoeuvre): restart from them."""
+    def _reject(self, t_m: float, px: float, py: float, pz: float, lost: bool) -> FuseResult:
+        """A frame outside the gate (or the first ones after a loss): gated, unless it ends a
+        chain of CONFIRM_FRAMES frames each within reach of the one before (the tip jumped,
+        or is seen again: restart from them), or the last REINIT_AFTER_REJECTS gated frames
+        cluster (the filter, not the frames, is off: restart at the newest)."""
         pp = self._pend
         dtp = t_m - self._pend_t
-        if dtp < math.inf:
-            ex, ey, ez = px - pp[0], py - pp[1], pz - pp[2]
-            lim = self.max_speed * dtp + self.jump_tol
-            if ex * ex + ey * ey + ez * ez <= lim * lim:
-                self.gated -= 1  # the pending frame was no outlier after all
-                self.jumps += 1
-                self.reinitialised += 1
-                # restart from the two frames: the newer position, their velocity (not zero),
-                # the covariance of a two-point difference
-                r2, v = self.r2, self._v
-                self._init_at(t_m, px, py, pz)
-                v[0], v[1], v[2] = ex / dtp, ey / dtp, ez / dtp
-                self._pb = r2 / dtp
-                self._pc = 2.0 * r2 / (dtp * dtp)
-                return FuseResult.INITIALISED
+        ex, ey, ez = px - pp[0], py - pp[1], pz - pp[2]
+        lim = self.max_speed * dtp + self.jump_tol
+        self._chain = self._chain + 1 if (dtp < math.inf and
+                                          ex * ex + ey * ey + ez * ez <= lim * lim) else 1
+        ring = self._ring
+        n = len(ring)
+        slot = ring[self._rejects % n]
+        slot[0], slot[1], slot[2] = px, py, pz
         self.gated += 1
         self._rejects += 1
-        if self.max_speed > 0.0:
-            self._pend_t = t_m
-            pp[0], pp[1], pp[2] = px, py, pz
+        if self._chain >= CONFIRM_FRAMES:
+            self.gated -= CONFIRM_FRAMES  # the chain's frames were no outliers after all
+            if not lost:
+                self.jumps += 1
+            self.reinitialised += 1
+            # restart from the chain: the newest position, the last step's velocity (not
+            # zero), the covariance of a two-point difference
+            r2, v = self.r2, self._v
+            self._init_at(t_m, px, py, pz)
+            v[0], v[1], v[2] = ex / dtp, ey / dtp, ez / dtp
+            self._pb = r2 / dtp
+            self._pc = 2.0 * r2 / (dtp * dtp)
+            return FuseResult.INITIALISED
+        if self._rejects >= n and self._clustered(n * self.frame_period_s):
+            self.reinitialised += 1
+            self._init_at(t_m, px, py, pz)
+            return FuseResult.INITIALISED
+        self._pend_t = t_m
+        pp[0], pp[1], pp[2] = px, py, pz
         return FuseResult.GATED
+
+    def _clustered(self, span_s: float) -> bool:
+        """True when the last gated frames all lie within what the tip can travel over
+        ``span_s`` (half of it, from their centroid) plus the jump tolerance: one place the
+        filter does not reach, not a burst of outliers scattered round the tip."""
+        ring = self._ring
+        n = len(ring)
+        cx = sum(r[0] for r in ring) / n
+        cy = sum(r[1] for r in ring) / n
+        cz = sum(r[2] for r in ring) / n
+        lim = 0.5 * self.max_speed * span_s + self.jump_tol
+        lim2 = lim * lim
+        return all((r[0] - cx) ** 2 + (r[1] - cy) ** 2 + (r[2] - cz) ** 2 <= lim2 for r in ring)
 
     def _init_at(self, t_m: float, px: float, py: float, pz: float) -> None:
         x = self._x
@@ -429,6 +476,7 @@ class TipFilter:
         self.fused_time_s = t_m
         self.last_accepted_s = t_m
         self._rejects = 0
+        self._chain = 0
         self._pend_t = -math.inf
         fp = self.fused_position
         fp[0], fp[1], fp[2] = self._x[0], self._x[1], self._x[2]
@@ -444,11 +492,14 @@ class TipFilter:
 
     def predict(self, now_s: float) -> None:
         """Predict the posterior from the last fused frame to ``now_s`` (s) into
-        :attr:`position` / :attr:`velocity`. Before the first frame they stay zero."""
+        :attr:`position` / :attr:`velocity`. Before the first frame they stay zero. The
+        prediction runs at most ``tracker_lost_s`` past the last fused frame: once the tracker
+        is lost the estimate stays there (the loop holds the robot; a velocity extrapolated
+        for seconds would put the estimate far from a tip that stands still)."""
         self.now_s = now_s
         if not self.initialised:
             return
-        dt = max(0.0, now_s - self.fused_time_s)
+        dt = min(max(0.0, now_s - self.fused_time_s), self.lost_after_s)
         x, v, p = self._x, self._v, self.position
         p[0] = x[0] + dt * v[0]
         p[1] = x[1] + dt * v[1]
