@@ -419,8 +419,10 @@ def _hooked(fault: str) -> Callable:
             else np.zeros(0)
         t = t[np.isfinite(t)]
         if len(t):
-            row["detected_ms"] = round((float(t[-1]) - INJECT_S) * 1e3, 1)
-            row["detection"] = f"the trajectory's last tick, t = {float(t[-1]):.3f} s"
+            # the fault's tick is the one after the last logged (its row is never written)
+            stop_t = float(t[-1]) + 1.0 / ctx.rig.loop.rate_hz
+            row["detected_ms"] = round(max(0.0, stop_t - INJECT_S) * 1e3, 1)
+            row["detection"] = f"the trajectory stopped at t = {stop_t:.3f} s"
         return row
 
     return run

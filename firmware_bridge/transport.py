@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ipaddress
+import logging
 import os
 import socket
 import subprocess
@@ -48,11 +49,13 @@ __all__ = [
     "open_bus_from_url",
     "parse_bus_url",
     "serve_remote_in_thread",
+    "shutdown_bus",
     "start_remote_server",
     "vcan_available",
 ]
 
 INTERFACES = ("socketcan", "remote", "virtual")
+log = logging.getLogger(__name__)
 _ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -157,6 +160,19 @@ def open_bus(interface: str, channel: str, bitrate: int = 1_000_000,
     if interface == "virtual":
         return can.Bus(interface="virtual", channel=channel, bitrate=bitrate, **kw)
     raise BadBusUrl(f"bus interface {interface!r} unknown; use one of {', '.join(INTERFACES)}")
+
+
+def shutdown_bus(bus: Any) -> None:
+    """Shut a bus down whose transport may be gone already (the bus server killed, a socket
+    reset): the OSError of closing a dead connection is not a new problem, and the bus is
+    marked shut down so that python-can does not try again when it is collected. A wrapper
+    with the real bus in ``wrapped`` (``LoggedBus``) is unwrapped."""
+    inner = getattr(bus, "wrapped", bus)
+    try:
+        inner.shutdown()
+    except OSError as exc:
+        log.info("bus shutdown: its transport was gone already (%s)", exc)
+        inner._is_shutdown = True  # python-can's own flag: its __del__ would shut down again
 
 
 def parse_bus_url(url: str, bitrate: int = 1_000_000) -> BusSpec:

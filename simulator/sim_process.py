@@ -428,7 +428,7 @@ def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Ite
     disabled first (otherwise the caller does it when it wants a clean stop)."""
     from firmware_bridge.epos4 import Epos4Drives
     from firmware_bridge.ndi.client import connect_from_rig
-    from firmware_bridge.transport import open_bus_from_url
+    from firmware_bridge.transport import open_bus_from_url, shutdown_bus
 
     bus = open_bus_from_url(sp.bus, rig.bus.bitrate)
     client = None
@@ -445,7 +445,7 @@ def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Ite
             drives.stop_heartbeat()
         if client is not None:
             client.close()
-        bus.shutdown()
+        shutdown_bus(bus)
 
 
 if __name__ == "__main__":

@@ -74,6 +74,7 @@ from firmware_bridge.transport import (
     open_bus_from_rig,
     open_bus_from_url,
     parse_bus_url,
+    shutdown_bus,
 )
 from tdcr.runs import run_dir_name
 
@@ -442,7 +443,7 @@ def _close_all(client, drives, bus, can_log, learner) -> None:
         ("tracker", lambda: client.close() if client is not None else None),
         ("drives", lambda: _disable(drives)),
         ("heartbeat", lambda: drives.stop_heartbeat() if drives is not None else None),
-        ("bus", lambda: bus.shutdown() if bus is not None else None),
+        ("bus", lambda: shutdown_bus(bus) if bus is not None else None),
         ("CAN log", lambda: can_log.close() if can_log is not None else None),
         ("learner", lambda: learner.close() if learner is not None else None),
     ]

@@ -103,3 +103,44 @@ def test_run_calibrates_then_learns_in_real_time(tmp_path):
     assert "measured" in summary["tracker_latency"], summary["tracker_latency"]
     assert hidden.latency_s < summary["tracker_latency_s"] \
         < hidden.latency_s + hidden.latency_jitter_s + 0.012, summary["tracker_latency"]
+
+
+def test_faults_in_real_time_recover_then_stop_safely(sim_bundle, tmp_path):
+    """The faults of ``benchmarks.faults`` against a real-time ``tdcr sim``, where nothing
+    waits for the controller, in one run: the marker hidden 1 s, 20 damaged tracker replies,
+    the tracker's USB cable pulled and put back (held, re-opened off the cycle, tracked on),
+    then a drive's EMCY: a safety stop, the drives disabled, the logs and summary complete."""
+    from test_run import _log_intact, _wait_run_time
+
+    _skip_while_stolen()
+    rig_path = _quick_rig(tmp_path / "rig.toml")
+    calibration = sim_bundle["root"] / "current" / "calibration.json"
+    out, link = tmp_path / "run", tmp_path / "tracker"
+    with SimProcess("--rig", str(rig_path), "--pty-link", str(link)) as sp:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--calibration",
+             str(calibration), "--no-learning", "--loops", "5", "--loop-period-s", "4",
+             "--bus", sp.bus, "--tracker-port", str(link), "--quiet", "--out", str(out)],
+            cwd=tmp_path, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True)
+        try:
+            for at_s, line in ((2.0, "hide 1"), (5.0, "corrupt 20"), (8.0, "unplug"),
+                               (8.5, "replug"), (13.0, "fault 2 2310")):
+                _wait_run_time(out, proc, at_s)
+                assert sp.command(line).startswith("OK"), line
+            _, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        states = sp.command("status")
+    assert proc.returncode == 3, err[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stop"]["reason"] == "EMCY" and summary["lockstep"] is False, summary["stop"]
+    assert "tracker back after" in err and "tracker line back" in err, err[-3000:]
+    assert summary["tracker"]["line_lost"] == 1 and summary["tracker"]["reopened"] == 1
+    assert summary["tracker"]["crc_errors"] + summary["tracker"]["framing_errors"] >= 10
+    assert "OPERATION_ENABLED" not in states, states
+    assert summary["records"]["run_log_dropped"] == 0 and summary["can_log"]["dropped"] == 0
+    data = _log_intact(out)
+    assert data["t_s"][-1] > 13.0

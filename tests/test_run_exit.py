@@ -3,6 +3,8 @@ tested with the drive faults in tests/test_run.py, a complete run (0) throughout
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from controller.rig_config import default_rig_path
@@ -34,6 +36,9 @@ def test_a_bad_rig_file_trajectory_or_bus_is_bad_input(tmp_path, capsys):
     bad.write_text(default_rig_path().read_text().replace("rate_hz = 250.0", "rate_hz = -1.0"))
     assert main(["--rig", str(bad), "--calibrate", "--out", str(tmp_path / "a")]) == 2
     assert "bad rig file" in capsys.readouterr().err
+    # the refusal is on record in the named folder, as every other way a run ends
+    refused = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert refused["stop"]["reason"] == "BAD_INPUT" and "rate_hz" in refused["stop"]["text"]
     assert main(["--calibrate", "--trajectory", "spiral", "--out", str(tmp_path / "b")]) == 2
     assert "spiral" in capsys.readouterr().err
     assert main(["--bundle", str(tmp_path / "nothing"), "--out", str(tmp_path / "c")]) == 2

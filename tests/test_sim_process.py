@@ -51,3 +51,65 @@ def test_lockstep_sim_follows_targets_and_tracks_the_tip(rig):
             assert not drives.safe_state, drives.safe_reason
             drives.shutdown()
     assert "STOPPED" in sp.stderr_text
+
+
+def test_a_rebooted_drive_then_a_lost_bus_are_named_and_end_disabled(rig):
+    """``reboot 2``: the drive's boot-up message puts the driver in its safe state, named a
+    reboot, the drive counted as disabled (a reset drive is) and not waited for. ``kill-bus``:
+    the transport goes away mid-operation; the driver latches a BUS_ERROR without raising, and
+    the drives' own heartbeat consumers fault them (the lockstep rig's clock runs on)."""
+    import time
+
+    from controller.loop.control_loop import drive_stop
+    from controller.loop.safety import StopReason
+    from firmware_bridge.cia402 import State
+
+    with SimProcess("--lockstep") as sp:
+        with rig_on_sim(sp, rig) as (drives, client, _):
+            _run(drives, client, np.zeros(4), 20)
+            assert sp.command("reboot 2") == "OK reboot 2"
+            drives.tick(None)
+            drives.wait_for_tpdos(2.0)
+            assert drives.safe_state and "boot-up" in drives.safe_reason
+            assert drive_stop(drives).reason is StopReason.DRIVE_REBOOTED
+            assert drives.state[1] is State.SWITCH_ON_DISABLED
+            assert drives.wait_for_tpdos(2.0)  # the rebooted drive sends none: not waited for
+            assert "2:SWITCH_ON_DISABLED/0x7f" in sp.command("status")
+            assert sp.command("kill-bus") == "OK kill-bus"
+            deadline = time.monotonic() + 10.0
+            while not drives.bus_failed and time.monotonic() < deadline:
+                drives.poll()
+                time.sleep(0.01)
+            assert drives.bus_failed.startswith("CAN bus receive failed")
+            assert drive_stop(drives).reason is StopReason.BUS_ERROR
+            states = ""
+            while time.monotonic() < deadline:
+                states = sp.command("status")
+                if states.count("FAULT") == 3:
+                    break
+                time.sleep(0.1)
+            assert states.count("FAULT") == 3, states  # 1, 3, 4 by their heartbeat consumers
+            drives.shutdown()  # says the bus is gone and returns
+            assert not drives.cyclic
+
+
+def test_a_jammed_module_stops_following_its_target(rig):
+    """``jam NODE``: the simulated spindle keeps its position whatever the drive commands."""
+    from simulator.epos4_emulator import Epos4EmulatorGroup
+    from simulator.rig_sim import SimulatedRig
+    from simulator.sim_process import SimBridge
+
+    class NoBus:
+        def send(self, msg, timeout=None):
+            pass
+
+    sim = SimulatedRig(rig)
+    group = Epos4EmulatorGroup(NoBus(), rig.drives.node_ids, clock=lambda: sim.t_s)
+    bridge = SimBridge(rig, sim, group, lockstep=True)
+    for node in group.nodes:
+        node.state = type(node.state).OPERATION_ENABLED
+        node.target_counts = round(2.0 * rig.drives.counts_per_mm)
+    bridge.jammed.add(2)
+    bridge.take_targets()
+    targets = sim.actuators.targets_mm
+    assert np.allclose(targets[[0, 1, 3]], 2.0) and targets[2] == sim.actuators.positions_mm[2]

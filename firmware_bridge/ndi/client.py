@@ -172,7 +172,9 @@ class NdiClient:
 
     # --- low level ------------------------------------------------------------------------
 
-    def _read_now(self) -> None:
+    def _read_now(self, readable: bool = False) -> None:
+        """Take what has arrived. ``readable``: select() said the port is readable, so no data
+        at all means a hang-up (as pyserial reads it: the device was unplugged)."""
         # pyserial keeps its fd non-blocking; a plain read skips its select/timeout machinery
         try:
             data = os.read(self._fd, 4096)
@@ -182,6 +184,9 @@ class NdiClient:
             raise OSError(f"NDI serial port {self.port!r} read failed: {exc}") from exc
         if data:
             self._stream.feed(data)
+        elif readable:
+            raise OSError(f"NDI serial port {self.port!r} reports data to read but returned "
+                          "none: the device is gone (unplugged or closed)")
 
     def _wait_readable(self, deadline: float) -> bool:
         remaining = deadline - time.monotonic()
@@ -360,11 +365,13 @@ class NdiClient:
         if self._pending is None:
             return False
         deadline = time.monotonic() + timeout_s
+        readable = False
         while True:
-            self._read_now()
+            self._read_now(readable)
             if self._stream.has_reply():
                 return True
-            if not self._wait_readable(deadline):
+            readable = self._wait_readable(deadline)
+            if not readable:
                 return False
 
     def request(self, mode: str = "BX", option: int = TRACKING_OPTION) -> bool:
