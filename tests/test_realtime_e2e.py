@@ -119,13 +119,13 @@ def test_faults_in_real_time_recover_then_stop_safely(sim_bundle, tmp_path):
     with SimProcess("--rig", str(rig_path), "--pty-link", str(link)) as sp:
         proc = subprocess.Popen(
             [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--calibration",
-             str(calibration), "--no-learning", "--loops", "5", "--loop-period-s", "4",
+             str(calibration), "--no-learning", "--loops", "3", "--loop-period-s", "4",
              "--bus", sp.bus, "--tracker-port", str(link), "--quiet", "--out", str(out)],
             cwd=tmp_path, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True)
         try:
-            for at_s, line in ((2.0, "hide 1"), (5.0, "corrupt 20"), (8.0, "unplug"),
-                               (8.5, "replug"), (13.0, "fault 2 2310")):
+            for at_s, line in ((1.0, "hide 1"), (3.0, "corrupt 20"), (4.0, "unplug"),
+                               (4.5, "replug"), (8.0, "fault 2 2310")):
                 _wait_run_time(out, proc, at_s)
                 assert sp.command(line).startswith("OK"), line
             _, err = proc.communicate(timeout=120)
@@ -143,4 +143,4 @@ def test_faults_in_real_time_recover_then_stop_safely(sim_bundle, tmp_path):
     assert "OPERATION_ENABLED" not in states, states
     assert summary["records"]["run_log_dropped"] == 0 and summary["can_log"]["dropped"] == 0
     data = _log_intact(out)
-    assert data["t_s"][-1] > 13.0
+    assert data["t_s"][-1] > 8.0

@@ -175,13 +175,18 @@ def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command
     assert data["t_s"][-1] < 5 * LOOP_S  # it did stop early
 
 
-def test_hidden_marker_holds_then_resumes(calibration_file, tmp_path):
+def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted(calibration_file,
+                                                                          tmp_path):
+    """One learning run, two tracker faults it rides through: the marker hidden for 2 s
+    (held, learning paused, resumed), then 30 damaged replies (rejected, counted, said)."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "3")
         _wait_run_time(out, proc, 2.0)
         assert sp.command("hide 2").startswith("OK")
-        code, _, err = _finish(proc)
+        _wait_run_time(out, proc, 7.0)
+        assert sp.command("corrupt 30").startswith("OK")
+        code, _out, err = _finish(proc)
     assert code == 0, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
@@ -194,24 +199,12 @@ def test_hidden_marker_holds_then_resumes(calibration_file, tmp_path):
     hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0)
     assert hidden.sum() > 0.8 * 2.0 * load_rig().loop.rate_hz, hidden.sum()
     assert np.all(np.isfinite(data["filtered_x_mm"][hidden]))  # the filter predicts on
-
-
-def test_corrupt_tracker_replies_are_rejected_and_counted(calibration_file, tmp_path):
-    out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "2", "--no-learning")
-        _wait_run_time(out, proc, 2.0)
-        assert sp.command("corrupt 30").startswith("OK")
-        code, _out, err = _finish(proc)
-    assert code == 0, err[-3000:]
-    s = _summary(out)
-    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    # the damaged replies: counted, and a person is told, while it happens and at the end
     assert s["tracker"]["crc_errors"] + s["tracker"]["framing_errors"] >= 20
-    # and a person is told: in the summary's problems and at the end of the output
+    assert "damaged or refused repl" in err
     said = [p for p in s["problems"] if "tracker replies" in p]
     assert said and any(p in out_text for p in said for out_text in (err, _out))
     assert s["records"] == {"run_log_dropped": 0, "drives_tx_dropped": 0, "drives_rx_bad": 0}
-    _log_intact(out)
 
 
 def test_sigterm_ramps_to_straight_and_disables(calibration_file, tmp_path):

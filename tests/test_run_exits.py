@@ -52,9 +52,9 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
     with SimProcess("--lockstep", "--pty-link", str(link)) as sp:
         # lockstep runs several times faster than real time: the planted bug comes late
         # enough in the run that the re-opening (about a second of wall time) is done
-        cmd = [sys.executable, "-m", "benchmarks.fault_hooks", "raise-in-cycle", "30.0", "--",
+        cmd = [sys.executable, "-m", "benchmarks.fault_hooks", "raise-in-cycle", "22.0", "--",
                "--calibration", str(calibration_file), "--loop-period-s", str(LOOP_S),
-               "--loops", "9", "--no-learning", "--bus", sp.bus, "--tracker-port", str(link),
+               "--loops", "7", "--no-learning", "--bus", sp.bus, "--tracker-port", str(link),
                "--lockstep", "--quiet", "--out", str(out)]
         proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
@@ -74,7 +74,7 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
     assert "ramp to straight failed" not in err  # the tick it broke off was closed first
     data = _log_intact(out)
     # tracked again after the re-opening: frames measured between the replug and the crash
-    back = np.isfinite(data["measured_x_mm"]) & (data["traj_t_s"] > 28.0)
+    back = np.isfinite(data["measured_x_mm"]) & (data["traj_t_s"] > 20.0)
     assert back.sum() > 100, back.sum()
     ramp = np.isnan(data["traj_t_s"]) & (data["t_s"] > 5.0)
     assert ramp.sum() >= load_rig().safety.stop_ramp_s * load_rig().loop.rate_hz
