@@ -20,9 +20,12 @@ whether ``summary.json`` was written, and the exit code against the expected one
 ``ok`` when it ``ended_safe``, its logs are complete, its summary written, and either it stopped
 with the expected exit code or (a recoverable fault) it recovered and the run completed.
 
-Lockstep makes the cases repeatable; ``tests/test_faults_realtime.py`` runs the faults against
-a real-time ``tdcr sim``. The truth (the real tip) is not used: every figure is what the
-controller's own records and the drives say.
+Lockstep makes the cases repeatable; ``--realtime`` runs every case against a real-time
+``tdcr sim`` instead (the relaxed TPDO and heartbeat timeouts the README gives for the emulated
+rig on a shared VM; a 300 ms freeze of the whole rig is then a lost TPDO, a safety stop), and
+``tests/test_realtime_e2e.py`` runs a sequence of them in the suite. The truth (the real tip)
+is read in one case only, to show that the filter took no outlier for the tip; every other
+figure is what the controller's own records and the drives say.
 """
 
 from __future__ import annotations
@@ -77,6 +80,15 @@ class Case:
     recoverable: bool  # the run should recover and complete (else: stop safely)
     detect: str  # regex of the run's log line that shows the fault was noticed ("": none)
     run: Callable[[Ctx, Case, Path], dict[str, Any]]
+    #: against a real-time simulator, where it differs: (exit, recoverable)
+    realtime: tuple[int, bool] | None = None
+
+    def in_mode(self, lockstep: bool) -> Case:
+        """The case as a lockstep or a real-time run expects it."""
+        if lockstep or self.realtime is None:
+            return self
+        code, recoverable = self.realtime
+        return dataclasses.replace(self, expected_exit=code, recoverable=recoverable)
 
 
 @dataclasses.dataclass
@@ -88,6 +100,7 @@ class Ctx:
     calibration: Path
     bundle: Path
     work: Path
+    lockstep: bool = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -122,7 +135,8 @@ def _run_cmd(ctx: Ctx, sp: SimProcess | None, out: Path, *extra: str,
     if calibration:
         cmd += ["--calibration", str(ctx.calibration)]
     if sp is not None:
-        cmd += ["--bus", sp.bus, "--tracker-port", str(ctx.work / "tracker"), "--lockstep"]
+        cmd += ["--bus", sp.bus, "--tracker-port", str(ctx.work / "tracker")]
+        cmd += ["--lockstep"] if ctx.lockstep else []
     return cmd + list(extra)
 
 
@@ -163,7 +177,8 @@ def _learner_pids(proc: subprocess.Popen) -> list[int]:
 
 
 def _sim(ctx: Ctx, *extra: str) -> SimProcess:
-    return SimProcess("--lockstep", "--rig", str(ctx.rig_path), "--pty-link",
+    return SimProcess(*(["--lockstep"] if ctx.lockstep else []), "--rig", str(ctx.rig_path),
+                      "--pty-link",
                       str(ctx.work / "tracker"), *extra)
 
 
@@ -323,8 +338,12 @@ def _logs_complete(ctx: Ctx, out: Path, summary: dict[str, Any] | None) -> dict[
         res["run_log_max_gap_s"] = float(gaps.max()) if len(gaps) else 0.0
         dropped = ((summary or {}).get("records") or {}).get("run_log_dropped", -1)
         res["run_log_dropped"] = dropped
+        # lockstep: a row every cycle; real time: a tick the machine late by more than the
+        # drives' TPDO timeout would have stopped the run, so no longer gap may be left
+        max_gap = 1.5 * cycle if ctx.lockstep else \
+            (ctx.rig.drives.tpdo_timeout_cycles + 1) * cycle
         ok &= raw.endswith(b"\n") and len(t) > 0 and bool(np.all(gaps > 0)) \
-            and res["run_log_max_gap_s"] < 1.5 * cycle and dropped == 0
+            and res["run_log_max_gap_s"] < max_gap and dropped == 0
     else:
         res["run_log_rows"] = None  # the run stopped before its loop: nothing to record
     can_path = out / "can.log"
@@ -544,8 +563,8 @@ def _interrupted_calibration(ctx: Ctx, case: Case, out: Path) -> dict[str, Any]:
     with _sim(ctx) as sp:
         t0 = time.monotonic()
         cmd = [sys.executable, "-m", "tdcr.cli", "calibrate", "--rig", str(ctx.rig_path),
-               "--bus", sp.bus, "--tracker-port", str(ctx.work / "tracker"), "--lockstep",
-               "--no-progress", "--out", str(root)]
+               "--bus", sp.bus, "--tracker-port", str(ctx.work / "tracker"),
+               *(["--lockstep"] if ctx.lockstep else []), "--no-progress", "--out", str(root)]
         proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         lines = _Lines(proc.stderr)
@@ -621,8 +640,10 @@ CASES: list[Case] = [
          _with(_signal_learner(signal.SIGSTOP), run_args=HUNG, loops=6)),
     Case("learner_crash_loop", "every learner SIGKILLed as it starts (budget + 1)", 0, True,
          r"learning off", _with(_signal_learner(signal.SIGKILL, times=4), loops=6)),
-    Case("stall_300ms", "the whole simulator frozen 300 ms", 0, True, "",
-         _on_sim((INJECT_S, "stall 300"))),
+    # lockstep: simulated time stands still with the rig, nothing to notice; real time: 300 ms
+    # of silence from every drive is a lost TPDO (drives.tpdo_timeout_cycles), a safety stop
+    Case("stall_300ms", "the whole simulator frozen 300 ms", 0, True, r"safe state|TPDO",
+         _on_sim((INJECT_S, "stall 300")), realtime=(3, False)),
     Case("outlier_burst", "2 s of tracker frames 40 mm off in random directions", 0, True,
          r"tracker lost", _outliers),
     Case("second_tool", "a tracked pointer in view on the first port handle", 0, True, "",
@@ -648,11 +669,23 @@ def calibrate(ctx_work: Path, rig_path: Path) -> Path:
     return (root / "current").resolve()
 
 
-def run_cases(work: Path, names: list[str] | None = None,
-              bundle: Path | None = None) -> dict[str, Any]:
-    """Run the cases (all, or ``names``) in ``work``; the JSON document."""
+#: against a real-time simulator on a shared VM: its replies come from a process of this
+#: machine's scheduler (README, "Trying the controller in real time on the emulated rig")
+REALTIME_RIG = {"tpdo_timeout_cycles": "15", "heartbeat_timeout_cycles": "25"}
+
+
+def run_cases(work: Path, names: list[str] | None = None, bundle: Path | None = None,
+              lockstep: bool = True) -> dict[str, Any]:
+    """Run the cases (all, or ``names``) in ``work``; the JSON document. ``lockstep`` False:
+    against a real-time ``tdcr sim`` (the calibration is still made in lockstep: the rig
+    starts in the same state either way)."""
     rig_path = work / "rig.toml"
-    shutil.copyfile(default_rig_path(), rig_path)
+    text = default_rig_path().read_text()
+    if not lockstep:
+        for key, value in REALTIME_RIG.items():
+            text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {value}", text)
+            assert n == 1, key
+    rig_path.write_text(text)
     rig = load_rig(rig_path)
     t0 = time.monotonic()
     if bundle is None:
@@ -660,8 +693,8 @@ def run_cases(work: Path, names: list[str] | None = None,
               flush=True)
         bundle = calibrate(work, rig_path)
     bundle = bundle.resolve()  # the bundle itself, not the root's "current" link
-    ctx = Ctx(rig, rig_path, bundle / "calibration.json", bundle, work)
-    chosen = [c for c in CASES if names is None or c.name in names]
+    ctx = Ctx(rig, rig_path, bundle / "calibration.json", bundle, work, lockstep)
+    chosen = [c.in_mode(lockstep) for c in CASES if names is None or c.name in names]
     unknown = sorted(set(names or ()) - {c.name for c in CASES})
     if unknown:
         raise SystemExit(f"benchmarks.faults: no such case(s): {', '.join(unknown)}")
@@ -682,7 +715,8 @@ def run_cases(work: Path, names: list[str] | None = None,
         print(f"    {'ok' if r['ok'] else 'NOT OK'}: exit {r['exit_code']} "
               f"(want {case.expected_exit}), {r.get('stop_reason')}, detected "
               f"{r['detected_ms']} ms", file=sys.stderr, flush=True)
-    return {"machine": machine_info(), "loop_period_s": LOOP_S, "loops": LOOPS,
+    return {"machine": machine_info(), "lockstep": lockstep, "loop_period_s": LOOP_S,
+            "loops": LOOPS,
             "wall_s": round(time.monotonic() - t0, 1), "cases": cases,
             "all_ok": all(r["ok"] for r in cases.values())}
 
@@ -711,14 +745,18 @@ def main(argv: list[str] | None = None) -> int:
                                    f"{len(CASES)}: {', '.join(c.name for c in CASES)})")
     p.add_argument("--out", type=Path, help="keep every run's folder here (default: temporary)")
     p.add_argument("--bundle", type=Path, help="use this calibration bundle (skip calibrating)")
+    p.add_argument("--realtime", action="store_true",
+                   help="against a real-time tdcr sim (default: lockstep, repeatable)")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.cases.split(",")] if args.cases else None
     with tempfile.TemporaryDirectory(prefix="tdcr-faults-") as tmp:
         work = args.out or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        doc = run_cases(work.resolve(), names, args.bundle)
-    print_rows(f"fault matrix: {sum(r['ok'] for r in doc['cases'].values())} of "
-               f"{len(doc['cases'])} ok ({doc['wall_s']:.0f} s)", _rows(doc))
+        doc = run_cases(work.resolve(), names, args.bundle, lockstep=not args.realtime)
+    mode = "lockstep" if doc["lockstep"] else "real time"
+    n_ok = sum(r["ok"] for r in doc["cases"].values())
+    print_rows(f"fault matrix ({mode}): {n_ok} of {len(doc['cases'])} ok "
+               f"({doc['wall_s']:.0f} s)", _rows(doc))
     write_json(args.json, doc)
     return 0 if doc["all_ok"] else 1
 
