@@ -34,6 +34,7 @@ __all__ = [
     "figure_eight",
     "make_trajectory",
     "rectangle",
+    "resample_closed",
     "summary_trajectory",
     "triangle",
     "workspace_ok",
@@ -155,7 +156,7 @@ def _check_n(n_points: int) -> int:
     return int(n_points)
 
 
-def _resample_closed(vertices: np.ndarray, n_points: int) -> np.ndarray:
+def resample_closed(vertices: np.ndarray, n_points: int) -> np.ndarray:
     """N points uniform by arc length along the closed polyline through ``vertices``."""
     closed = np.vstack([vertices, vertices[:1]])
     seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
@@ -228,7 +229,7 @@ def figure_eight(width_mm: float = 120.0, height_mm: float = 60.0, n_points: int
     n = _check_n(n_points)
     t = np.linspace(0.0, 2.0 * np.pi, 4096 * 4, endpoint=False)
     dense = np.column_stack([w * np.sin(t), h * np.sin(2.0 * t)])
-    return Trajectory("figure-eight", _resample_closed(dense, n), loop_period_s)
+    return Trajectory("figure-eight", resample_closed(dense, n), loop_period_s)
 
 
 _FACTORIES: dict[str, Callable[..., Trajectory]] = {
@@ -272,7 +273,10 @@ def make_trajectory(name: str, n_points: int = 100, **size: float) -> Trajectory
 def summary_trajectory(summary: Mapping[str, Any]) -> Trajectory:
     """The trajectory a run's ``summary.json`` names: its name, points per loop, sizes
     (``trajectory_size``, mm; absent in runs before it was recorded: the default size) and
-    loop period."""
+    loop period; a path from a file is in it point by point (``trajectory_points``)."""
+    if summary.get("trajectory_points"):
+        return Trajectory(summary["trajectory"], np.asarray(summary["trajectory_points"]),
+                          float(summary["loop_period_s"]))
     return make_trajectory(summary["trajectory"], int(summary["points_per_loop"]),
                            loop_period_s=float(summary["loop_period_s"]),
                            **dict(summary.get("trajectory_size") or {}))

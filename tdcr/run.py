@@ -61,6 +61,7 @@ from controller.loop.tracker_link import TrackerLink
 from controller.models import script_and_warm
 from controller.models.fkm_file import load_fkm
 from controller.models.weights import WeightsError, model_from_file, save_weights
+from controller.path_file import is_path_file, load_path
 from controller.records.atomic_io import atomic_write_bytes, atomic_write_json
 from controller.records.run_log import RunLog
 from controller.rig_config import RigConfig, RigConfigError, load_rig, overrides_from_assignments
@@ -286,10 +287,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             if weights_path is None:
                 weights_path = bundle.weights_path
             log.info("bundle %s", bundle.path)
-        size: dict[str, float] = dict(opts.trajectory_size)
-        if opts.loop_period_s is not None:
-            size["loop_period_s"] = opts.loop_period_s
-        traj = make_trajectory(opts.trajectory, **size)
+        traj = _trajectory(opts)
         corrector = _prepare_corrector(opts)
         model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed,
                                                          opts.model)
@@ -553,6 +551,19 @@ def _prepare_corrector(opts: RunOptions):
     return FeedbackCorrector.from_rig(rig, fkm)
 
 
+def _trajectory(opts: RunOptions):
+    """The run's loop: a built-in shape with its sizes, or a lab's path file
+    (controller.path_file), checked against the rig."""
+    if is_path_file(opts.trajectory):
+        if opts.trajectory_size:
+            raise RunInputError("--trajectory-size is for the built-in shapes, not a path file")
+        return load_path(opts.trajectory, opts.rig, loop_period_s=opts.loop_period_s)
+    size: dict[str, float] = dict(opts.trajectory_size)
+    if opts.loop_period_s is not None:
+        size["loop_period_s"] = opts.loop_period_s
+    return make_trajectory(opts.trajectory, **size)
+
+
 def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
     loops = [{"loop": r.index + 1, "mvdpe_mm": r.metrics.mvdpe_mm,
               "rmvdpe_pct": r.metrics.rmvdpe_pct, "max_vdpe_mm": r.metrics.max_vdpe_mm,
@@ -568,6 +579,10 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "rig": opts.rig.name, "trajectory": traj.name if traj is not None else opts.trajectory,
         "points_per_loop": traj.n_points if traj is not None else None,
         "trajectory_size": dict(opts.trajectory_size),
+        # a path from a file, point by point: the run folder says what was tracked
+        "trajectory_file": opts.trajectory if is_path_file(opts.trajectory) else None,
+        "trajectory_points": (traj.points.tolist() if traj is not None
+                              and is_path_file(opts.trajectory) else None),
         "loop_period_s": traj.loop_period_s if traj is not None else None,
         "model": source, "learning": opts.learning, "lockstep": opts.lockstep,
         "closed_loop": opts.closed_loop, "fkm": str(opts.fkm) if opts.fkm else None,
@@ -661,7 +676,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", type=Path, help="calibration.json (e.g. in a bundle)")
     p.add_argument("--calibrate", action="store_true",
                    help="calibrate now (pre-flight, zeroing, registration) before the run")
-    p.add_argument("--trajectory", default="circle")
+    p.add_argument("--trajectory", default="circle",
+                   help="a built-in shape (circle, rectangle, triangle, figure-eight) or a path "
+                        "file, .csv or .json (controller/path_file.py; examples/)")
     p.add_argument("--trajectory-size", action="append", default=[], metavar="KEY=MM",
                    help="a size of the trajectory in mm (repeatable): circle diameter_mm, "
                         "rectangle width_mm and height_mm, triangle side_mm, figure-eight "
@@ -707,7 +724,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tdcr run: {exc}", file=sys.stderr)
         write_refusal(args.out, str(exc))
         return EXIT_BAD_INPUT
-    out = args.out or _unique(Path("runs") / run_dir_name(rig.name, args.trajectory))
+    out = args.out or _unique(Path("runs") / run_dir_name(
+        rig.name, Path(args.trajectory).stem if is_path_file(args.trajectory)
+        else args.trajectory))
     opts = RunOptions(rig=rig, out=out, trajectory=args.trajectory, trajectory_size=size,
                       loops=args.loops,
                       loop_period_s=args.loop_period_s, weights=args.weights,

@@ -77,3 +77,14 @@ def test_what_was_lost_is_said_in_words():
                     "2 tracker replies with a CRC error", "1 CAN frames not written to can.log",
                     "4 learner candidates refused"]
     assert _problems({"records": {}, "tracker": {}}) == []
+
+
+def test_a_malformed_path_file_is_one_line_naming_line_and_column(tmp_path, capsys):
+    bad = tmp_path / "my_path.csv"
+    bad.write_text("x_mm,y_mm\n10,0\n0,1O\n-10,0\n")
+    assert main(["--trajectory", str(bad), "--calibrate", "--out", str(tmp_path / "a")]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("tdcr run:")]
+    assert err == [f"tdcr run: {bad}: line 3, column 2 (y_mm): '1O' is not a number"], err
+    refused = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert refused["stop"]["reason"] == "BAD_INPUT" and refused["phase"] == "set-up"
+
