@@ -466,16 +466,17 @@ def _outliers(ctx: Ctx, case: Case, out: Path) -> dict[str, Any]:
     truth.unlink(missing_ok=True)
     row = _sim_run(ctx, case, out, [(INJECT_S, _sim_command("outliers 2 40"))],
                    sim_args=("--truth-log", str(truth)))
-    # no outlier was taken for the tip: no row whose estimate sits on the frame just measured
-    # (within 5 mm) while the true tip is more than 10 mm away (the simulator's truth log,
-    # read here only, never by the run)
+    # no outlier was taken for the tip: no row whose estimate sits (within 5 mm) on the frame
+    # just measured while that frame is an outlier, more than 20 mm from the true tip (the
+    # simulator's truth log, read here only, never by the run; a good frame lags a fast tip
+    # by the tracker's latency, a few mm, which is no outlier)
     data = read_run_log(out / "run_log.csv")
     tips = true_tips_for_run_log(data, read_truth_log(truth), ctx.rig.drives.counts_per_mm)
     est = np.column_stack([data[f"filtered_{a}_mm"] for a in "xyz"])
     meas = np.column_stack([data[f"measured_{a}_mm"] for a in "xyz"])
     with np.errstate(invalid="ignore"):
         on_outlier = (np.linalg.norm(est - meas, axis=1) < 5.0) & \
-            (np.linalg.norm(est - tips, axis=1) > 10.0) & np.isfinite(data["traj_t_s"])
+            (np.linalg.norm(meas - tips, axis=1) > 20.0) & np.isfinite(data["traj_t_s"])
     row["rows_on_an_outlier"] = int(on_outlier.sum())
     on_path = np.isfinite(data["traj_t_s"]) & np.isfinite(tips[:, 0])
     row["estimate_true_error_max_mm"] = round(float(np.max(
