@@ -492,7 +492,6 @@ def _file_case(make: Callable[[Ctx, Path], list[str]]) -> Callable:
     """A run refused before anything moves (bad input): no simulator needed."""
     def run(ctx: Ctx, case: Case, out: Path) -> dict[str, Any]:
         t0 = time.monotonic()
-        injected = datetime.now()
         proc = _start(make(ctx, out))
         code, err = _finish(proc, 120.0)
         row = {"injected_at_s": 0.0, "injection": "at start", "wall_s": time.monotonic() - t0}
@@ -500,7 +499,6 @@ def _file_case(make: Callable[[Ctx, Path], list[str]]) -> Callable:
         res["detected_ms"] = round((time.monotonic() - t0) * 1e3, 1)  # the refusal is the exit
         res["detection"] = next((ln.strip() for ln in err.splitlines() if "tdcr run:" in ln),
                                 "")[:160]
-        del injected
         return {**row, **res}
 
     return run

@@ -581,7 +581,7 @@ class Epos4Drives:
 
     def _tpdo_late(self, i: int) -> bool:
         """Drive i's TPDO1 of the last SYNC, or its TPDO2 due with that SYNC, is missing."""
-        if self._cyclic and self.nmt_state[i] not in (None, 0x05) and self.lost[i]:
+        if self._cyclic and self.nmt_state[i] != 0x05 and self.lost[i]:
             return False  # it left operational (a reset, a stop): it sends no TPDO to wait for
         return bool(self.tpdo_age[i]) or (self._current_seen[i]
                                           and self.current_age[i] == pf.CURRENT_EVERY_N_SYNC)

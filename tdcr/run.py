@@ -80,7 +80,7 @@ from firmware_bridge.transport import (
 from tdcr.runs import run_dir_name
 
 __all__ = ["EXIT_CODES", "RunInputError", "RunOptions", "StopRequests", "exit_code", "main",
-           "parse_trajectory_size", "prepare_model", "run"]
+           "parse_trajectory_size", "prepare_model", "run", "stop_record", "write_refusal"]
 
 log = logging.getLogger("tdcr.run")
 
@@ -109,17 +109,20 @@ def exit_code(reason: StopReason) -> int:
     return EXIT_SAFETY_STOP
 
 
+def stop_record(stop: Stop) -> dict[str, str]:
+    """``summary.json``'s ``stop``: reason and action names, detail, and the text shown."""
+    return {"reason": stop.reason.name, "action": stop.action.name, "detail": stop.detail,
+            "text": str(stop)}
+
+
 def write_refusal(out: Path | None, text: str) -> None:
     """``summary.json`` of a run refused before it began (a bad rig file or argument) in
     ``out``, when a folder was named: a record of what was refused and why."""
     if out is None:
         return
-    stop = Stop.of(StopReason.BAD_INPUT, text)
     atomic_write_json(out / "summary.json", {
-        "stop": {"reason": stop.reason.name, "action": stop.action.name,
-                 "detail": stop.detail, "text": str(stop)},
-        "phase": "set-up", "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "problems": [text]})
+        "stop": stop_record(Stop.of(StopReason.BAD_INPUT, text)), "phase": "set-up",
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "problems": [text]})
 
 
 class RunInputError(ValueError):
@@ -587,8 +590,7 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
         "model": source, "learning": opts.learning, "lockstep": opts.lockstep,
         "closed_loop": opts.closed_loop, "fkm": str(opts.fkm) if opts.fkm else None,
         "feedback": result.feedback_counts,
-        "stop": {"reason": result.stop.reason.name, "action": result.stop.action.name,
-                 "detail": result.stop.detail, "text": str(result.stop)},
+        "stop": stop_record(result.stop),
         "loops": loops,
         "first_loop_rmvdpe_pct": first["rmvdpe_pct"] if first else None,
         "last_loop_rmvdpe_pct": last["rmvdpe_pct"] if last else None,

@@ -487,9 +487,8 @@ class ControlLoop:
     def _tracker_line_lost(self, exc: OSError) -> None:
         self._tracker_up = False
         self._tracker_bad_said = 0  # the next client counts from zero
-        for key, value in dataclasses.asdict(self.tracker.stats).items():
-            if isinstance(value, int):
-                self._tracker_counts_before[key] = self._tracker_counts_before.get(key, 0) + value
+        for key, value in dataclasses.asdict(self.tracker.stats).items():  # all counts
+            self._tracker_counts_before[key] = self._tracker_counts_before.get(key, 0) + value
         self.link.lost(self.tracker, exc)
 
     def _command(self, now: float) -> None:
