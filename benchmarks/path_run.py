@@ -6,7 +6,8 @@ per loop the tracker-measured error beside the true one.
 is given), then runs the path from the paper's de novo start with online learning, the
 simulator writing its truth log. It prints per loop the RMVDPE and MVDPE of the filtered tip
 (what the controller judges by), the true MVDPE (the simulator's tip, joined afterwards; the
-run never sees it) and the mode after the loop, beside the paper's 1 % threshold.
+run never sees it) and the mode after the loop, beside the paper's 1 % threshold. An open path
+(``examples/raster.csv``) runs once, and its rows are its segments of a pool's worth of points.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 from benchmarks.faults import calibrate
 from benchmarks.report import machine_info, parser, print_rows, write_json
+from controller.path_file import load_path
 from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
 from simulator.truth_log import truth_figures
@@ -37,11 +39,13 @@ def run_path(work: Path, trajectory: Path, loops: int, bundle: Path | None) -> d
               flush=True)
         bundle = calibrate(work, rig_path)
     out, truth = work / "run", work / "run.truth.csv"
+    closed = load_path(trajectory, load_rig(rig_path)).closed
+    count = ["--loops", str(loops)] if closed else []  # an open path runs once
     with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth)) as sp:
         proc = subprocess.run(
             [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--calibration",
              str(bundle / "calibration.json"), "--trajectory", str(trajectory.resolve()),
-             "--loops", str(loops), "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep",
+             *count, "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep",
              "--quiet", "--out", str(out)],
             cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True,
             text=True, timeout=3600)
@@ -50,7 +54,8 @@ def run_path(work: Path, trajectory: Path, loops: int, bundle: Path | None) -> d
                          f"{proc.stderr[-3000:]}")
     summary = json.loads((out / "summary.json").read_text())
     true = truth_figures(out, truth, load_rig(rig_path))
-    return {"machine": machine_info(), "trajectory": str(trajectory), "loops": [
+    return {"machine": machine_info(), "trajectory": str(trajectory), "closed": closed,
+            "segment_points": summary["segment_points"], "loops": [
         {"loop": r["loop"], "rmvdpe_pct": round(r["rmvdpe_pct"], 3),
          "mvdpe_mm": round(r["mvdpe_mm"], 3), "true_mvdpe_mm": round(t["true_mvdpe_mm"], 3),
          "mode_after": r["mode_after"]}
@@ -69,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="tdcr-path-") as tmp:
         doc = run_path(Path(tmp), args.trajectory,
                        args.loops, args.bundle.resolve() if args.bundle else None)
-    rows = [(f"loop {r['loop']}: RMVDPE, MVDPE (true MVDPE)",
+    unit = "loop" if doc["closed"] else f"segment ({doc['segment_points']} points)"
+    rows = [(f"{unit} {r['loop']}: RMVDPE, MVDPE (true MVDPE)",
              f"{r['rmvdpe_pct']:.2f} %, {r['mvdpe_mm']:.2f} mm ({r['true_mvdpe_mm']:.2f} mm)",
              f"<= {doc['threshold_pct']:g} % once learned", r["mode_after"])
             for r in doc["loops"]]

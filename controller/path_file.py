@@ -1,17 +1,22 @@
 """A lab's own path from a file: ``tdcr run --trajectory my_path.csv`` (or ``.json``).
 
 The file lists desired tip points in frame B (mm) of one closed loop, which the run repeats
-like a built-in shape. CSV: ``#`` comment lines anywhere, then a header naming the columns
-(any order): ``x_mm`` and ``y_mm`` (required), ``z_mm`` (optional, checked only for being a
-number: z follows from the robot) and ``t_s`` (optional: the time of each point from the start
-of the loop, strictly increasing; the last row may repeat the first point to give the loop's
-period). A ``# path: open`` comment marks an open path (refused for now: the loop repeats
-closed paths). JSON: ``{"points": [[x, y], ...] or [{"x_mm": .., "y_mm": .., "t_s": ..}, ...],
-"closed": true}``.
+like a built-in shape, or of an open path, which the run follows once. CSV: ``#`` comment lines
+anywhere, then a header naming the columns (any order): ``x_mm`` and ``y_mm`` (required),
+``z_mm`` (optional, checked only for being a number: z follows from the robot) and ``t_s``
+(optional: the time of each point from the start of the loop, strictly increasing; the last row
+may repeat the first point to give the loop's period). A ``# path: open`` comment marks an open
+path (the default is closed). JSON: ``{"points": [[x, y], ...] or [{"x_mm": .., "y_mm": ..,
+"t_s": ..}, ...], "closed": true}``.
 
 Without ``t_s`` the loop is resampled to ``n_points`` points at constant tip speed along the
 polyline (the built-in shapes' rule) and takes ``loop_period_s``; with ``t_s`` it keeps the
 file's timing (``n_points`` points uniform in time, the speed profile as written).
+
+An open path has no loop to repeat: it is resampled to a point every ``OPEN_SAMPLE_PERIOD_S``
+(the built-in loops' 0.2 s), at ``OPEN_SPEED_MM_S`` along the polyline without ``t_s``, in its
+own timing with it; its first point is the first row and its last the last. The run's online
+learning judges it by the pool's worth of points (``controller.loop.control_loop``).
 
 Refused, each with a one-line message naming the file, the line and the column (JSON: the
 point's index): a malformed file, a point outside ``safety.workspace_radius_mm``, and a path
@@ -41,9 +46,14 @@ from controller.trajectories import (
     resample_closed,
 )
 
-__all__ = ["PATH_SUFFIXES", "PathFileError", "is_path_file", "load_path"]
+__all__ = ["OPEN_SAMPLE_PERIOD_S", "OPEN_SPEED_MM_S", "PATH_SUFFIXES", "PathFileError",
+           "is_path_file", "load_path"]
 
 PATH_SUFFIXES = (".csv", ".json")
+#: an open path's time between two points (s): the built-in loops' (100 points in 20 s)
+OPEN_SAMPLE_PERIOD_S = DEFAULT_LOOP_PERIOD_S / 100
+#: an open path's tip speed without its own timing (mm/s): about the default circle's
+OPEN_SPEED_MM_S = 20.0
 _COLUMNS = ("x_mm", "y_mm", "z_mm", "t_s")
 
 
@@ -66,22 +76,29 @@ def is_path_file(name: str) -> bool:
 
 def load_path(path: str | Path, rig: RigConfig, *, n_points: int = 100,
               loop_period_s: float | None = None) -> Trajectory:
-    """The closed loop of the file at ``path`` as a trajectory of ``n_points`` points, checked
-    against the rig's workspace and rate limits. ``loop_period_s`` (s) is for a file without
-    timing (default 20 s); a timed file keeps its own and refuses another one."""
+    """The closed loop of the file at ``path`` as a trajectory of ``n_points`` points (an open
+    path: a point every ``OPEN_SAMPLE_PERIOD_S``), checked against the rig's workspace and rate
+    limits. ``loop_period_s`` (s) is for a closed file without timing (default 20 s); a timed
+    file keeps its own and refuses another one, and so does an open path."""
     p = Path(path)
     try:
         text = p.read_text()
     except OSError as exc:
         raise PathFileError(f"{p}: cannot read the path file: {exc.strerror or exc}") from exc
     rows, closed = (_parse_json if p.suffix.lower() == ".json" else _parse_csv)(p, text)
-    if not closed:
-        raise PathFileError(f"{p}: an open path (no loops) cannot be run yet; make it a closed "
-                            "loop (the last point back to near the first)")
-    if len(rows) < 3:
-        raise PathFileError(f"{p}: {len(rows)} point(s); a path needs at least 3")
+    if len(rows) < (3 if closed else 2):
+        raise PathFileError(f"{p}: {len(rows)} point(s); {'a closed' if closed else 'an open'}"
+                            f" path needs at least {3 if closed else 2}")
     _check_workspace(p, rows, rig.safety.workspace_radius_mm)
     timed = not math.isnan(rows[0].t)
+    if not closed:
+        if loop_period_s is not None:
+            raise PathFileError(f"{p}: an open path has no loop period; leave out "
+                                "--loop-period-s (a t_s column gives it its own timing)")
+        pts, period = _resample_open(p, rows, timed)
+        traj = Trajectory(p.stem, pts, period, closed=False)
+        _check_rates(p, rows, traj, rig)
+        return traj
     if timed:
         if loop_period_s is not None:
             raise PathFileError(f"{p}: the file has its own timing (t_s); leave out "
@@ -236,14 +253,39 @@ def _resample_timed(p: Path, rows: list[_Row], n_points: int) -> tuple[np.ndarra
     return pts, period
 
 
+def _resample_open(p: Path, rows: list[_Row], timed: bool) -> tuple[np.ndarray, float]:
+    """An open path's points, one every ``OPEN_SAMPLE_PERIOD_S`` (about: the last one falls on
+    the path's end), by its own timing or at ``OPEN_SPEED_MM_S``; and the trajectory's
+    ``loop_period_s`` (points x sample period)."""
+    xy = np.array([(r.x, r.y) for r in rows])
+    if timed:
+        clock = np.array([r.t for r in rows])
+    else:
+        step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        clock = np.concatenate([[0.0], np.cumsum(step)]) / OPEN_SPEED_MM_S
+    end = float(clock[-1])
+    if end <= 0.0:
+        raise PathFileError(f"{p}: the open path has no length (all its points coincide)")
+    n = max(2, round(end / OPEN_SAMPLE_PERIOD_S) + 1)
+    ts = np.linspace(0.0, end, n)
+    pts = np.column_stack([np.interp(ts, clock, xy[:, 0]), np.interp(ts, clock, xy[:, 1])])
+    return pts, n * end / (n - 1)
+
+
 def _check_rates(p: Path, rows: list[_Row], traj: Trajectory, rig: RigConfig) -> None:
-    """The constant-curvature tendon rates and accelerations along the loop at its timing."""
+    """The constant-curvature tendon rates and accelerations along the path at its timing (a
+    closed loop's last point goes on to its first)."""
     s, d = rig.robot.length_mm, rig.robot.tendon_radius_mm
-    pts = np.vstack([traj.points, traj.points[:1]])  # (N + 1, 2): the loop closed
+    # (N + 1, 2): the loop closed; an open path's end is held
+    pts = np.vstack([traj.points, traj.points[:1] if traj.closed else traj.points[-1:]])
     lengths = cable_lengths_from_tip(pts[:, 0], pts[:, 1], s, d)
     dt = traj.sample_period_s
     rate = np.diff(lengths, axis=0) / dt  # (N, 4) mm/s over each step
-    acc = np.diff(np.vstack([rate, rate[:1]]), axis=0) / dt  # (N, 4) mm/s^2 at each point
+    # (N, 4) mm/s^2 at each point: into the step that leaves it, from the step before (a
+    # closed loop's point 0 from its last step; an open path starts from rest, and its last
+    # step is the hold at its end, rate 0)
+    before = rate[-1:] if traj.closed else np.zeros((1, 4))
+    acc = np.diff(np.vstack([before, rate]), axis=0) / dt
     raw = np.array([(r.x, r.y) for r in rows])
 
     def line_near(k: int) -> int:
@@ -259,7 +301,7 @@ def _check_rates(p: Path, rows: list[_Row], traj: Trajectory, rig: RigConfig) ->
     worst = np.abs(acc).max(axis=1)
     k = int(np.argmax(worst))
     if worst[k] > rig.drives.max_accel_mm_s2:
-        raise PathFileError(f"{p}: line {line_near(k + 1)}: the tendons would accelerate at "
+        raise PathFileError(f"{p}: line {line_near(k)}: the tendons would accelerate at "
                             f"{worst[k]:.0f} mm/s^2 there, above drives.max_accel_mm_s2 = "
                             f"{rig.drives.max_accel_mm_s2:g} (smooth the corner or slow the "
                             "loop)")

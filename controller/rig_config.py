@@ -31,6 +31,7 @@ __all__ = [
     "CalibrationConfig",
     "DrivesConfig",
     "FeedbackConfig",
+    "IgtlConfig",
     "LearningConfig",
     "LoopConfig",
     "PlantParams",
@@ -281,6 +282,19 @@ class FeedbackConfig:
 
 
 @dataclass(frozen=True)
+class IgtlConfig:
+    """Targets streamed over OpenIGTLink (``tdcr run --igtl [HOST:]PORT``, docs/igtl.md)."""
+
+    timeout_s: float = _f(1.0, 0.05, 60.0, "watchdog: no new target for this long while "
+                          "running (the robot holds at the last one meanwhile), the run ramps "
+                          "to straight and stops")
+    first_target_s: float = _f(60.0, 1.0, 3600.0, "the robot waits straight this long for the "
+                               "first target, then the run stops")
+    publish_hz: float = _f(60.0, 1.0, 500.0, "tip and target transforms sent at most this "
+                           "often (the tracker's frame rate)")
+
+
+@dataclass(frozen=True)
 class CalibrationConfig:
     """The calibration routine (``tdcr calibrate``): zeroing, pretension, registration."""
 
@@ -422,6 +436,7 @@ class RigConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    igtl: IgtlConfig = field(default_factory=IgtlConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     plant: PlantParams = field(default_factory=PlantParams)
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})

@@ -50,15 +50,18 @@ class TrajectoryError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """One closed loop of desired tip points, repeated.
+    """One closed loop of desired tip points, repeated; or, with ``closed=False``, an open
+    path run once.
 
     ``points``: (N, 2) x, y in mm in frame B (read-only). ``loop_period_s``: time for one loop;
-    point k (counted over all loops) is due at ``k * sample_period_s``.
+    point k (counted over all loops) is due at ``k * sample_period_s``. An open path's last
+    point is due at ``(N - 1) * sample_period_s``, and the desired point stays there after it.
     """
 
     name: str
     points: np.ndarray
     loop_period_s: float = DEFAULT_LOOP_PERIOD_S
+    closed: bool = True
     _closed: np.ndarray = field(init=False, repr=False)
     _xs: tuple[float, ...] = field(init=False, repr=False)  # the closed path as Python floats:
     _ys: tuple[float, ...] = field(init=False, repr=False)  # per tick, cheaper than numpy rows
@@ -72,8 +75,10 @@ class Trajectory:
             raise TrajectoryError(f"trajectory {self.name!r}: points must be finite")
         _check_size("loop_period_s", self.loop_period_s)
         pts.setflags(write=False)
-        closed = np.vstack([pts, pts[:1]])
+        # an open path's end is held: its "closing" point is its last point again
+        closed = np.vstack([pts, pts[:1] if self.closed else pts[-1:]])
         closed.setflags(write=False)
+        object.__setattr__(self, "closed", bool(self.closed))
         object.__setattr__(self, "points", pts)
         object.__setattr__(self, "loop_period_s", float(self.loop_period_s))
         object.__setattr__(self, "_closed", closed)
@@ -91,8 +96,15 @@ class Trajectory:
         return self.loop_period_s / self.n_points
 
     @property
+    def duration_s(self) -> float:
+        """An open path: time from its first point to its last (s); a closed one: one loop."""
+        if self.closed:
+            return self.loop_period_s
+        return (self.n_points - 1) * self.sample_period_s
+
+    @property
     def perimeter_mm(self) -> float:
-        """Length of the closed polyline through the points (mm)."""
+        """Length of the closed polyline through the points (an open path: of the path), mm."""
         return float(np.sum(np.linalg.norm(np.diff(self._closed, axis=0), axis=1)))
 
     def loop(self, n: int = 0) -> np.ndarray:
@@ -102,9 +114,11 @@ class Trajectory:
         return self.points
 
     def point(self, k: int) -> np.ndarray:
-        """Point ``k`` counted over all loops (k >= 0): ``points[k % N]``, (2,) mm."""
-        if k < 0:
-            raise TrajectoryError(f"point index must be >= 0, got {k}")
+        """Point ``k`` counted over all loops (k >= 0): ``points[k % N]``, (2,) mm (an open
+        path: ``k < N``)."""
+        if k < 0 or (not self.closed and k >= self.n_points):
+            limit = "" if self.closed else f" and < {self.n_points} (an open path)"
+            raise TrajectoryError(f"point index must be >= 0{limit}, got {k}")
         return self.points[k % self.n_points]
 
     def index_at(self, t_s: float) -> int:
@@ -117,7 +131,8 @@ class Trajectory:
         """Desired (x, y) in mm at time ``t_s``, linear between points (no allocation with out)."""
         if t_s < 0:
             raise TrajectoryError(f"time must be >= 0, got {t_s}")
-        u = (t_s / self.sample_period_s) % self.n_points
+        u = t_s / self.sample_period_s
+        u = u % self.n_points if self.closed else min(u, self.n_points - 1.0)
         k = int(u)
         if k >= self.n_points:  # float rounding at the very end of a loop
             k = self.n_points - 1
@@ -276,7 +291,8 @@ def summary_trajectory(summary: Mapping[str, Any]) -> Trajectory:
     loop period; a path from a file is in it point by point (``trajectory_points``)."""
     if summary.get("trajectory_points"):
         return Trajectory(summary["trajectory"], np.asarray(summary["trajectory_points"]),
-                          float(summary["loop_period_s"]))
+                          float(summary["loop_period_s"]),
+                          closed=bool(summary.get("trajectory_closed", True)))
     return make_trajectory(summary["trajectory"], int(summary["points_per_loop"]),
                            loop_period_s=float(summary["loop_period_s"]),
                            **dict(summary.get("trajectory_size") or {}))

@@ -152,11 +152,21 @@ def truth_figures(run_dir: str | Path, truth_path: str | Path, rig: RigConfig
     summary = json.loads((run_dir / "summary.json").read_text())
     run_log = read_run_log(run_dir / "run_log.csv")
     tips = true_tips_for_run_log(run_log, read_truth_log(truth_path), rig.drives.counts_per_mm)
-    points = summary_trajectory(summary).points
+    traj = summary_trajectory(summary)
+    points = traj.points
     n_loops = len(summary["loops"])
     filtered = np.column_stack([run_log["filtered_x_mm"], run_log["filtered_y_mm"]])
-    est = loop_errors_xy(run_log, filtered, points, summary["loop_period_s"], n_loops)
-    true = loop_errors_xy(run_log, tips[:, :2], points, summary["loop_period_s"], n_loops)
+    if traj.closed:
+        est = loop_errors_xy(run_log, filtered, points, summary["loop_period_s"], n_loops)
+        true = loop_errors_xy(run_log, tips[:, :2], points, summary["loop_period_s"], n_loops)
+    else:  # an open path, once: its segments of the pool's worth of points (the last shorter)
+        seg = int(summary["segment_points"])
+        n_seg = -(-len(points) // seg)
+        est, true = (np.full((n_seg, seg), math.nan) for _ in range(2))
+        est.flat[:len(points)] = loop_errors_xy(run_log, filtered, points,
+                                                summary["loop_period_s"], 1)[0]
+        true.flat[:len(points)] = loop_errors_xy(run_log, tips[:, :2], points,
+                                                 summary["loop_period_s"], 1)[0]
 
     def stat(fn, row: np.ndarray) -> float:
         return float(fn(row)) if np.isfinite(row).any() else math.nan

@@ -1,7 +1,7 @@
 """``tdcr run``: the controller a lab runs, learning online while it tracks a trajectory.
 
-    tdcr run [--rig PATH] (--bundle DIR | --calibration FILE | --calibrate) [--trajectory circle]
-             [--trajectory-size diameter_mm=120] [--loops 10]
+    tdcr run [--rig PATH] (--bundle DIR | --calibration FILE | --calibrate)
+             [--trajectory circle | circle:diameter_mm=80 | PATH.csv | PATH.json] [--loops 10]
              [--weights FILE | --pretrain] [--no-learning] [--bus URL] [--tracker-port PATH]
              [--lockstep] [--out DIR] [--quiet] [--closed-loop --fkm FILE]
 
@@ -29,6 +29,7 @@ way, the traceback is on stderr). Every one of them ends through the same stop p
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import signal
@@ -55,6 +56,7 @@ from controller.loop.control_loop import ControlLoop, RunResult, drive_stop
 from controller.loop.feedback import FeedbackCorrector
 from controller.loop.realtime import helper_priority, prepare_process
 from controller.loop.safety import Stop, StopReason
+from controller.loop.target_stream import TargetStream
 from controller.loop.timing import GcPause, realtime_setup
 from controller.loop.tip_filter import Registration
 from controller.loop.tracker_link import TrackerLink
@@ -65,9 +67,10 @@ from controller.path_file import is_path_file, load_path
 from controller.records.atomic_io import atomic_write_bytes, atomic_write_json
 from controller.records.run_log import RunLog
 from controller.rig_config import RigConfig, RigConfigError, load_rig, overrides_from_assignments
-from controller.trajectories import TrajectoryError, make_trajectory
+from controller.trajectories import Trajectory, TrajectoryError, make_trajectory
 from firmware_bridge.can_log import CanLog, LoggedBus, channel_name
 from firmware_bridge.epos4 import Epos4Drives
+from firmware_bridge.igtl.server import IgtlError, IgtlServer, parse_igtl_address
 from firmware_bridge.ndi.client import connect_from_rig
 from firmware_bridge.transport import (
     BadBusUrl,
@@ -80,11 +83,13 @@ from firmware_bridge.transport import (
 from tdcr.runs import run_dir_name
 
 __all__ = ["EXIT_CODES", "RunInputError", "RunOptions", "StopRequests", "exit_code", "main",
-           "parse_trajectory_size", "prepare_model", "run", "stop_record", "write_refusal"]
+           "parse_trajectory_size", "parse_trajectory_spec", "prepare_model", "run",
+           "stop_record", "write_refusal"]
 
 log = logging.getLogger("tdcr.run")
 
 OPERATOR_STOPS = (StopReason.SIGINT, StopReason.SIGTERM)
+DEFAULT_LOOPS = 10  # loops of a closed path without --loops
 EXIT_OK, EXIT_CRASH, EXIT_BAD_INPUT, EXIT_SAFETY_STOP, EXIT_OPERATOR_STOP = 0, 1, 2, 3, 4
 EXIT_CODES = {EXIT_OK: "run complete",
               EXIT_CRASH: "crash: an unexpected error, stopped safely (summary.json and the "
@@ -131,7 +136,7 @@ class RunInputError(ValueError):
 
 #: bad input: found before anything moves, reported with exit status 2 (after the summary)
 INPUT_ERRORS = (BundleError, CalibrationError, WeightsError, TrajectoryError, RunInputError,
-                BadBusUrl, NonLocalRemoteRefused)
+                BadBusUrl, NonLocalRemoteRefused, IgtlError)
 
 
 @dataclass
@@ -140,11 +145,12 @@ class RunOptions:
 
     rig: RigConfig
     out: Path
-    trajectory: str = "circle"
+    trajectory: str | None = None  # None: the circle (or, with igtl, the streamed targets)
     #: the trajectory's sizes in mm (controller.trajectories.make_trajectory's keywords, e.g.
     #: diameter_mm); empty: its default size
     trajectory_size: dict[str, float] = field(default_factory=dict)
-    loops: int = 10
+    #: closed paths: loops to run (None: 10); an open path runs once and refuses a count
+    loops: int | None = None
     loop_period_s: float | None = None
     weights: Path | None = None
     calibration: Path | None = None
@@ -161,6 +167,9 @@ class RunOptions:
     rig_overrides: dict[str, Any] | None = None  # --set values over the rig file (recorded)
     closed_loop: bool = False  # tracker feedback through the forward model (loop.feedback)
     fkm: Path | None = None  # the forward model for closed_loop (controller.models.fkm_file)
+    #: "[HOST:]PORT": serve OpenIGTLink there and take its streamed targets as the path
+    #: (firmware_bridge.igtl, docs/igtl.md); None: no server
+    igtl: str | None = None
 
 
 def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0,
@@ -269,7 +278,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     traj = None
     model = None
     run_rig, latency_note = rig, ""
-    learner = client = drives = can_log = bus = supervisor = None
+    learner = client = drives = can_log = bus = supervisor = igtl = None
     learner_counts: dict[str, float] = {}
     try:
         if rig.source and Path(rig.source).is_file():  # the configuration this run used
@@ -290,7 +299,11 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             if weights_path is None:
                 weights_path = bundle.weights_path
             log.info("bundle %s", bundle.path)
-        traj = _trajectory(opts)
+        if opts.igtl is not None:  # before any motion: a port in use is refused here
+            igtl = _start_igtl(opts)
+            traj = TargetStream.from_rig(rig, igtl)
+        else:
+            traj = _trajectory(opts)
         corrector = _prepare_corrector(opts)
         model, scripted, weights, source = prepare_model(rig, weights_path, opts.seed,
                                                          opts.model)
@@ -300,7 +313,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             phase = "learner start"
             spec = TrainerSpec.from_rig(
                 rig, model_name=type(model).__name__.lower(),
-                path_xy=tuple((float(x), float(y)) for x, y in traj.points),
+                path_xy=tuple((float(x), float(y)) for x, y in getattr(traj, "points", ())),
                 zero_mm=tuple(calib.zero_mm) if calib is not None else (0.0,) * 4)
             learner = LearnerHandle(spec, weights.copy(),
                                     LearnerOptions(pool_capacity=rig.learning.pool_capacity))
@@ -341,13 +354,15 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
         log.info("%s", latency_note)
         run_log = RunLog(out / "run_log.csv")
         loop = ControlLoop(run_rig, drives, client, scripted, weights, calib.zero_mm,
-                           Registration.from_calibration(calib.registration), traj, opts.loops,
+                           Registration.from_calibration(calib.registration), traj,
+                           opts.loops or DEFAULT_LOOPS,
                            learner=learner, learning=opts.learning, lockstep=opts.lockstep,
                            run_log=run_log,
                            stop_after_application_loops=opts.stop_after_application_loops,
                            corrector=corrector, tool_handle=handle, supervisor=supervisor,
                            tracker_link=TrackerLink(
-                               lambda: connect_from_rig(rig, port=opts.tracker_port)))
+                               lambda: connect_from_rig(rig, port=opts.tracker_port)),
+                           publisher=igtl)
         requests.attach(loop)
         try:
             result = _run_loop_thread(loop, opts, memory_locked)
@@ -372,7 +387,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
         if supervisor is not None:
             supervisor.stop()
         learner_counts = _learner_counts(learner)
-        _close_all(client, drives, bus, can_log, learner)
+        _close_all(client, drives, bus, can_log, learner, igtl)
     loop_ran = result is not None
     if result is None:  # the loop did not run: the drives were quick-stopped above
         assert stop is not None
@@ -389,6 +404,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     summary["can_log"] = can_log.stats() if can_log is not None else None
     summary["learner"] = ({**supervisor.summary(), "counts": learner_counts}
                           if supervisor is not None else None)
+    summary["igtl"] = _igtl_summary(igtl, traj)
     summary["problems"] = _problems(summary)
     atomic_write_json(out / "summary.json", summary)
     if isinstance(raised, INPUT_ERRORS):
@@ -436,10 +452,41 @@ def _problems(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def _close_all(client, drives, bus, can_log, learner) -> None:
+def _start_igtl(opts: RunOptions) -> IgtlServer:
+    """The OpenIGTLink server of ``opts.igtl``, listening (IgtlError: a bad address, a port
+    in use); a streamed run takes no path, loop count or loop period."""
+    for given, what in ((opts.trajectory, "--trajectory"), (opts.loops, "--loops"),
+                        (opts.loop_period_s, "--loop-period-s"),
+                        (opts.trajectory_size, "--trajectory-size")):
+        if given:
+            raise RunInputError(f"--igtl takes its path from the streamed targets; leave out "
+                                f"{what}")
+    host, port = parse_igtl_address(opts.igtl)
+    server = IgtlServer(host, port, publish_hz=opts.rig.igtl.publish_hz)
+    server.start()
+    host, port = server.address
+    log.info("OpenIGTLink: serving on %s:%d (TipToBase, TipToTracker, TargetToBase; "
+             "targets as Target)", host, port)
+    return server
+
+
+def _igtl_summary(server, traj) -> dict[str, Any] | None:
+    """The OpenIGTLink server's counters and the stream's, for summary.json."""
+    if server is None:
+        return None
+    host, port = server.address
+    doc: dict[str, Any] = {"address": f"{host}:{port}", **dataclasses.asdict(server.stats)}
+    if isinstance(traj, TargetStream):
+        doc.update(targets_taken=traj.received, targets_clamped=traj.clamped,
+                   timeout_s=traj.timeout_s)
+    return doc
+
+
+def _close_all(client, drives, bus, can_log, learner, igtl=None) -> None:
     """The end of every run: tracker closed, drives quick-stopped and disabled (the loop's
     stop did it already when it ran), heartbeat stopped, bus shut down, CAN log flushed and
-    closed, learner stopped. Each step is tried whatever the one before did."""
+    closed, learner stopped, OpenIGTLink server closed. Each step is tried whatever the one
+    before did."""
     steps = [
         ("tracker", lambda: client.close() if client is not None else None),
         ("drives", lambda: _disable(drives)),
@@ -447,6 +494,7 @@ def _close_all(client, drives, bus, can_log, learner) -> None:
         ("bus", lambda: shutdown_bus(bus) if bus is not None else None),
         ("CAN log", lambda: can_log.close() if can_log is not None else None),
         ("learner", lambda: learner.close() if learner is not None else None),
+        ("OpenIGTLink server", lambda: igtl.close() if igtl is not None else None),
     ]
     for name, step in steps:
         try:
@@ -511,7 +559,11 @@ def _live_view(loop, thread: threading.Thread, quiet: bool) -> None:
         st = loop.status
         t = Table(title="tdcr run", show_header=False)
         t.add_row("time", f"{st.t_s:8.1f} s   tick {st.tick}")
-        t.add_row("loop", f"{st.loop_index} of {loop.loops}")
+        if loop.traj.closed:
+            t.add_row("loop", f"{st.loop_index} of {loop.loops}")
+        else:
+            t.add_row("segment", f"{st.loop_index} of {-(-loop.total_points // loop.segment)}"
+                      f" ({loop.segment} points each)")
         t.add_row("mode", st.mode.name.lower())
         t.add_row("last loop RMVDPE", f"{st.last_rmvdpe_pct:.3f} %")
         t.add_row("weights version", str(st.weights_version))
@@ -557,14 +609,18 @@ def _prepare_corrector(opts: RunOptions):
 def _trajectory(opts: RunOptions):
     """The run's loop: a built-in shape with its sizes, or a lab's path file
     (controller.path_file), checked against the rig."""
-    if is_path_file(opts.trajectory):
+    name = opts.trajectory or "circle"
+    if is_path_file(name):
         if opts.trajectory_size:
             raise RunInputError("--trajectory-size is for the built-in shapes, not a path file")
-        return load_path(opts.trajectory, opts.rig, loop_period_s=opts.loop_period_s)
+        traj = load_path(name, opts.rig, loop_period_s=opts.loop_period_s)
+        if not traj.closed and opts.loops is not None:
+            raise RunInputError(f"{name}: an open path runs once; leave out --loops")
+        return traj
     size: dict[str, float] = dict(opts.trajectory_size)
     if opts.loop_period_s is not None:
         size["loop_period_s"] = opts.loop_period_s
-    return make_trajectory(opts.trajectory, **size)
+    return make_trajectory(name, **size)
 
 
 def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
@@ -578,15 +634,24 @@ def _summary(opts: RunOptions, traj, result, source: str) -> dict[str, Any]:
     last = loops[-1] if loops else None
     reduction = (100.0 * (1.0 - last["rmvdpe_pct"] / first["rmvdpe_pct"])
                  if first and last and first["rmvdpe_pct"] > 0 else math.nan)
+    path = traj if isinstance(traj, Trajectory) else None  # a stream has no points
+    pool = opts.rig.learning.pool_capacity
+    from_file = opts.trajectory is not None and is_path_file(opts.trajectory)
     return {
-        "rig": opts.rig.name, "trajectory": traj.name if traj is not None else opts.trajectory,
-        "points_per_loop": traj.n_points if traj is not None else None,
+        "rig": opts.rig.name,
+        "trajectory": traj.name if traj is not None else (opts.trajectory or "circle"),
+        "points_per_loop": path.n_points if path is not None else None,
+        # an open path is followed once and a stream has no end: judged (and learned from) a
+        # pool's worth of points at a time; each entry of "loops" is then such a segment
+        "trajectory_closed": traj.closed if traj is not None else None,
+        "segment_points": None if traj is None else (
+            path.n_points if path is not None and path.closed
+            else min(path.n_points, pool) if path is not None else pool),
         "trajectory_size": dict(opts.trajectory_size),
         # a path from a file, point by point: the run folder says what was tracked
-        "trajectory_file": opts.trajectory if is_path_file(opts.trajectory) else None,
-        "trajectory_points": (traj.points.tolist() if traj is not None
-                              and is_path_file(opts.trajectory) else None),
-        "loop_period_s": traj.loop_period_s if traj is not None else None,
+        "trajectory_file": opts.trajectory if from_file else None,
+        "trajectory_points": path.points.tolist() if path is not None and from_file else None,
+        "loop_period_s": path.loop_period_s if path is not None else None,
         "model": source, "learning": opts.learning, "lockstep": opts.lockstep,
         "closed_loop": opts.closed_loop, "fkm": str(opts.fkm) if opts.fkm else None,
         "feedback": result.feedback_counts,
@@ -638,6 +703,23 @@ def _print_summary(summary: dict[str, Any]) -> None:
         c.print("lost or refused on the way: " + "; ".join(summary["problems"]))
 
 
+def parse_trajectory_spec(text: str) -> tuple[str, dict[str, float]]:
+    """``"circle:diameter_mm=80"`` -> ``("circle", {"diameter_mm": 80.0})`` (``--trajectory``
+    with sizes; several as ``rectangle:width_mm=120,height_mm=80``). A path file or a plain
+    name comes back with no sizes. ValueError names a malformed size."""
+    if is_path_file(text) or ":" not in text:
+        return text, {}
+    name, _, sizes = text.partition(":")
+    items = [item for item in sizes.split(",") if item.strip()]
+    if not items:
+        raise ValueError(f"--trajectory {text!r}: no size after ':' (e.g. circle:diameter_mm=80)")
+    try:
+        return name.strip(), parse_trajectory_size(items)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("--trajectory-size", f"--trajectory {name.strip()}:",
+                                          1)) from None
+
+
 def parse_trajectory_size(items: list[str] | tuple[str, ...]) -> dict[str, float]:
     """``["diameter_mm=90"]`` -> ``{"diameter_mm": 90.0}`` (``--trajectory-size``); the keys
     are checked by ``make_trajectory``. ValueError names a malformed item."""
@@ -678,14 +760,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", type=Path, help="calibration.json (e.g. in a bundle)")
     p.add_argument("--calibrate", action="store_true",
                    help="calibrate now (pre-flight, zeroing, registration) before the run")
-    p.add_argument("--trajectory", default="circle",
-                   help="a built-in shape (circle, rectangle, triangle, figure-eight) or a path "
-                        "file, .csv or .json (controller/path_file.py; examples/)")
+    p.add_argument("--trajectory",
+                   help="a built-in shape (circle, rectangle, triangle, figure-eight), with "
+                        "sizes as circle:diameter_mm=80 or rectangle:width_mm=120,height_mm=80"
+                        ", or a path file, .csv or .json, closed or open (controller/"
+                        "path_file.py; examples/); default: the circle")
+    p.add_argument("--igtl", metavar="[HOST:]PORT",
+                   help="serve OpenIGTLink on PORT (127.0.0.1; another address only when "
+                        "HOST is named) and track the targets a client streams there "
+                        "(Target, TRANSFORM or POINT) instead of a path; docs/igtl.md")
     p.add_argument("--trajectory-size", action="append", default=[], metavar="KEY=MM",
                    help="a size of the trajectory in mm (repeatable): circle diameter_mm, "
                         "rectangle width_mm and height_mm, triangle side_mm, figure-eight "
                         "width_mm and height_mm; default: the paper's sizes")
-    p.add_argument("--loops", type=int, default=10)
+    p.add_argument("--loops", type=int, help=f"loops of a closed path (default "
+                   f"{DEFAULT_LOOPS}); an open path runs once")
     p.add_argument("--loop-period-s", type=float, help="time per loop (default 20 s)")
     p.add_argument("--weights", type=Path, help="initial weights (safetensors); default: the "
                    "paper's de novo start (one epoch on 100 CC samples)")
@@ -721,15 +810,22 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
 
     try:
-        size = parse_trajectory_size(args.trajectory_size)
+        trajectory, size = (parse_trajectory_spec(args.trajectory) if args.trajectory
+                            else (None, {}))
+        given = parse_trajectory_size(args.trajectory_size)
+        twice = sorted(set(size) & set(given))
+        if twice:
+            raise ValueError(f"{twice[0]} is given both in --trajectory {args.trajectory!r} "
+                             "and in --trajectory-size")
+        size.update(given)
     except ValueError as exc:
         print(f"tdcr run: {exc}", file=sys.stderr)
         write_refusal(args.out, str(exc))
         return EXIT_BAD_INPUT
+    label = trajectory or ("igtl" if args.igtl else "circle")
     out = args.out or _unique(Path("runs") / run_dir_name(
-        rig.name, Path(args.trajectory).stem if is_path_file(args.trajectory)
-        else args.trajectory))
-    opts = RunOptions(rig=rig, out=out, trajectory=args.trajectory, trajectory_size=size,
+        rig.name, Path(label).stem if is_path_file(label) else label))
+    opts = RunOptions(rig=rig, out=out, trajectory=trajectory, trajectory_size=size,
                       loops=args.loops,
                       loop_period_s=args.loop_period_s, weights=args.weights,
                       calibration=args.calibration, bundle=args.bundle,
@@ -739,7 +835,7 @@ def main(argv: list[str] | None = None) -> int:
                       quiet=args.quiet, seed=args.seed,
                       stop_after_application_loops=args.stop_after_application,
                       model=args.model, closed_loop=args.closed_loop, fkm=args.fkm,
-                      rig_overrides=overrides)
+                      rig_overrides=overrides, igtl=args.igtl)
 
     try:
         summary = run(opts)

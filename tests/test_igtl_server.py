@@ -1,4 +1,4 @@
-"""controller.igtl: the OpenIGTLink server over real sockets on 127.0.0.1, against pyigtl's own
+"""firmware_bridge.igtl: the OpenIGTLink server over real sockets on 127.0.0.1, against pyigtl's own
 independent client (``pyigtl.OpenIGTLinkClient``) and raw sockets for what no client should
 send. Every wait polls for its condition, with a generous limit; nothing asserts on speed."""
 
@@ -17,13 +17,13 @@ import pyigtl
 import pytest
 from pyigtl.messages import MessageBase
 
-from controller.igtl import IgtlError, IgtlServer, parse_igtl_address
-from controller.igtl.messages import MAX_BODY_BYTES
+from firmware_bridge.igtl import IgtlError, IgtlServer, parse_igtl_address
+from firmware_bridge.igtl.messages import MAX_BODY_BYTES
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
 
 HOST = "127.0.0.1"
 WAIT_S = 5.0  # the limit of every wait: generous, a loaded VM stalls for tens of ms
-LOGGER = "controller.igtl"
+LOGGER = "firmware_bridge.igtl"
 
 
 def wait_until(cond: Callable[[], object], timeout: float = WAIT_S, what: str = "") -> object:

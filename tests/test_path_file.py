@@ -12,7 +12,7 @@ import pytest
 
 from controller.path_file import PathFileError, is_path_file, load_path
 from controller.rig_config import load_rig
-from controller.trajectories import Trajectory, circle, summary_trajectory
+from controller.trajectories import Trajectory, TrajectoryError, circle, summary_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,7 +72,8 @@ def test_json_points_and_the_summary_round_trip(rig, tmp_path):
      "is not after"),
     ("e.csv", "x_mm,y_mm\n0,0\n200,0\n0,10\n", r"line 3: point \(200, 0\) mm is 200.0 mm from "
      r"the robot's axis, outside safety.workspace_radius_mm = 130"),
-    ("f.csv", "# path: open\nx_mm,y_mm\n0,0\n10,0\n20,0\n", r"an open path"),
+    ("f.csv", "# path: open\nx_mm,y_mm\n0,0\n", r"f\.csv: 1 point\(s\); an open path needs "
+     "at least 2"),
     ("g.json", '{"points": [[1, 2], [3, 4],\n  [5, ]]}', r"g\.json: line 2, column 7: not JSON"),
     ("h.json", '{"points": [[1, 2], [3, "x"], [5, 6]]}', r"point 1: expected \[x_mm, y_mm\]"),
     ("i.csv", "x_mm,y_mm\n", r"0 point\(s\)"),
@@ -91,3 +92,36 @@ def test_a_path_too_fast_for_the_tendons_is_refused_with_its_line(rig, tmp_path)
                        r"[0-9.]+ mm/s there, above safety.tendon_rate_mm_s = 15"):
         load_path(p, rig, loop_period_s=2.0)
     assert load_path(p, rig, loop_period_s=30.0).loop_period_s == 30.0
+
+
+def test_an_open_path_is_resampled_once_at_constant_speed_and_holds_its_end(rig, tmp_path):
+    from controller.path_file import OPEN_SAMPLE_PERIOD_S, OPEN_SPEED_MM_S
+
+    raster = load_path(ROOT / "examples" / "raster.csv", rig)
+    assert not raster.closed and raster.name == "raster"
+    assert raster.sample_period_s == pytest.approx(OPEN_SAMPLE_PERIOD_S, rel=1e-3)
+    steps = np.linalg.norm(np.diff(raster.points, axis=0), axis=1)
+    # constant tip speed along the polyline: the chords only shorten in the half-circle turns
+    assert np.median(steps) == pytest.approx(OPEN_SPEED_MM_S * raster.sample_period_s, rel=1e-3)
+    assert raster.duration_s == pytest.approx(raster.perimeter_mm / OPEN_SPEED_MM_S, rel=0.01)
+    rows = np.loadtxt(ROOT / "examples" / "raster.csv", delimiter=",", comments="#",
+                      skiprows=6)
+    np.testing.assert_allclose(raster.points[0], rows[0], atol=1e-9)  # no closing step back:
+    np.testing.assert_allclose(raster.points[-1], rows[-1], atol=1e-9)  # first row to last
+    # after its last point the desired point stays there; a point beyond it does not exist
+    np.testing.assert_allclose(raster.position_at(raster.duration_s + 5.0), rows[-1])
+    with pytest.raises(TrajectoryError, match="open path"):
+        raster.point(raster.n_points)
+    # timed: its own clock, a point every 0.2 s from the first row's time to the last's
+    timed = _write(tmp_path, "t.csv", "# path: open\nt_s,x_mm,y_mm\n0,-30,0\n3,0,0\n9,30,0\n")
+    t = load_path(timed, rig)
+    assert t.n_points == 46 and t.duration_s == pytest.approx(9.0)
+    assert t.position_at(3.0)[0] == pytest.approx(0.0) and t.position_at(6.0)[0] == \
+        pytest.approx(15.0)
+    with pytest.raises(PathFileError, match="an open path has no loop period"):
+        load_path(timed, rig, loop_period_s=10.0)
+    summary = {"trajectory": t.name, "trajectory_points": t.points.tolist(),
+               "loop_period_s": t.loop_period_s, "trajectory_closed": False}
+    again = summary_trajectory(summary)
+    assert not again.closed and np.array_equal(again.points, t.points)
+

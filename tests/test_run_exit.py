@@ -88,3 +88,30 @@ def test_a_malformed_path_file_is_one_line_naming_line_and_column(tmp_path, caps
     refused = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert refused["stop"]["reason"] == "BAD_INPUT" and refused["phase"] == "set-up"
 
+
+
+def test_a_shape_takes_its_sizes_in_the_trajectory_argument(tmp_path, capsys):
+    from tdcr.run import parse_trajectory_spec
+
+    assert parse_trajectory_spec("circle:diameter_mm=80") == ("circle", {"diameter_mm": 80.0})
+    assert parse_trajectory_spec("rectangle:width_mm=120, height_mm=80") == (
+        "rectangle", {"width_mm": 120.0, "height_mm": 80.0})
+    assert parse_trajectory_spec("circle") == ("circle", {})
+    assert parse_trajectory_spec("examples/raster.csv") == ("examples/raster.csv", {})
+    for spec, said in (("circle:", "no size after ':'"),
+                       ("circle:diameter_mm", "--trajectory circle: 'diameter_mm': expected "
+                        "KEY=MM"),
+                       ("circle:radius_mm=40", "no parameter 'radius_mm'")):
+        assert main(["--calibrate", "--trajectory", spec, "--out", str(tmp_path / "x")]) == 2
+        assert said in capsys.readouterr().err, spec
+    assert main(["--calibrate", "--trajectory", "circle:diameter_mm=80", "--trajectory-size",
+                 "diameter_mm=90", "--out", str(tmp_path / "y")]) == 2
+    assert "given both" in capsys.readouterr().err
+
+
+def test_an_open_path_refuses_a_loop_count(tmp_path, capsys):
+    path = tmp_path / "line.csv"
+    path.write_text("# path: open\nx_mm,y_mm\n-40,0\n40,0\n")
+    assert main(["--calibrate", "--trajectory", str(path), "--loops", "3",
+                 "--out", str(tmp_path / "a")]) == 2
+    assert f"{path}: an open path runs once; leave out --loops" in capsys.readouterr().err

@@ -227,3 +227,20 @@ def test_summary_trajectory_keeps_the_runs_size_and_period() -> None:
                                "loop_period_s": 20.0,
                                "trajectory_size": {"width_mm": 70.0, "height_mm": 50.0}})
     assert np.allclose(np.abs(rect.points).max(axis=0), [35.0, 25.0])
+
+
+def test_an_open_trajectory_runs_once_and_its_normals_take_one_neighbour_at_the_ends():
+    from controller.learning.excitation import path_normals
+
+    pts = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [20.0, 10.0]])
+    t = Trajectory("l", pts, loop_period_s=4.0, closed=False)
+    assert t.duration_s == pytest.approx(3.0) and t.perimeter_mm == pytest.approx(30.0)
+    np.testing.assert_allclose(t.position_at(2.5), [20.0, 5.0])
+    np.testing.assert_allclose(t.position_at(3.0), [20.0, 10.0])
+    np.testing.assert_allclose(t.position_at(7.9), [20.0, 10.0])  # held, not back to the start
+    closed = Trajectory("c", pts, loop_period_s=4.0)
+    np.testing.assert_allclose(closed.position_at(3.5), [10.0, 5.0])  # on its way back
+    n = path_normals(pts, closed=False)
+    np.testing.assert_allclose(n[0], [0.0, 1.0])  # the first step's normal, not the wrap's
+    np.testing.assert_allclose(n[-1], [-1.0, 0.0])
+    assert not np.allclose(path_normals(pts)[0], [0.0, 1.0])

@@ -50,11 +50,15 @@ AIM_WORKS_BELOW = 0.5
 AIM_JUDGED_AFTER = 2 * WINDOW
 
 
-def path_normals(points: np.ndarray) -> np.ndarray:
-    """Unit normals (N, 2) of a closed path at its points (the tangent from the two neighbours,
-    turned +90 degrees); a point whose neighbours coincide gets (0, 0)."""
+def path_normals(points: np.ndarray, closed: bool = True) -> np.ndarray:
+    """Unit normals (N, 2) of a path at its points (the tangent from the two neighbours,
+    turned +90 degrees; an open path's ends take their one neighbour); a point whose
+    neighbours coincide gets (0, 0)."""
     p = np.asarray(points, dtype=float)
     tangent = np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0)
+    if not closed and len(p) >= 2:
+        tangent[0] = p[1] - p[0]
+        tangent[-1] = p[-1] - p[-2]
     length = np.hypot(tangent[:, 0], tangent[:, 1])
     normals = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
     ok = length > 1e-9
@@ -79,9 +83,10 @@ class Excitation:
         self.omega = 2.0 * math.pi / float(period_s)
         self.sample_period_s = trajectory.sample_period_s
         self.n_points = trajectory.n_points
-        normals = path_normals(trajectory.points)
-        self._nx = tuple(float(v) for v in normals[:, 0])
-        self._ny = tuple(float(v) for v in normals[:, 1])
+        if self.gain > 0.0:
+            normals = path_normals(trajectory.points, trajectory.closed)
+            self._nx = tuple(float(v) for v in normals[:, 0])
+            self._ny = tuple(float(v) for v in normals[:, 1])
         self._misses = list(_NO_MISSES)  # a ring; slots not yet written since reset hold 0
         self._miss_x = list(_NO_MISSES)  # the signed misses (tip - setpoint), same ring
         self._miss_y = list(_NO_MISSES)
@@ -99,8 +104,14 @@ class Excitation:
         self.dropped_ticks = 0
 
     @classmethod
-    def from_rig(cls, rig: RigConfig, trajectory: Trajectory) -> Excitation:
+    def from_rig(cls, rig: RigConfig, trajectory: Trajectory | object) -> Excitation:
+        """The rig's excitation of ``trajectory``; off for anything else, streamed targets
+        (``controller.loop.target_stream``: the sweep needs the path's normals, and the
+        sender, not the loop, keeps the path)."""
         lc = rig.learning
+        if not isinstance(trajectory, Trajectory):
+            return cls(trajectory, 0.0, lc.excitation_above_mm, lc.excitation_max_mm,
+                       lc.excitation_period_s)
         return cls(trajectory, lc.excitation_gain, lc.excitation_above_mm,
                    lc.excitation_max_mm, lc.excitation_period_s, lc.excitation_aim)
 

@@ -44,6 +44,7 @@ from controller.loop.safety import (
     StraightRamp,
     Verdict,
 )
+from controller.loop.target_stream import TargetStream
 from controller.loop.timing import CyclicTimer, GcPause
 from controller.loop.tip_filter import Registration, TipFilter
 from controller.loop.tracker_link import TrackerLink
@@ -144,7 +145,7 @@ class ControlLoop:
                  stop_after_application_loops: int = 0,
                  corrector: FeedbackCorrector | None = None,
                  tool_handle: int | None = None, supervisor=None,
-                 tracker_link: TrackerLink | None = None) -> None:
+                 tracker_link: TrackerLink | None = None, publisher=None) -> None:
         if loops < 1:
             raise ValueError(f"loops = {loops}: must be >= 1")
         if stop_after_application_loops < 0:
@@ -167,6 +168,16 @@ class ControlLoop:
         self.zero_mm = np.asarray(zero_mm, dtype=float).copy()
         self.registration = registration
         self.traj = trajectory
+        # targets streamed by another program (tdcr run --igtl): the trajectory is the stream
+        self.stream = trajectory if isinstance(trajectory, TargetStream) else None
+        # where the tip, the target and the mode are served to other programs (an IgtlServer:
+        # publish() copies a few numbers, its own thread sends them); None: nowhere
+        self.publisher = publisher
+        self._p_T = np.full(3, math.nan)  # the newest frame's marker in the tracker frame
+        self._R_T = np.eye(3)  # and its orientation (rotation tracker <- marker)
+        # the target published: this tick's desired x, y, and z as given (a stream's target)
+        # or the path's point's constant-curvature z
+        self._target3 = np.zeros(3)
         self.loops = int(loops)
         self.learner = learner
         # the learner's supervisor (controller.learning.supervisor, its own thread): restarts
@@ -180,8 +191,8 @@ class ControlLoop:
         self.lockstep = lockstep
         self.run_log = run_log
         self.corrector = corrector  # closed-loop mode: tracker feedback on the feed-forward
-        if corrector is not None:  # it learns the error that repeats every loop
-            corrector.repeat_every(trajectory.loop_period_s)
+        if corrector is not None and trajectory.closed:  # it learns the error that repeats
+            corrector.repeat_every(trajectory.loop_period_s)  # every loop
         self._traj_t_s = math.nan  # trajectory time of this tick (s; NaN before it starts)
         self._last_log_t = 0.0  # run time of the last run-log row (s)
         # the paper's protocol: learn until the threshold, then this many open-loop loops
@@ -206,19 +217,24 @@ class ControlLoop:
         self.safety = SafetyFilter(rig, zero_mm=self.zero_mm,
                                    initial_mm=np.asarray(drives.position_mm, dtype=float))
         n = trajectory.n_points
-        self.monitor = QualityMonitor.from_rig(rig, n, learning_enabled=self.learning)
+        # the monitor judges a segment of points: a closed path's loop, an open path's pool's
+        # worth (its last segment may be shorter)
+        self.segment = n if trajectory.closed else min(n, rig.learning.pool_capacity)
+        self.monitor = QualityMonitor.from_rig(rig, self.segment,
+                                               learning_enabled=self.learning)
         self.pool = CachePool.from_rig(rig, self.zero_mm)
         self._pair_commands = rig.learning.pair_lengths == "command"
         self.excitation = Excitation.from_rig(rig, trajectory)
-        self._hold = rig.learning.hold_for_update and self.learning
+        # a stream cannot wait for an update: its sender keeps the time
+        self._hold = rig.learning.hold_for_update and self.learning and self.stream is None
         self._hold_settle_ticks = round(rig.learning.hold_settle_s * self.rate_hz)
         self._hold_limit_ticks = round(HOLD_MAX_S * self.rate_hz)
         self._held_ticks = 0  # ticks the trajectory clock stood still (learning holds)
         self._holds = 0  # loop starts held for an update
         self._hold_start = 0  # tick the current hold began
         self._settle = -1  # in a hold: ticks left to hold once the weights are in; -1: none
-        self.total_points = self.loops * n
-        self.desired_z = _desired_z(trajectory, self.s)
+        self.total_points = self.loops * n if trajectory.closed else n
+        self.desired_z = _desired_z(trajectory, self.s) if self.stream is None else None
         self.status = LoopStatus(mode=Mode.LEARNING if self.learning else Mode.APPLICATION)
         self.mode = self.status.mode
         self.result: RunResult | None = None
@@ -290,10 +306,18 @@ class ControlLoop:
                 break
             t_tick = now - t_start
             t = t_tick - self._held_ticks * self.cycle_s
+            if self.stream is not None:
+                stop = self._poll_stream()
+                if stop is not None:
+                    self._done()
+                    break
             # a point is due by the trajectory's clock, not by counting ticks: in real time a
             # late tick is not caught up, and counted ticks fall behind the clock the setpoints
             # follow, so the tip would be measured further along the path than its point
             due = t >= next_point_t - POINT_DUE_SLACK_S
+            if due and self.stream is not None and not self.stream.fresh():
+                due = False  # the sender paused: a parked robot is not a path to learn from
+                next_point_t = t + self.traj.sample_period_s
             if due and self._holding(k, points):
                 due = False
                 self._held_ticks += 1  # the trajectory clock stands still this tick
@@ -302,13 +326,15 @@ class ControlLoop:
             if due:
                 self._settle = -1
                 if points >= self.total_points:
-                    stop = Stop.of(StopReason.RUN_COMPLETE, f"{self.loops} loops done")
+                    stop = Stop.of(StopReason.RUN_COMPLETE, f"{self.loops} loops done"
+                                   if self.traj.closed else "the path is done")
                     self._done()
                     break
                 # point ``points`` is due now: the setpoint is on it, measure the tip there
                 self._point_done(points, now)
                 points += 1
-                next_point_t = points * self.traj.sample_period_s
+                next_point_t = (points * self.traj.sample_period_s if self.stream is None
+                                else t + self.traj.sample_period_s)
             self.traj.position_at(t, out=self._xy)
             self._excited = self.mode is Mode.LEARNING and self.excitation.amplitude_mm > 0.0
             if self._excited:
@@ -317,6 +343,8 @@ class ControlLoop:
             self._traj_t_s = t
             self._command(now)
             self._send(now)
+            if self.publisher is not None:
+                self._publish(now)
             self._log(t_tick, lateness, t)
             self._adopt_weights(t)
             if now - last_learner_check > LEARNER_CHECK_EVERY_S:
@@ -366,12 +394,14 @@ class ControlLoop:
         safety filter's rate limit) and settle there before the trajectory clock starts, so
         the first loop measures tracking rather than the way from the straight pose. At most
         ``APPROACH_MAX_S``; nothing is measured or learned on the way."""
+        stop = self._first_target() if self.stream is not None else None
+        if stop is not None:
+            return stop
         k = self._preroll_ticks
         limit = k + round(APPROACH_MAX_S * self.rate_hz)
         settle = round(APPROACH_SETTLE_S * self.rate_hz)
         arrived = -1
-        self._xy[:] = self.traj.points[0]
-        stop = None
+        self.traj.position_at(0.0, out=self._xy)  # a path's first point; a stream's first target
         while k < limit and stop is None:
             self._wait(k)
             now = self.clock.now_s()
@@ -390,6 +420,67 @@ class ControlLoop:
                 break
         self._preroll_ticks = k
         return stop
+
+    def _first_target(self) -> Stop | None:
+        """A stream: hold the pose, ticking, until its first target (at most
+        ``igtl.first_target_s``)."""
+        st = self.stream
+        assert st is not None
+        k = self._preroll_ticks
+        give_up = st.clock() + st.first_target_s  # real seconds: the sender's time
+        if self.publisher is not None:
+            self.publisher.set_status("WAITING", "waiting for the first target")
+        log.info("waiting up to %g s for the first streamed target", st.first_target_s)
+        stop = None
+        while st.clock() < give_up and stop is None:
+            self._wait(k)
+            now = self.clock.now_s()
+            stop = self._read_inputs(now)
+            if stop is None:
+                self._send(now)  # the setpoint held where it is
+                if self.publisher is not None:
+                    self._publish(now)
+                if st.poll():
+                    break
+            with self._stop_lock:
+                stop = stop or self._stop
+            self._done()
+            k += 1
+        else:
+            if stop is None:
+                stop = Stop.of(StopReason.TARGETS_STOPPED, f"no target within "
+                               f"{st.first_target_s:g} s of the start")
+        if stop is None:
+            self._done()
+            k += 1
+            log.info("first target (%.1f, %.1f) mm", st.x_mm, st.y_mm)
+        self._preroll_ticks = k
+        return stop
+
+    def _poll_stream(self) -> Stop | None:
+        """A stream's tick: take a new target; the watchdog."""
+        st = self.stream
+        assert st is not None
+        st.poll()
+        if st.timed_out():
+            return Stop.of(StopReason.TARGETS_STOPPED, f"no new target for "
+                           f"{st.age_s():.2f} s (igtl.timeout_s = {st.timeout_s:g})")
+        return None
+
+    def _publish(self, now: float) -> None:
+        """The tip (filtered, frame B; the marker as measured, tracker frame) and the setpoint's
+        desired tip to the publisher (copies; its thread sends them)."""
+        t3 = self._target3
+        t3[0] = self._xy[0]
+        t3[1] = self._xy[1]
+        if self.stream is not None:
+            t3[2] = self.stream.z_mm
+        self.publisher.publish(now, self.filter.position, self._p_T, t3, self._R_T)
+
+    def _status_text(self, rec: LoopRecord) -> str:
+        what = "loop" if self.traj.closed else "segment"
+        return (f"{what} {rec.index + 1}: RMVDPE {rec.rmvdpe_pct:.3f} %, MVDPE "
+                f"{rec.metrics.mvdpe_mm:.2f} mm, mode {rec.mode_after.name}")
 
     # ------------------------------------------------------------------ the tick's parts
 
@@ -428,11 +519,15 @@ class ControlLoop:
             # and the filter goes stale as when the marker is hidden)
             if h is None or h.missing or not math.isfinite(h.position_mm[0]):
                 self._p_B.fill(math.nan)  # the run log's measured columns say it is missing
+                self._p_T.fill(math.nan)
                 if h is not None:
                     self.filter.fuse(h.frame_number, None, now)
             else:
                 self.registration.tracker_to_base(h.position_mm, h.quaternion, out=self._p_B)
                 self.filter.fuse(h.frame_number, self._p_B, now)
+                if self.publisher is not None:
+                    self._p_T[:] = h.position_mm
+                    _rotation_of(h.quaternion, self._R_T)
         self._request_frame()
         self.filter.predict(now)
         if not self._pair_commands:
@@ -547,7 +642,7 @@ class ControlLoop:
         (``learning.hold_for_update``). A loop starts on the model its last pool made (a
         learning loop, or the first loop after the switch to application): its start point is
         held until the update is in (at most ``HOLD_MAX_S``), then ``hold_settle_s`` more."""
-        if not (self._hold and points and points % self.traj.n_points == 0):
+        if not (self._hold and points and points % self.segment == 0):
             return False
         if self._settle < 0 and self._update_pending():
             self._hold_start = k
@@ -574,23 +669,24 @@ class ControlLoop:
     def _point_done(self, index: int, now: float) -> None:
         """Trajectory point ``index`` (over the run) is due now: measure and record it (the
         tip estimate at the point's due time, when the setpoint passes through the point)."""
-        n = self.traj.n_points
-        j = index % n
-        pt = self.traj.points[j]
+        j = index % self.traj.n_points
+        if self.stream is None:
+            px, py = float(self.traj.points[j, 0]), float(self.traj.points[j, 1])
+            pz = float(self.desired_z[j])
+            self._target3[2] = pz
+        else:  # the target in force (z: the constant-curvature model's, at the loop's end)
+            px, py, pz = self.stream.x_mm, self.stream.y_mm, math.nan
         if self._tracker_lost_since is None:
             fp = self.filter.position
             sx = sy = math.nan  # the setpoint given: the point itself unless excited
             if self._excited:  # the tick that brought the setpoint here
                 self._loop_excited = True
                 sx, sy = float(self._xy[0]), float(self._xy[1])
-            complete = self.monitor.add_point(float(pt[0]), float(pt[1]), fp,
-                                              float(self.desired_z[j]), sx, sy)
+            self.monitor.add_point(px, py, fp, pz, sx, sy)
             if self.mode is Mode.LEARNING and self.excitation.enabled:
                 # the model's own miss: the tip against the setpoint it was given
                 self.excitation.record_miss(float(fp[0]), float(fp[1]), float(self._xy[0]),
-                                            float(self._xy[1]), float(pt[0]), float(pt[1]))
-        else:
-            complete = self.monitor.loop_complete
+                                            float(self._xy[1]), px, py)
         if self.mode is Mode.LEARNING and self._tracker_lost_since is None:
             self.pool.record(self.filter.fused_time_s, self.filter.fused_position, self.mode)
             if self.pool.full:
@@ -601,26 +697,32 @@ class ControlLoop:
                 if self.lockstep:
                     self._learner_due_s = now + LOCKSTEP_LEARNER_S
                     self._learner_goal = self._submitted_goal
-        if j == n - 1 and complete:
+        # the segment's last point (a closed path's loop's; an open path's pool's worth, or its
+        # end): judged when every point of it was measured
+        last = (index + 1) % self.segment == 0 or index + 1 == self.total_points
+        if last and self.monitor.points == index % self.segment + 1:
             rec = self.monitor.end_loop(excited=self._loop_excited)
             self._loop_excited = False
             self.mode = rec.mode_after
             self.status.mode = self.mode
             self.status.loop_index = rec.index + 1
             self.status.last_rmvdpe_pct = rec.rmvdpe_pct
-            log.info("loop %d: RMVDPE %.3f %% (MVDPE %.2f mm), mode %s -> %s", rec.index + 1,
+            log.info("%s %d: RMVDPE %.3f %% (MVDPE %.2f mm), mode %s -> %s",
+                     "loop" if self.traj.closed else "segment", rec.index + 1,
                      rec.rmvdpe_pct, rec.metrics.mvdpe_mm, rec.mode_before.name,
                      rec.mode_after.name)
             if rec.switched and self.mode is Mode.APPLICATION:
                 self.pool.clear()
                 self.excitation.reset()
+            if self.publisher is not None:
+                self.publisher.set_status(self.mode.name, self._status_text(rec))
             if rec.mode_before is Mode.APPLICATION:
                 self._application_loops += 1
                 n_app = self.stop_after_application_loops
                 if n_app and self._application_loops >= n_app:
                     self.request_stop(StopReason.RUN_COMPLETE,
                                       f"{n_app} loop(s) in application mode done")
-        elif j == n - 1:
+        elif last:
             self.monitor.discard_loop()
             self._loop_excited = False
 
@@ -714,6 +816,8 @@ class ControlLoop:
         """Bring the rig to the safe state the stop's action names, then close down."""
         action = STOP_ACTIONS.get(stop.reason, StopAction.QUICK_STOP)
         d = self.drives
+        if self.publisher is not None:  # other programs hear why the robot stops
+            self.publisher.set_status("STOPPING", str(stop))
         if action in (StopAction.RAMP, StopAction.HOLD) and not d.safe_state:
             try:
                 self._ramp_to_straight()
@@ -826,6 +930,21 @@ def _one_tip_call(model) -> Callable[[float, float], list[float]]:
         return model(tip).tolist()[0]
 
     return call
+
+
+def _rotation_of(q, out: np.ndarray) -> None:
+    """The rotation matrix of the unit quaternion ``q`` (q0 qx qy qz) into ``out`` (3, 3),
+    in place."""
+    w, x, y, z = q
+    out[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    out[0, 1] = 2.0 * (x * y - w * z)
+    out[0, 2] = 2.0 * (x * z + w * y)
+    out[1, 0] = 2.0 * (x * y + w * z)
+    out[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    out[1, 2] = 2.0 * (y * z - w * x)
+    out[2, 0] = 2.0 * (x * z - w * y)
+    out[2, 1] = 2.0 * (y * z + w * x)
+    out[2, 2] = 1.0 - 2.0 * (x * x + y * y)
 
 
 def _desired_z(traj: Trajectory, s: float) -> np.ndarray:

@@ -96,6 +96,7 @@ class StopReason(Enum):
     SIGINT = "SIGINT"
     SIGTERM = "SIGTERM"
     RUN_COMPLETE = "run complete"
+    TARGETS_STOPPED = "streamed targets stopped"  # tdcr run --igtl: the watchdog
     RECORD_LOST = "run log losing rows"
     CRASH = "unexpected error"  # an exception the run did not expect; its type and text follow
     BAD_INPUT = "bad input"  # rig file, arguments, bundle, weights refused before any motion
@@ -118,6 +119,7 @@ STOP_ACTIONS: dict[StopReason, StopAction] = {
     StopReason.SIGINT: StopAction.RAMP,
     StopReason.SIGTERM: StopAction.RAMP,
     StopReason.RUN_COMPLETE: StopAction.RAMP,
+    StopReason.TARGETS_STOPPED: StopAction.RAMP,
     StopReason.RECORD_LOST: StopAction.RAMP,
     # ramp where the drives and the bus still allow it, else quick stop and disable
     StopReason.CRASH: StopAction.RAMP,

@@ -5,7 +5,7 @@ Why our own transport: pyigtl's ``OpenIGTLinkServer`` is a single-threaded
 ``socketserver.TCPServer`` that serves ONE client at a time (a second one waits in the
 backlog), installs its own SIGTERM/SIGINT handlers (which would break the controller's stop
 path, and can only be installed from the main thread), polls with 10 ms socket timeouts and
-prints tracebacks to stderr. So the protocol is pyigtl's (``controller.igtl.messages`` packs
+prints tracebacks to stderr. So the protocol is pyigtl's (``firmware_bridge.igtl.messages`` packs
 and unpacks every message with ``pyigtl.messages``; nothing is encoded here), and the transport
 is this module: one daemon thread, one ``selectors`` loop over non-blocking sockets, any number
 of clients (up to ``max_clients``), no signal handlers.
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from controller.igtl.messages import (
+from firmware_bridge.igtl.messages import (
     MAX_BODY_BYTES,
     MODE,
     REFUSED,

@@ -1,11 +1,11 @@
 """OpenIGTLink interface (3D Slicer, SlicerIGT, PLUS): an :class:`IgtlServer` streams the tip
 and the commanded target as TRANSFORM messages and takes target tip positions from one client.
-docs/igtl.md is the reference. The protocol is pyigtl's (``controller.igtl.messages``); the
-transport is ours (``controller.igtl.server``)."""
+docs/igtl.md is the reference. The protocol is pyigtl's (``firmware_bridge.igtl.messages``); the
+transport is ours (``firmware_bridge.igtl.server``)."""
 
 from __future__ import annotations
 
-from controller.igtl.server import (
+from firmware_bridge.igtl.server import (
     DEFAULT_HOST,
     DEFAULT_PORT,
     IgtlError,
