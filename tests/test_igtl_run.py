@@ -7,12 +7,14 @@ from __future__ import annotations
 import json
 import math
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _sim import start_run
+from _sim import child_env, start_run
 
 from calibration.result import CalibrationResult
 from controller.rig_config import load_rig
@@ -112,3 +114,67 @@ def test_a_streamed_lissajous_is_tracked_learned_and_the_watchdog_ends_the_run(
     assert len(s["loops"]) >= 3, s["loops"]
     assert s["loops"][0]["mvdpe_mm"] > 8.0 and s["loops"][2]["mvdpe_mm"] < 4.0, s["loops"]
     assert any("STOPPING" in text or "no new target" in text for text in statuses), statuses
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_in_real_time_a_listener_watches_a_second_commander_is_refused_and_stop_ends_it(
+        sim_bundle, tmp_path):
+    """Against a real-time ``tdcr sim``: one client streams a circle and ends the run with
+    ``Command stop`` (exit 0); a listener receives the tip; a second client that sends a Target
+    is refused with a reason and disconnected, the run going on."""
+    from test_realtime_e2e import _quick_rig, _skip_while_stolen
+
+    _skip_while_stolen()
+    rig_path = _quick_rig(tmp_path / "rig.toml")
+    bundle = sim_bundle["root"] / "current"
+    port, out = free_port(), tmp_path / "run"
+    with SimProcess("--rig", str(rig_path)) as sp:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--bundle",
+             str(bundle), "--igtl", f"127.0.0.1:{port}", "--no-learning", "--bus", sp.bus,
+             "--tracker-port", sp.pty, "--quiet", "--out", str(out)],
+            cwd=tmp_path, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            text=True)
+        commander = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
+        listener = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
+        intruder = None
+        seen: list[float] = []
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 120.0 and len(seen) < 300:  # ~5 s of tips
+                assert proc.poll() is None, proc.communicate()[1][-3000:]
+                a = 2.0 * math.pi * (time.monotonic() - t0) / 8.0
+                m = np.eye(4)
+                m[0, 3], m[1, 3] = 30.0 * math.cos(a), 30.0 * math.sin(a)
+                commander.send_message(pyigtl.TransformMessage(m, device_name="Target"),
+                                       wait=False)
+                tip = listener.wait_for_message("TipToBase", timeout=0)
+                if tip is not None and np.all(np.isfinite(tip.matrix)):
+                    seen.append(float(tip.matrix[0, 3]))
+                if len(seen) == 100 and intruder is None:
+                    intruder = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
+                    while not intruder.is_connected():
+                        time.sleep(0.01)
+                    intruder.send_message(pyigtl.TransformMessage(np.eye(4),
+                                                                  device_name="Target"))
+                time.sleep(0.02)
+            assert len(seen) >= 300, "the listener got no tip transforms"
+            refused = intruder.wait_for_message("Refused", timeout=10.0)
+            commander.send_message(pyigtl.StringMessage("stop", device_name="Command"),
+                                   wait=True)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            for c in (commander, listener, intruder):
+                if c is not None:
+                    c.stop()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert refused is not None and "commands the robot" in refused.string, refused
+    assert proc.returncode == 0, err[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["stop"]["reason"] == "RUN_COMPLETE" and "sent Command stop" in s["stop"]["text"]
+    assert s["lockstep"] is False and s["igtl"]["refused_clients"] == 1
+    assert s["igtl"]["clients_total"] == 3 and s["igtl"]["targets_taken"] > 50
+    assert max(seen) - min(seen) > 30.0  # the tip went round the circle, not held straight

@@ -317,6 +317,26 @@ def test_other_messages_are_ignored(server, peers):
     assert (s.bad_messages, s.targets_rejected, s.clients_connected) == (0, 0, 1)
 
 
+def test_only_the_commanders_stop_command_is_a_stop_request(server, peers, caplog):
+    commander, other = peers.igtl(server.address[1]), peers.igtl(server.address[1])
+    connected(server, 2)
+    stop = pyigtl.StringMessage("stop", device_name="Command")
+    assert other.send_message(stop, wait=True)  # before anyone commands: nobody's to stop
+    send_target(commander, target_transform(1.0, 2.0, 3.0))
+    wait_until(server.latest_target, what="a target")
+    assert other.send_message(stop, wait=True)  # a listener's: ignored, said once
+    assert commander.send_message(pyigtl.StringMessage("dance", device_name="Command"),
+                                  wait=True)
+    wait_until(lambda: "dance" in caplog.text, what="the unknown command logged")
+    assert server.stop_request is None
+    assert "only the commanding client may command" in caplog.text
+    assert commander.send_message(pyigtl.StringMessage(" Stop\n", device_name="Command"),
+                                  wait=True)
+    why = wait_until(lambda: server.stop_request, what="the stop request")
+    assert why == f"the commanding client 127.0.0.1:{local_port(commander)} sent Command stop"
+    assert server.stats.clients_connected == 2  # nobody was dropped for it
+
+
 def test_a_non_finite_target_is_rejected_and_logged_once(server, peers, caplog):
     caplog.set_level(logging.INFO, logger=LOGGER)
     client = peers.igtl(server.address[1])

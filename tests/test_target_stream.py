@@ -13,6 +13,8 @@ from controller.loop.target_stream import FRESH_S, TargetStream
 
 
 class Source:
+    stop_request = None
+
     def __init__(self) -> None:
         self.target = None
 

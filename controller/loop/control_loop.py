@@ -462,6 +462,9 @@ class ControlLoop:
         st = self.stream
         assert st is not None
         st.poll()
+        why = st.source.stop_request
+        if why is not None:
+            return Stop.of(StopReason.RUN_COMPLETE, why)
         if st.timed_out():
             return Stop.of(StopReason.TARGETS_STOPPED, f"no new target for "
                            f"{st.age_s():.2f} s (igtl.timeout_s = {st.timeout_s:g})")

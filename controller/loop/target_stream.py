@@ -46,6 +46,11 @@ class TargetSource(Protocol):
         """(sequence, x, y, z) in mm, frame B, of the newest target; None before the first."""
         ...
 
+    @property
+    def stop_request(self) -> str | None:
+        """Why the sender asked the run to stop (it is done), or None."""
+        ...
+
 
 class TargetStream:
     """The newest streamed target as the desired tip; see the module's docstring."""

@@ -48,6 +48,9 @@ STATUS = "Status"
 REFUSED = "Refused"
 #: the device name of a commanded target (TRANSFORM or POINT)
 TARGET = "Target"
+#: STRING from the commander: "stop" ends a streamed run (ramp to straight, run complete)
+COMMAND = "Command"
+STOP_COMMAND = "stop"
 
 HEADER_SIZE = MessageBase.IGTL_HEADER_SIZE  # 58 bytes
 #: default cap on one message's body (bytes): a target is 48 (TRANSFORM) or 136 (POINT)
@@ -157,3 +160,17 @@ def target_position(fields: dict, body: bytes) -> tuple[float, float, float]:
     if not all(math.isfinite(v) for v in values):
         raise RejectedTarget(f"{mtype} {TARGET!r} has non-finite numbers")
     return xyz
+
+
+def string_text(fields: dict, body: bytes) -> str:
+    """The text of a STRING message. Raises :class:`BadMessage` when pyigtl cannot unpack
+    it, ValueError for another message type."""
+    if fields["message_type"] != "STRING":
+        raise ValueError(f"a {fields['message_type']} message is no STRING")
+    msg = MessageBase.create_message("STRING")
+    try:
+        msg.unpack(fields, body)
+    except Exception as exc:  # as target_position: pyigtl raises many kinds on garbage
+        raise BadMessage(f"STRING {fields['device_name']!r} does not unpack "
+                         f"({type(exc).__name__}: {exc})") from exc
+    return str(msg.string)

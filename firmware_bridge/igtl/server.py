@@ -43,10 +43,12 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_bridge.igtl.messages import (
+    COMMAND,
     MAX_BODY_BYTES,
     MODE,
     REFUSED,
     STATUS,
+    STOP_COMMAND,
     TARGET,
     TARGET_TO_BASE,
     TIP_TO_BASE,
@@ -56,6 +58,7 @@ from firmware_bridge.igtl.messages import (
     next_message,
     pack_string,
     pack_transform,
+    string_text,
     target_position,
 )
 
@@ -214,6 +217,7 @@ class IgtlServer:
 
         # written by the server thread, read anywhere (single attribute reads and writes)
         self._latest_target: tuple[int, float, float, float] | None = None
+        self._stop_request: str | None = None
         self._commander: _Client | None = None
         self._n_connected = 0
         self._targets_received = 0
@@ -499,8 +503,11 @@ class IgtlServer:
                 return
 
     def _handle(self, c: _Client, fields: dict, body: bytes) -> None:
-        """One complete message from ``c``: only Targets matter (Slicer also sends STATUS,
-        capability and other messages: ignored)."""
+        """One complete message from ``c``: Targets, and the commander's STRING ``Command``
+        (Slicer also sends STATUS, capability and other messages: ignored)."""
+        if fields["device_name"] == COMMAND and fields["message_type"] == "STRING":
+            self._command(c, string_text(fields, body))
+            return
         if fields["device_name"] != TARGET:
             return
         mtype = fields["message_type"]
@@ -526,6 +533,26 @@ class IgtlServer:
         self._target_seq += 1
         self._targets_received += 1
         self._latest_target = (self._target_seq, x, y, z)
+
+    def _command(self, c: _Client, text: str) -> None:
+        """``Command`` "stop" from the commander: :attr:`stop_request` says so; from anyone
+        else, or another word, it is logged and ignored."""
+        word = text.strip().lower()
+        if self._commander is not c:
+            self._warn_once(c, "command", "ignoring Command %r: only the commanding client "
+                            "may command", text)
+        elif word != STOP_COMMAND:
+            self._warn_once(c, f"command {word}", "ignoring Command %r (known: %r)", text,
+                            STOP_COMMAND)
+        elif self._stop_request is None:
+            self._stop_request = f"the commanding client {c.peer} sent Command stop"
+            log.info("OpenIGTLink: %s", self._stop_request)
+
+    @property
+    def stop_request(self) -> str | None:
+        """Why the commanding client asked the run to stop (its ``Command`` "stop"), or
+        None. Lock-free: one attribute written once by the server thread."""
+        return self._stop_request
 
     def _warn_once(self, c: _Client, key: str, fmt: str, *args: object) -> None:
         if key not in c.logged:
