@@ -24,6 +24,7 @@ watchdog. It prints, beside their references:
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
@@ -51,6 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RATE_HZ = 50.0  # targets per second
 FIGURE_S = 40.0  # one Lissajous figure
 MVDPE_GOAL_MM = 1.0  # after learning (issue 20)
+ECHO_WITHIN_S = 1.0  # a target's echo comes this soon or not at all
 
 
 def lissajous(t_s: float) -> tuple[float, float]:
@@ -145,22 +147,33 @@ def stream(client: Client, proc: subprocess.Popen, stream_s: float) -> list[tupl
         if due > now:
             time.sleep(due - now)
         x, y = lissajous(k / RATE_HZ)
-        sent.append((client.send_target(x, y), x, y))
+        try:
+            sent.append((client.send_target(x, y), x, y))
+        except OSError as exc:  # the run closed its server: it stopped
+            proc.wait(timeout=60)
+            raise SystemExit(f"benchmarks.igtl: the connection failed ({exc}); tdcr run exited "
+                             f"{proc.returncode}:\n{proc.communicate()[1][-3000:]}") from None
         k += 1
 
 
 def latencies_ms(sent: list[tuple[float, float, float]],
                  received: list[tuple[float, str, Any]]) -> np.ndarray:
-    """Per target: send -> arrival of the first TargetToBase with its position (ms); targets
-    the loop skipped (two in one tick: the newer won) have none."""
-    echoes = [(t, round(float(m.matrix[0, 3]), 3), round(float(m.matrix[1, 3]), 3))
-              for t, dev, m in received if dev == "TargetToBase"]
-    first: dict[tuple[float, float], float] = {}
-    for t, x, y in echoes:
-        first.setdefault((x, y), t)
-    out = [1e3 * (first[(round(x, 3), round(y, 3))] - ts)
-           for ts, x, y in sent if (round(x, 3), round(y, 3)) in first]
-    return np.array([v for v in out if v >= 0.0])
+    """Per target: send -> arrival of the first TargetToBase with its position after it was
+    sent, within ``ECHO_WITHIN_S`` (ms); targets the loop skipped (two in one tick: the newer
+    won; the approach) have none. The path repeats, so an echo is looked for after the send
+    only, and not a figure later."""
+    echoes: dict[tuple[float, float], list[float]] = {}
+    for t, dev, m in received:
+        if dev == "TargetToBase":
+            key = (round(float(m.matrix[0, 3]), 3), round(float(m.matrix[1, 3]), 3))
+            echoes.setdefault(key, []).append(t)
+    out = []
+    for ts, x, y in sent:
+        times = echoes.get((round(x, 3), round(y, 3)), [])
+        i = bisect.bisect_left(times, ts)
+        if i < len(times) and times[i] - ts <= ECHO_WITHIN_S:
+            out.append(1e3 * (times[i] - ts))
+    return np.array(out)
 
 
 def tracking_lag_ms(sent: list[tuple[float, float, float]],
@@ -197,7 +210,10 @@ def true_last_segment(out: Path, truth_path: Path, rig, segment_s: float) -> dic
             "points": len(rows)}
 
 
-def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool) -> dict[str, Any]:
+def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool,
+             sets: list[str] | None = None) -> dict[str, Any]:
+    """Calibrate (unless ``bundle``), stream for ``stream_s``; the JSON document. ``sets``:
+    ``tdcr run --set`` overrides (``SECTION.KEY=VALUE``)."""
     rig_path = work / "rig.toml"
     text = default_rig_path().read_text()
     if not lockstep:
@@ -217,7 +233,8 @@ def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool) -
         proc = subprocess.Popen(
             [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--bundle",
              str(bundle), "--igtl", str(port), "--bus", sp.bus, "--tracker-port", sp.pty,
-             *mode, "--quiet", "--out", str(out)],
+             *mode, *(a for kv in sets or () for a in ("--set", kv)), "--quiet", "--out",
+             str(out)],
             cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True)
         client = Client(port)
@@ -241,6 +258,7 @@ def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool) -
     tips_sent = sum(1 for _, dev, _ in client.received if dev == "TipToBase")
     return {
         "machine": machine_info(), "lockstep": lockstep, "stream_s": stream_s,
+        "rig_overrides": list(sets or ()),
         "rate_hz": RATE_HZ, "exit_code": proc.returncode, "stop": summary["stop"],
         "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
                        "targets_echoed": len(lat)},
@@ -270,10 +288,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="seconds of streamed targets (default 180: 9 segments of 20 s)")
     p.add_argument("--bundle", type=Path, help="use this calibration bundle (skip calibrating)")
     p.add_argument("--lockstep", action="store_true", help="against tdcr sim --lockstep")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="a rig override for the run (tdcr run --set), repeatable")
+    p.add_argument("--keep", type=Path, help="work in this folder and keep it (the run folder, "
+                   "the truth log); default: a temporary one")
     args = p.parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="tdcr-igtl-") as tmp:
-        doc = run_igtl(Path(tmp), args.stream_s,
-                       args.bundle.resolve() if args.bundle else None, args.lockstep)
+    bundle = args.bundle.resolve() if args.bundle else None
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        doc = run_igtl(args.keep.resolve(), args.stream_s, bundle, args.lockstep, args.set)
+    else:
+        with tempfile.TemporaryDirectory(prefix="tdcr-igtl-") as tmp:
+            doc = run_igtl(Path(tmp), args.stream_s, bundle, args.lockstep, args.set)
     lat = doc["latency_ms"]
     rows = [
         ("target -> its tick's frame back, median / p99", f"{lat['median']:.1f} / "

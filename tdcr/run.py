@@ -299,8 +299,8 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             if weights_path is None:
                 weights_path = bundle.weights_path
             log.info("bundle %s", bundle.path)
-        if opts.igtl is not None:  # before any motion: a port in use is refused here
-            igtl = _start_igtl(opts)
+        if opts.igtl is not None:  # started below, before any motion
+            igtl = _igtl_server(opts)
             traj = TargetStream.from_rig(rig, igtl)
         else:
             traj = _trajectory(opts)
@@ -325,7 +325,9 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
         if not opts.lockstep:  # threads started from here on inherit it (the loop raises its own)
             helper_priority()
             memory_locked = prepare_process()  # the slow, process-wide part, before bring-up
-        requests.check()
+        if igtl is not None:  # its thread at the helpers' priority (a SCHED_OTHER thread was
+            _start_igtl(igtl)  # starved for 1 s by the FIFO ones on a loaded VM); a port in
+        requests.check()  # use is refused here, before any motion
         phase = "bring-up"
         bus = open_bus_from_url(opts.bus, rig.bus.bitrate) if opts.bus \
             else open_bus_from_rig(rig.bus)
@@ -452,9 +454,9 @@ def _problems(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def _start_igtl(opts: RunOptions) -> IgtlServer:
-    """The OpenIGTLink server of ``opts.igtl``, listening (IgtlError: a bad address, a port
-    in use); a streamed run takes no path, loop count or loop period."""
+def _igtl_server(opts: RunOptions) -> IgtlServer:
+    """The OpenIGTLink server of ``opts.igtl``, not started (IgtlError: a bad address); a
+    streamed run takes no path, loop count or loop period."""
     for given, what in ((opts.trajectory, "--trajectory"), (opts.loops, "--loops"),
                         (opts.loop_period_s, "--loop-period-s"),
                         (opts.trajectory_size, "--trajectory-size")):
@@ -462,12 +464,15 @@ def _start_igtl(opts: RunOptions) -> IgtlServer:
             raise RunInputError(f"--igtl takes its path from the streamed targets; leave out "
                                 f"{what}")
     host, port = parse_igtl_address(opts.igtl)
-    server = IgtlServer(host, port, publish_hz=opts.rig.igtl.publish_hz)
+    return IgtlServer(host, port, publish_hz=opts.rig.igtl.publish_hz)
+
+
+def _start_igtl(server: IgtlServer) -> None:
+    """Start ``server`` listening (IgtlError: the port is in use, or cannot be bound)."""
     server.start()
     host, port = server.address
     log.info("OpenIGTLink: serving on %s:%d (TipToBase, TipToTracker, TargetToBase; "
              "targets as Target)", host, port)
-    return server
 
 
 def _igtl_summary(server, traj) -> dict[str, Any] | None:
