@@ -1,4 +1,5 @@
-"""Emulated NDI Polaris tracker on a pseudo-terminal, speaking the Combined API.
+"""Emulated NDI Polaris tracker on a pseudo-terminal (and, as a Vega, over TCP), speaking the
+Combined API.
 
 The emulator opens a pty (``os.openpty``), keeps its slave end open and answers on the master
 end, with the codec of :mod:`firmware_bridge.ndi.protocol` (the client uses the same one). It
@@ -8,7 +9,18 @@ back to VER), PHSR, PHRQ, PHF, PVWR, PINIT, PENA, PDIS, TSTART, TSTOP, BX and TX
 ``tdcr sim``, or the built-in :class:`CircleSource` (a marker on a circle at 60 Hz).
 
 Run it alone with ``python -m simulator.ndi_emulator``; it prints ``PTY /dev/pts/N`` once it
-answers, and serves until SIGTERM or SIGINT.
+answers (``PTY /dev/pts/N TCP tcp://127.0.0.1:PORT`` with ``--tcp PORT``), and serves until
+SIGTERM or SIGINT.
+
+Over TCP (an NDI Vega on Ethernet)
+----------------------------------
+With ``tcp_port`` the same :class:`TrackerState` is also served on 127.0.0.1 (only), from the
+same thread: one tracker, two cables. One TCP client at a time (a second connection is closed
+at once, ``tcp_refused``); a pty client and a TCP client may be connected together, and then
+share the tracker (an INIT from either starts its tool ports over). TCP has no line speed and no
+break: ``COMM`` is answered OKAY and changes nothing, ``--line-rate`` does not apply, and a reset
+is the ``RESET`` command. Damaged replies (``corrupt_every``, ``truncate_every``) are the same
+on both.
 
 Line speed and reset without a serial break
 -------------------------------------------
@@ -37,6 +49,7 @@ import math
 import os
 import select
 import signal
+import socket
 import struct
 import sys
 import termios
@@ -50,6 +63,7 @@ from typing import Protocol
 import numpy as np
 
 from firmware_bridge.ndi.protocol import (
+    EMULATED_TRACKER_MARK,
     OPT_ALL_HANDLES,
     OPT_TRANSFORMS,
     PORT_ENABLED,
@@ -267,7 +281,7 @@ class TrackerState:
                 "Characterization Date: 01/01/26\n"
                 f"Freeze Tag: {self.freeze_tag}\n"
                 "Freeze Date: 01/01/26\n"
-                "(C) tdcr-control emulated tracker, not an NDI product\n")
+                f"(C) {EMULATED_TRACKER_MARK}\n")
         return encode_text_reply(text)
 
     def _cmd_apirev(self, args: str) -> bytes:
@@ -467,9 +481,12 @@ class NdiEmulator:
                  clock: Callable[[], float] | None = None, freeze_tag: str = DEFAULT_FREEZE_TAG,
                  break_quiet_s: float = 0.15, line_rate: bool = False,
                  corrupt_every: int = 0, truncate_every: int = 0,
-                 second_tool_mm: tuple[float, float, float] | None = None) -> None:
+                 second_tool_mm: tuple[float, float, float] | None = None,
+                 tcp_port: int | None = None) -> None:
         if break_quiet_s <= 0:
             raise ValueError(f"break_quiet_s must be > 0, got {break_quiet_s}")
+        if tcp_port is not None and not 0 <= tcp_port <= 65535:
+            raise ValueError(f"tcp_port must be in 0..65535 (0: any free port), got {tcp_port}")
         if corrupt_every < 0 or truncate_every < 0:
             raise ValueError(f"corrupt_every ({corrupt_every}) and truncate_every "
                              f"({truncate_every}) must be >= 0 (0: never)")
@@ -482,22 +499,32 @@ class NdiEmulator:
         self.corrupt_every = corrupt_every
         self.truncate_every = truncate_every
         self.path = ""
+        #: TCP port served on 127.0.0.1 (None: none; 0 until open() binds a free one, which is
+        #: then kept, so a re-opened emulator comes back at the same address)
+        self.tcp_port = tcp_port
+        self.tcp_url = ""
         self.counters = {"commands": 0, "garbled": 0, "breaks": 0, "dropped_bytes": 0,
                          "tracking_replies": 0, "corrupted": 0, "truncated": 0,
-                         "internal_errors": 0}
+                         "internal_errors": 0, "tcp_connections": 0, "tcp_refused": 0}
         self._master = self._slave = -1
         self._rx = bytearray()
         self._break_at: float | None = None
         self._client_speed = termios.B9600
+        self._listener: socket.socket | None = None
+        self._conn: socket.socket | None = None
+        self._conn_rx = bytearray()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     # --- lifecycle ------------------------------------------------------------------------
 
     def open(self) -> str:
-        """Create the pty (raw, 9600 baud, packet mode on the master); return the slave path."""
+        """Create the pty (raw, 9600 baud, packet mode on the master) and, with ``tcp_port``,
+        the TCP listener on 127.0.0.1; return the slave path."""
         if self._master >= 0:
             return self.path
+        if self.tcp_port is not None:
+            self._listen()
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         attrs = termios.tcgetattr(self._slave)
@@ -509,9 +536,29 @@ class NdiEmulator:
         self._client_speed = termios.B9600
         return self.path
 
+    def _listen(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind(("127.0.0.1", self.tcp_port or 0))
+            sock.listen(4)
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._listener = sock
+        self.tcp_port = sock.getsockname()[1]
+        self.tcp_url = f"tcp://127.0.0.1:{self.tcp_port}"
+
     def close(self) -> None:
-        """Stop serving and close the pty."""
+        """Stop serving and close the pty and the TCP side (its client and its listener: a
+        connection is then refused until the next open())."""
         self.stop()
+        self._drop_conn()
+        if self._listener is not None:
+            with contextlib.suppress(OSError):
+                self._listener.close()
+            self._listener = None
         for fd in (self._master, self._slave):
             if fd >= 0:
                 with contextlib.suppress(OSError):
@@ -519,7 +566,7 @@ class NdiEmulator:
         self._master = self._slave = -1
 
     def start(self) -> str:
-        """Open the pty and serve it in a daemon thread; return the slave path."""
+        """Open the pty (and TCP side) and serve in a daemon thread; return the slave path."""
         path = self.open()
         self._stop.clear()
         self._thread = threading.Thread(target=self.serve, args=(self._stop,),
@@ -548,9 +595,20 @@ class NdiEmulator:
         if self._master < 0:
             self.open()
         while not stop.is_set():
-            ready, _, _ = select.select([self._master], [], [], 0.01)
+            watch = [self._master]
+            if self._conn is not None:
+                watch.append(self._conn)
+            if self._listener is not None:
+                watch.append(self._listener)
+            ready, _, _ = select.select(watch, [], [], 0.01)
+            # the client's end before a new connection: a client that closed and connects again
+            # at once is served, not refused as a second one
+            if self._conn is not None and self._conn in ready:
+                self._serve_conn()
+            if self._listener is not None and self._listener in ready:
+                self._accept()
             got_data = False
-            if ready:
+            if self._master in ready:
                 try:
                     packet = os.read(self._master, 4096)
                 except (BlockingIOError, InterruptedError):
@@ -585,6 +643,83 @@ class NdiEmulator:
             if speed == termios.B9600 and self.state.baud != 9600:
                 self._break_at = time.monotonic()
 
+    # --- TCP side ---------------------------------------------------------------------------
+
+    def _accept(self) -> None:
+        assert self._listener is not None
+        try:
+            conn, _ = self._listener.accept()
+        except OSError:  # nothing to accept after all, or the client gave up meanwhile
+            return
+        if self._conn is not None:  # one client at a time
+            self.counters["tcp_refused"] += 1
+            conn.close()
+            return
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn.setblocking(False)
+        self.counters["tcp_connections"] += 1
+        self._conn = conn
+        self._conn_rx.clear()
+
+    def _drop_conn(self) -> None:
+        conn, self._conn = self._conn, None
+        self._conn_rx.clear()
+        if conn is not None:
+            with contextlib.suppress(OSError):
+                conn.close()
+
+    def _serve_conn(self) -> None:
+        assert self._conn is not None
+        try:
+            data = self._conn.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:  # the client closed (or reset) its connection
+            self._drop_conn()
+            return
+        self._conn_rx += data
+        while self._conn is not None and (end := self._conn_rx.find(b"\r")) >= 0:
+            line = bytes(self._conn_rx[:end])
+            del self._conn_rx[:end + 1]
+            reply, _comm = self._answer(line)  # COMM: no line speed to change on Ethernet
+            self._send_conn(reply)
+        if len(self._conn_rx) > 4096:
+            self.counters["dropped_bytes"] += len(self._conn_rx)
+            self._conn_rx.clear()
+
+    def _send_conn(self, data: bytes) -> None:
+        deadline = time.monotonic() + 1.0
+        view = memoryview(data)
+        while view and self._conn is not None:
+            try:
+                view = view[self._conn.send(view):]
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    self.counters["dropped_bytes"] += len(view)
+                    return
+                select.select([], [self._conn], [], 0.01)
+            except OSError:  # the client is gone
+                self._drop_conn()
+
+    # --- both -----------------------------------------------------------------------------
+
+    def _answer(self, line: bytes) -> tuple[bytes, CommSettings | None]:
+        """The reply to one command line (damaged when a fault is due), and COMM's settings."""
+        self.counters["commands"] += 1
+        try:
+            reply, comm = self.state.handle_line(line)
+        except Exception as exc:  # a bug here must not take the tracker off the line
+            self.counters["internal_errors"] += 1
+            print(f"ndi_emulator: {line[:40]!r} raised {exc!r}", file=sys.stderr, flush=True)
+            reply, comm = encode_error_reply(0x1A), None
+        if line[:2] in (b"BX", b"TX") and line[2:3] in (b":", b" ", b""):
+            reply = self._inject_fault(reply)
+        return reply, comm
+
+    # --- pty side -------------------------------------------------------------------------
+
     def _process_rx(self) -> None:
         while (end := self._rx.find(b"\r")) >= 0:
             line = bytes(self._rx[:end])
@@ -592,15 +727,7 @@ class NdiEmulator:
             if _BAUD_OF_TERMIOS.get(self._client_speed) != self.state.baud:
                 self.counters["garbled"] += 1  # speeds differ: a real line delivers garbage
                 continue
-            self.counters["commands"] += 1
-            try:
-                reply, comm = self.state.handle_line(line)
-            except Exception as exc:  # a bug here must not take the tracker off the line
-                self.counters["internal_errors"] += 1
-                print(f"ndi_emulator: {line[:40]!r} raised {exc!r}", file=sys.stderr, flush=True)
-                reply, comm = encode_error_reply(0x1A), None
-            if line[:2] in (b"BX", b"TX") and line[2:3] in (b":", b" ", b""):
-                reply = self._inject_fault(reply)
+            reply, comm = self._answer(line)
             self._write(reply, received=len(line) + 1)
             if comm is not None:
                 self.state.baud = comm.baud
@@ -665,6 +792,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--truncate-every", type=int, default=0,
                     help="send only the first half of every n-th BX/TX reply (0: never)")
     ap.add_argument("--link", default="", help="also make a symlink to the pty at this path")
+    ap.add_argument("--tcp", type=int, default=None, metavar="PORT",
+                    help="also serve the tracker over TCP on 127.0.0.1:PORT, as a Vega on "
+                         "Ethernet (0: any free port)")
     args = ap.parse_args(argv)
     try:
         source = CircleSource(radius_mm=args.radius_mm, period_s=args.period_s,
@@ -674,18 +804,22 @@ def main(argv: list[str] | None = None) -> int:
         emulator = NdiEmulator(source, freeze_tag=args.freeze_tag,
                                break_quiet_s=args.break_quiet_s, line_rate=args.line_rate,
                                corrupt_every=args.corrupt_every,
-                               truncate_every=args.truncate_every)
+                               truncate_every=args.truncate_every, tcp_port=args.tcp)
     except ValueError as exc:
         ap.error(str(exc))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    path = emulator.open()
+    try:
+        path = emulator.open()
+    except OSError as exc:
+        print(f"ndi_emulator: cannot serve: {exc}", file=sys.stderr, flush=True)
+        return 1
     if args.link:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(args.link)
         os.symlink(path, args.link)
-    print(f"PTY {path}", flush=True)
+    print(f"PTY {path}" + (f" TCP {emulator.tcp_url}" if emulator.tcp_url else ""), flush=True)
     try:
         emulator.serve(stop)
     finally:
@@ -699,7 +833,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 class EmulatorProcess(ChildService):
-    """``python -m simulator.ndi_emulator ARGS`` in its own process; ``path`` is its pty.
+    """``python -m simulator.ndi_emulator ARGS`` in its own process; ``path`` is its pty,
+    ``tcp`` its ``tcp://127.0.0.1:PORT`` (with ``--tcp PORT``; else empty).
 
     Use as a context manager: it waits for the ``PTY`` line (``ready_timeout_s``) and, on exit,
     sends SIGTERM and waits (then SIGKILL) so no process or pty is left behind.
@@ -708,9 +843,12 @@ class EmulatorProcess(ChildService):
     def __init__(self, *args: str, ready_timeout_s: float = 20.0) -> None:
         super().__init__("simulator.ndi_emulator", args, "PTY ", ready_timeout_s)
         self.path = ""
+        self.tcp = ""
 
     def __enter__(self) -> EmulatorProcess:
-        self.path = self.start().split(None, 1)[1].strip()
+        words = self.start().split()
+        self.path = words[1]
+        self.tcp = words[3] if words[2:3] == ["TCP"] else ""
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -1,8 +1,10 @@
 """``tdcr sim``: the emulated rig in its own process, on the same wire protocols as the real one.
 
 Four emulated EPOS4 drives on a CAN bus (``--bus``: a python-can-remote server on 127.0.0.1, or
-vcan) and an emulated NDI tracker on a pseudo-terminal, both connected to one simulated rig
-(plant, actuation, tracker model; ``simulator.rig_sim``).
+vcan) and an emulated NDI tracker on a pseudo-terminal and, as a Vega on Ethernet, over TCP on
+127.0.0.1 (``--tracker-tcp PORT``; by default a free port), both connected to one simulated rig
+(plant, actuation, tracker model; ``simulator.rig_sim``). The pty and the TCP port are two
+cables to one tracker (``simulator.ndi_emulator``: one TCP client at a time).
 
 Clocks:
 
@@ -18,7 +20,8 @@ Clocks:
   the simulator's TPDO replies stalled for up to 80 ms and ``tdcr run`` stopped on a lost TPDO.
 
 The drives follow their ``target_counts`` only while operation enabled; otherwise the module
-holds where it is. Prints ``READY bus=URL pty=PATH lockstep=0|1`` on stdout when both are up;
+holds where it is. Prints ``READY bus=URL pty=PATH tcp=tcp://127.0.0.1:PORT lockstep=0|1`` on
+stdout when both are up;
 SIGTERM or Ctrl-C stops it. Faults can be injected through stdin (``FaultInjector``).
 """
 
@@ -87,9 +90,10 @@ class FaultInjector:
 
     ``hide SECONDS`` (marker occluded), ``corrupt N`` (the next N tracking replies damaged),
     ``fault NODE CODE`` (drive NODE enters FAULT with EMCY CODE, hex), ``mute NODE`` (drive NODE
-    stops its heartbeat), ``unplug`` (the tracker's serial line goes away, as when its USB cable
-    is pulled: the pty is closed), ``replug`` (it comes back: a new pty, the ``--pty-link``
-    moved to it, as udev moves ``/dev/serial/by-id``; the tracker itself kept tracking),
+    stops its heartbeat), ``unplug`` (the tracker's lines go away, as when its USB or Ethernet
+    cable is pulled: the pty is closed, the TCP client's connection closed and the port refuses
+    connections), ``replug`` (they come back: a new pty, the ``--pty-link`` moved to it, as udev
+    moves ``/dev/serial/by-id``, and the same TCP port; the tracker itself kept tracking),
     ``outliers SECONDS MM`` (for SECONDS every frame is off by MM in a direction of its own),
     ``kill-bus`` (the CAN transport goes away: every client of the served bus disconnected and
     the server closed; in lockstep the rig's clock then runs on in real time, as hardware does,
@@ -133,10 +137,14 @@ class FaultInjector:
             elif cmd == "unplug":
                 self.ndi.close()
             elif cmd == "replug":
-                pty = self.ndi.start()
+                try:
+                    pty = self.ndi.start()
+                except OSError as exc:  # the TCP port was taken meanwhile
+                    return f"ERR replug: {exc}"
                 if self.pty_link:
                     _link(pty, self.pty_link)
-                return f"OK replug pty={pty}"
+                tcp = f" tcp={self.ndi.tcp_url}" if self.ndi.tcp_url else ""
+                return f"OK replug pty={pty}{tcp}"
             elif cmd == "kill-bus":
                 self._kill_bus()
             elif cmd == "reboot":
@@ -283,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="port of the served remote bus (default: any free port)")
     p.add_argument("--lockstep", action="store_true", help="advance time by one cycle per SYNC")
     p.add_argument("--pty-link", help="also make this symlink to the tracker's pty")
+    p.add_argument("--tracker-tcp", type=int, default=0, metavar="PORT",
+                   help="TCP port on 127.0.0.1 where the tracker is also served, as an NDI Vega "
+                        "on Ethernet ([tracker] port = \"tcp://127.0.0.1:PORT\"; default 0: a "
+                        "free port, printed on the READY line)")
     p.add_argument("--second-tool", action="store_true",
                    help="a second tool in view: a tracked pointer on the bench, 150 mm beside "
                         "the robot's base, on the tracker's first port handle")
@@ -297,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
                         "plant.payload_g=50, plant.payload_mode=pulley, plant.tracker.seed=2 "
                         "(repeatable)")
     args = p.parse_args(argv)
+    if not 0 <= args.tracker_tcp <= 65535:
+        p.error(f"--tracker-tcp {args.tracker_tcp}: a port must be in 0..65535 (0: a free one)")
     rig = load_rig(args.rig, overrides=overrides_from_assignments(args.set))
     try:
         truth = TruthLog(args.truth_log) if args.truth_log is not None else None
@@ -329,12 +343,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.second_tool:
         b = rig.plant.tracker.base_in_tracker_mm
         pointer = (b[0] + 150.0, b[1] + 80.0, b[2])
-    ndi = NdiEmulator(frames, clock=lambda: sim.t_s, second_tool_mm=pointer)
+    ndi = NdiEmulator(frames, clock=lambda: sim.t_s, second_tool_mm=pointer,
+                      tcp_port=args.tracker_tcp)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         group.start()
-        pty = ndi.start()
+        try:
+            pty = ndi.start()
+        except OSError as exc:  # the TCP port is taken
+            print(f"tdcr sim: cannot serve the tracker on 127.0.0.1:{args.tracker_tcp}: {exc}",
+                  file=sys.stderr, flush=True)
+            return 2
         if args.pty_link:
             _link(pty, args.pty_link)
         # Everything the simulator keeps exists now (its modules, the plant, the emulators,
@@ -349,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
         injector = FaultInjector(sim, group, frames, ndi, bridge, server, args.pty_link)
         threading.Thread(target=injector.serve_stdin, args=(stop,), name="sim-commands",
                          daemon=True).start()
-        print(f"READY bus={url} pty={pty} lockstep={int(args.lockstep)}", flush=True)
+        print(f"READY bus={url} pty={pty} tcp={ndi.tcp_url} lockstep={int(args.lockstep)}",
+              flush=True)
         with contextlib.suppress(KeyboardInterrupt):
             while not stop.wait(0.05):
                 injector.poll()
@@ -397,19 +418,21 @@ def _realtime_priority(priority: int) -> None:
 class SimProcess(ChildService):
     """``tdcr sim`` in its own process for tests and the demo; a context manager.
 
-    ``bus`` and ``pty`` are read from its READY line; on exit it gets SIGTERM (then SIGKILL).
+    ``bus``, ``pty`` and ``tcp`` (the tracker as a Vega, ``tcp://127.0.0.1:PORT``) are read from
+    its READY line; on exit it gets SIGTERM (then SIGKILL).
     """
 
     def __init__(self, *args: str, ready_timeout_s: float = 60.0) -> None:
         super().__init__("simulator.sim_process", args, "READY ", ready_timeout_s)
         self.bus = ""
         self.pty = ""
+        self.tcp = ""
         self.lockstep = "--lockstep" in args
 
     def __enter__(self) -> SimProcess:
         self.stdin_pipe = True
         fields = dict(kv.split("=", 1) for kv in self.start().split()[1:])
-        self.bus, self.pty = fields["bus"], fields["pty"]
+        self.bus, self.pty, self.tcp = fields["bus"], fields["pty"], fields["tcp"]
         return self
 
     def __exit__(self, *exc: object) -> None:

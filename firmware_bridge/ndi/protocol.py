@@ -37,6 +37,7 @@ __all__ = [
     "BAUD_CODES",
     "BX_START",
     "CR",
+    "EMULATED_TRACKER_MARK",
     "ERROR_NAMES",
     "OPT_ALL_HANDLES",
     "OPT_TRANSFORMS",
@@ -76,6 +77,7 @@ __all__ = [
     "format_comm_args",
     "format_phsr",
     "format_pvwr_args",
+    "is_emulated_tracker",
     "parse_comm_args",
     "parse_error_reply",
     "parse_phrq",
@@ -104,6 +106,16 @@ PORT_PARTIALLY_OUT_OF_VOLUME = 0x80
 
 ROM_MAX_BYTES = 1024  # a tool definition (SROM image) is at most 1 kB
 PVWR_CHUNK = 64  # PVWR writes 64 bytes per command, as 128 hex digits
+
+#: in the emulated tracker's VER reply (its last line): how a client tells it from a real NDI
+#: tracker (``tdcr doctor`` refuses the placeholder tool ROM on a real one)
+EMULATED_TRACKER_MARK = "tdcr-control emulated tracker, not an NDI product"
+
+
+def is_emulated_tracker(ver_text: str) -> bool:
+    """True when a VER reply comes from this project's emulated tracker, not an NDI one."""
+    return EMULATED_TRACKER_MARK in ver_text
+
 
 # COMM baud-rate codes (first digit of COMM:BDPSH).
 BAUD_CODES: dict[str, int] = {
