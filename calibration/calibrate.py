@@ -352,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser("tdcr calibrate", description=__doc__.splitlines()[0])
     p.add_argument("--rig", help="rig file (default: the shipped example rig)")
     p.add_argument("--bus", help="bus URL, overriding the rig file (e.g. from tdcr sim)")
-    p.add_argument("--tracker-port", help="tracker serial port, overriding the rig file")
+    p.add_argument("--tracker-port", help="tracker serial port or tcp://HOST:PORT (a Vega), "
+                   "overriding the rig file")
     p.add_argument("--lockstep", action="store_true",
                    help="the bus is a tdcr sim --lockstep: each SYNC is one cycle")
     p.add_argument("--out", type=Path, default=Path("calibrations"),

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from firmware_bridge.ndi.tcp import is_tcp_port, parse_tcp_port
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -110,11 +112,13 @@ class DrivesConfig:
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """NDI Polaris on a serial port, one tool (marker) at the tip."""
+    """NDI Polaris on a serial port (or a Vega over Ethernet), one tool (marker) at the tip."""
 
-    port: str = _f("/dev/ttyUSB0", doc="serial device of the tracker (or a pty path)")
-    baud: int = _f(115200, 9600, 1_228_739, "baud rate after COMM")
-    tool_rom: str = _f("", doc="path of the tool's .rom file (empty: the emulator's built-in tool)")
+    port: str = _f("/dev/ttyUSB0", doc="serial device of the tracker (or a pty path), or "
+                   "tcp://HOST[:PORT] for an NDI Vega over Ethernet (port 8765 by default)")
+    baud: int = _f(115200, 9600, 1_228_739, "baud rate after COMM (serial only; TCP has none)")
+    tool_rom: str = _f("", doc="path of the tool's .rom file (empty: the placeholder, which only "
+                       "the emulated tracker takes)")
     frame_rate_hz: float = _f(60.0, 1.0, 500.0, "tracker frame rate")
     latency_s: float = _f(0.014, 0.0, 0.5, "frame time to serial reply, used by the filter "
                           "(default: the mean measured on a Polaris Vega, 14.2 +- 1.8 ms)")
@@ -557,6 +561,7 @@ def _check_cross(rig: RigConfig) -> RigConfig:
         raise RigConfigError(
             f"calibration.move_speed_mm_s = {rig.calibration.move_speed_mm_s:g} is out of "
             f"range: must not exceed drives.max_velocity_mm_s = {rig.drives.max_velocity_mm_s:g}")
+    _check_tracker_port(rig.tracker.port)
     lp = rig.loop
     for name in ("spin_us", "prewarm_us"):
         if getattr(lp, name) * 1e-6 >= 1.0 / lp.rate_hz:
@@ -568,6 +573,18 @@ def _check_cross(rig: RigConfig) -> RigConfig:
             f"learning.band_pct = {rig.learning.band_pct:g} is out of range: must be below "
             f"learning.threshold_pct = {rig.learning.threshold_pct:g}")
     return rig
+
+
+def _check_tracker_port(port: str) -> None:
+    """A device path, or a well-formed ``tcp://HOST[:PORT]``; no other URL scheme."""
+    if is_tcp_port(port):
+        try:
+            parse_tcp_port(port)
+        except ValueError as exc:
+            raise RigConfigError(f"tracker.port = {port!r}: {exc}") from None
+    elif "://" in port or not port:
+        raise RigConfigError(f"tracker.port = {port!r}: expected a serial device path (e.g. "
+                             "/dev/ttyUSB0) or tcp://HOST[:PORT] (an NDI Vega over Ethernet)")
 
 
 def load_rig(path: str | Path | None = None, *, overrides: dict[str, Any] | None = None

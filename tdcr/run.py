@@ -694,7 +694,8 @@ def main(argv: list[str] | None = None) -> int:
                         "baseline)")
     p.add_argument("--no-learning", action="store_true", help="application mode only")
     p.add_argument("--bus", help="bus URL, overriding the rig file (e.g. from tdcr sim)")
-    p.add_argument("--tracker-port", help="tracker serial port, overriding the rig file")
+    p.add_argument("--tracker-port", help="tracker serial port or tcp://HOST:PORT (a Vega), "
+                   "overriding the rig file")
     p.add_argument("--lockstep", action="store_true",
                    help="the bus is a tdcr sim --lockstep: each SYNC is one cycle")
     p.add_argument("--out", type=Path, help="output folder (default runs/<time>)")

@@ -1,5 +1,6 @@
 """Independent clients against the emulated tracker: ndicapi (PyPI ``ndicapi``, module ndicapy)
-and scikit-surgerynditracker. The emulator runs in its own process (ndicapi holds the GIL)."""
+on the pty and over TCP (as a Vega), and scikit-surgerynditracker. The emulator runs in its own
+process (ndicapi holds the GIL)."""
 
 from __future__ import annotations
 
@@ -87,6 +88,47 @@ def test_ndicapi_probe_resets_a_tracker_left_at_another_baud():
         assert ndicapy.ndiProbe(emu.path) == ndicapy.NDI_OKAY
     counters = emu.counters()
     assert counters["garbled"] >= 1 and counters["breaks"] == 1
+
+
+def test_ndicapi_over_tcp_as_a_vega():
+    """ndicapi's network client (``ndiOpenNetwork``, what scikit-surgerynditracker's ``vega``
+    tracker type uses) against the emulator's TCP side: INIT without COMM, a ROM, BX and TX."""
+    with EmulatorProcess(*EMULATOR_ARGS, "--tcp", "0") as emu:
+        host, port = emu.tcp.removeprefix("tcp://").rsplit(":", 1)
+        device = ndicapy.ndiOpenNetwork(host, int(port))
+        assert device
+        try:
+            ndicapy.ndiCommand(device, "INIT:")
+            _check(device, "INIT")
+            assert "Freeze Tag:" in ndicapy.ndiVER(device, 0)
+            ndicapy.ndiCommand(device, "PHRQ:*********1****")
+            handle = ndicapy.ndiGetPHRQHandle(device)
+            assert ndicapy.ndiPVWRFromFile(device, handle, default_rom_path()) == 0
+            for cmd in (f"PINIT:{handle:02X}", f"PENA:{handle:02X}D", "TSTART:"):
+                ndicapy.ndiCommand(device, cmd)
+                _check(device, cmd)
+            hb = bytes([handle])
+            for mode, get_frame, get_xf in (
+                    ("BX", ndicapy.ndiGetBXFrame, ndicapy.ndiGetBXTransform),
+                    ("TX", ndicapy.ndiGetTXFrame, ndicapy.ndiGetTXTransform)):
+                frames, valid = [], []
+                deadline = time.monotonic() + 3.0
+                while len(valid) < 5 and time.monotonic() < deadline:
+                    ndicapy.ndiCommand(device, f"{mode}:0801")
+                    _check(device, mode)
+                    frames.append(get_frame(device, hb))
+                    xf = get_xf(device, hb)
+                    if xf != "MISSING":
+                        valid.append(xf)
+                    time.sleep(0.02)
+                assert len(valid) >= 5 and frames == sorted(frames), mode
+                for xf in valid:
+                    assert math.hypot(xf[4], xf[5]) == pytest.approx(RADIUS_MM, abs=0.02)
+            ndicapy.ndiCommand(device, "TSTOP:")
+            _check(device, "TSTOP")
+        finally:
+            ndicapy.ndiCloseNetwork(device)
+    assert emu.counters()["tcp_connections"] == 1
 
 
 @pytest.mark.parametrize("freeze_tag,expect", [("Polaris Vicra Rev 006.002", "BX:0801"),

@@ -1,11 +1,17 @@
-"""``tdcr sim`` in its own process: drives over the cross-process bus, tracker on a pty."""
+"""``tdcr sim`` in its own process: drives over the cross-process bus, tracker on a pty and
+over TCP."""
 
 from __future__ import annotations
+
+import dataclasses
+import time
 
 import numpy as np
 import pytest
 
+from controller.loop.tracker_link import TrackerLink
 from controller.rig_config import load_rig
+from firmware_bridge.ndi.client import NdiClient, connect_from_rig
 from simulator.sim_process import SimProcess, rig_on_sim
 
 
@@ -113,3 +119,42 @@ def test_a_jammed_module_stops_following_its_target(rig):
     bridge.take_targets()
     targets = sim.actuators.targets_mm
     assert np.allclose(targets[[0, 1, 3]], 2.0) and targets[2] == sim.actuators.positions_mm[2]
+
+
+def test_the_tracker_is_served_over_tcp_too_and_a_pulled_cable_is_reopened(rig):
+    """``tdcr sim`` serves its tracker on the pty and as a Vega on 127.0.0.1 (READY's tcp=).
+    ``unplug`` closes the TCP client's connection (a pulled Ethernet cable): the loop's next
+    call raises OSError, its tracker link re-opens the same address once ``replug`` is done."""
+    with SimProcess("--lockstep") as sp:
+        assert sp.tcp.startswith("tcp://127.0.0.1:")
+        vega = dataclasses.replace(rig, tracker=dataclasses.replace(rig.tracker, port=sp.tcp))
+        client, handle = connect_from_rig(vega)
+        # (no SYNC, no simulated time: the marker's first frame is not measured yet)
+        assert client.tcp and client.read_frame("BX").reply.handle(handle) is not None
+        with NdiClient(sp.pty) as serial:  # the same tracker's serial line, at the same time
+            serial.connect(115200)
+            assert "Freeze Tag:" in serial.version()
+        link = TrackerLink(lambda: connect_from_rig(vega), retry_s=0.05)
+        try:
+            assert sp.command("unplug") == "OK unplug"
+            deadline = time.monotonic() + 5.0
+            with pytest.raises(OSError) as lost:
+                while time.monotonic() < deadline:
+                    client.poll()
+                    client.request("BX")
+                    time.sleep(0.004)
+            link.lost(client, lost.value)
+            time.sleep(0.2)  # the link's tries meanwhile are refused
+            answer = sp.command("replug")
+            assert answer.startswith("OK replug pty=") and answer.endswith(f" tcp={sp.tcp}")
+            deadline = time.monotonic() + 10.0
+            while (new := link.take()) is None:
+                assert time.monotonic() < deadline, link.last_error
+                time.sleep(0.02)
+            client, handle = new
+            assert link.losses == link.reconnects == 1
+            assert client.read_frame("TX").reply.handle(handle) is not None
+            client.stop_tracking()
+        finally:
+            client.close()
+            link.close()

@@ -1,5 +1,6 @@
 """The loop's tracker connection, and its re-opening off the cycle thread when the serial line
-goes away (a pulled USB cable, an adapter that re-enumerates).
+goes away (a pulled USB cable, an adapter that re-enumerates) or a Vega's TCP connection does
+(a pulled Ethernet cable, a Vega restarted: firmware_bridge/ndi/tcp.py).
 
 The cycle never blocks on it: when a read or write of the tracker's port fails, :meth:`lost`
 closes the client and starts a thread that re-opens the port every ``retry_s`` and sets the

@@ -1,10 +1,16 @@
-"""NDI Polaris client over pyserial (Combined API), with pipelined tracking requests.
+"""NDI Polaris client (Combined API) on a serial port or, for a Vega, over TCP, with pipelined
+tracking requests.
 
 Bring-up calls block (``connect``, ``load_tool``, ``start_tracking``); tracking in the control
 loop does not: each tick calls :meth:`NdiClient.poll` (reads whatever has arrived, returns the
 newest complete frame or None) and :meth:`NdiClient.request` (writes ``BX:0801``/``TX:0801``
 unless a request is still outstanding). Every reply's CRC is checked; damaged or truncated
 replies are counted in :attr:`NdiClient.stats` and skipped in the loop, raised in blocking calls.
+
+The port is a serial device (pyserial; a real Polaris, or the emulator's pty) or
+``tcp://HOST[:PORT]`` (an NDI Vega over Ethernet, port 8765 by default; :mod:`.tcp`). Both are
+read and written the same way, through their non-blocking descriptor; over TCP there is no line
+speed and no break, so ``connect`` sends INIT only and ``reset`` the RESET command.
 
 Units: positions in mm in the tracker frame T, quaternions (q0, qx, qy, qz), times in s on the
 host's monotonic clock. Measurement time is the tracker's frame number (60 Hz), not arrival.
@@ -45,6 +51,7 @@ from firmware_bridge.ndi.protocol import (
     parse_phrq,
     parse_phsr,
 )
+from firmware_bridge.ndi.tcp import TcpLine, is_tcp_port
 
 __all__ = [
     "LOCKSTEP_REPLY_WAIT_S",
@@ -124,18 +131,22 @@ class _Pending:
 
 
 class NdiClient:
-    """Client of one tracker on a serial port (a real one, or the emulator's pty).
+    """Client of one tracker on a serial port (a real one, or the emulator's pty) or at a TCP
+    address ``tcp://HOST[:PORT]`` (a Vega over Ethernet; ``connect_timeout_s`` bounds the
+    connection; refused, unanswered or lost connections raise OSError, as a gone serial port).
 
     ``timeout_s`` bounds a blocking command (set-up: INIT, tool loading); ``request_timeout_s``
     (default ``timeout_s``) how long a pipelined tracking request may stay unanswered before it
     is counted as a timeout and sent again; ``reset_timeout_s`` bounds the wait for RESETBE6F
     after a break. The port opens at 9600 baud, the tracker's default. The pipelined calls the
     control loop makes (:meth:`request`, :meth:`poll`) never block: a request the line cannot
-    take at once is not sent (``stats.write_blocked``) and goes at the next call.
+    take at once is not sent (``stats.write_blocked``) and goes at the next call. ``baud`` is
+    the line speed (0 over TCP, which has none).
     """
 
     def __init__(self, port: str, timeout_s: float = 1.0, reset_timeout_s: float = 5.0,
-                 request_timeout_s: float | None = None) -> None:
+                 request_timeout_s: float | None = None, connect_timeout_s: float = 2.0
+                 ) -> None:
         request_timeout_s = timeout_s if request_timeout_s is None else request_timeout_s
         if timeout_s <= 0 or reset_timeout_s <= 0 or request_timeout_s <= 0:
             raise ValueError(f"timeouts must be > 0 (timeout_s={timeout_s}, "
@@ -147,15 +158,24 @@ class NdiClient:
         self.reset_timeout_s = reset_timeout_s
         self.stats = ClientStats()
         self.last_error: NdiProtocolError | None = None
-        try:
-            self._ser = serial.Serial(self.port, baudrate=9600, timeout=0, write_timeout=1.0)
-        except serial.SerialException as exc:
-            raise OSError(f"cannot open NDI serial port {self.port!r}: {exc}") from exc
+        #: True over TCP (a Vega on Ethernet): no line speed, no break
+        self.tcp = is_tcp_port(port)
+        self._ser: serial.Serial | TcpLine
+        if self.tcp:
+            self._ser = TcpLine(port, connect_timeout_s=connect_timeout_s, write_timeout_s=1.0)
+            self._where = f"tracker at {self._ser.url}"
+            self.baud = 0
+        else:
+            try:
+                self._ser = serial.Serial(self.port, baudrate=9600, timeout=0, write_timeout=1.0)
+            except serial.SerialException as exc:
+                raise OSError(f"cannot open NDI serial port {self.port!r}: {exc}") from exc
+            self._where = f"NDI serial port {self.port!r}"
+            self.baud = 9600
         self._fd = self._ser.fileno()
         self._stream = ReplyStream()
         self._pending: _Pending | None = None
         self._requests: dict[tuple[str, int], bytes] = {}
-        self.baud = 9600
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -174,18 +194,23 @@ class NdiClient:
 
     def _read_now(self, readable: bool = False) -> None:
         """Take what has arrived. ``readable``: select() said the port is readable, so no data
-        at all means a hang-up (as pyserial reads it: the device was unplugged)."""
-        # pyserial keeps its fd non-blocking; a plain read skips its select/timeout machinery
+        at all means a hang-up (as pyserial reads it: the device was unplugged). Over TCP no
+        data is always the end of the connection (nothing to read raises BlockingIOError)."""
+        # pyserial keeps its fd non-blocking (TcpLine too); a plain read skips its select/timeout
+        # machinery
         try:
             data = os.read(self._fd, 4096)
         except BlockingIOError:
             return
         except OSError as exc:
-            raise OSError(f"NDI serial port {self.port!r} read failed: {exc}") from exc
+            raise OSError(f"{self._where} read failed: {exc}") from exc
         if data:
             self._stream.feed(data)
+        elif self.tcp:
+            raise OSError(f"{self._where}: the tracker closed the connection (switched off, "
+                          "restarted, or the cable pulled)")
         elif readable:
-            raise OSError(f"NDI serial port {self.port!r} reports data to read but returned "
+            raise OSError(f"{self._where} reports data to read but returned "
                           "none: the device is gone (unplugged or closed)")
 
     def _wait_readable(self, deadline: float) -> bool:
@@ -267,8 +292,15 @@ class NdiClient:
     # --- bring-up -------------------------------------------------------------------------
 
     def reset(self) -> None:
-        """Reset the tracker with a serial break (9600 baud afterwards); expects RESETBE6F."""
+        """Reset the tracker with a serial break (9600 baud afterwards); expects RESETBE6F.
+        Over TCP, where there is no break, with the RESET command."""
         self._pending = None
+        if self.tcp:
+            self._stream = ReplyStream()
+            reply = self.command("RESET", timeout_s=self.reset_timeout_s)
+            if reply != "RESET":
+                raise NdiFramingError(f"expected RESET after the RESET command, got {reply!r}")
+            return
         self._ser.baudrate = self.baud = 9600
         self._ser.reset_input_buffer()
         self._ser.reset_output_buffer()
@@ -287,13 +319,21 @@ class NdiClient:
             raise NdiFramingError(f"INIT answered {reply!r}, expected OKAY")
 
     def set_baud(self, baud: int) -> None:
-        """COMM to ``baud`` (8N1, no handshake), then switch the port to it."""
+        """COMM to ``baud`` (8N1, no handshake), then switch the port to it (serial only)."""
+        if self.tcp:
+            raise ValueError(f"{self._where}: a TCP line has no baud rate to set")
         self.command("COMM", format_comm_args(CommSettings(baud)))
         time.sleep(0.1)  # NDI: give the tracker time to switch before talking at the new rate
         self._ser.baudrate = self.baud = baud
 
     def connect(self, baud: int = 115200) -> None:
-        """INIT (with a reset first if the tracker does not answer at 9600), then COMM."""
+        """INIT (with a reset first if the tracker does not answer at 9600), then COMM.
+
+        Over TCP: INIT only (``baud`` is not used; a Vega that does not answer INIT raises
+        NdiTimeout: no break can wake it)."""
+        if self.tcp:
+            self.init()
+            return
         try:
             self.init(timeout_s=min(self.timeout_s, 0.5))
         except NdiTimeout:
@@ -402,7 +442,7 @@ class NdiClient:
         except BlockingIOError:
             n = 0
         except OSError as exc:
-            raise OSError(f"NDI serial port {self.port!r} write failed: {exc}") from exc
+            raise OSError(f"{self._where} write failed: {exc}") from exc
         if n < len(frame):  # a request cut short is answered with an error reply, if at all
             self.stats.write_blocked += 1
             return False
@@ -468,7 +508,8 @@ class NdiClient:
 
 def connect_from_rig(rig: RigWithTracker, port: str | None = None, timeout_s: float = 1.0
                      ) -> tuple[NdiClient, int]:
-    """Open ``rig.tracker.port`` (or ``port``), connect at ``rig.tracker.baud``, load the tool
+    """Open ``rig.tracker.port`` (or ``port``: a serial device or ``tcp://HOST[:PORT]``),
+    connect (at ``rig.tracker.baud`` on a serial line; INIT only over TCP), load the tool
     ROM (``rig.tracker.tool_rom``, or the placeholder when empty) and start tracking. Set-up
     commands wait up to ``timeout_s``; tracking requests are resent after
     ``rig.tracker.request_timeout_s``.
