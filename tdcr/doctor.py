@@ -4,11 +4,13 @@
 
 Checks (see :mod:`tdcr.doctor_checks`): the rig's CAN interface (exists, up, bit rate,
 transmit queue; for a remote or virtual bus, what it is), the drives answering SDO reads, the
-tracker port (exists, readable and writable by this user, a tracker answering INIT), SCHED_FIFO
-and memory locking, PREEMPT_RT, the CPU governor, isolated cores, torch threads. ``--offline``
-talks to no device (no SDO, no INIT). ``--print-can-setup`` prints the ``KEY=value`` words
-``deploy/can-up.sh`` applies and exits. Run it before ``tdcr run``, not during one: its INIT
-resets the tracker's state (the SDO reads of the drives are harmless).
+tracker port (a serial device that exists and this user may read and write, or a Vega's
+``tcp://HOST:PORT`` that takes a connection), a tracker answering INIT, its tool ROM (the
+placeholder refused on a real tracker, where to get the real one said), SCHED_FIFO and
+memory locking, PREEMPT_RT, the CPU governor, isolated cores, torch threads. ``--offline``
+talks to no device (no SDO, no INIT, no TCP connection). ``--print-can-setup`` prints the
+``KEY=value`` words ``deploy/can-up.sh`` applies and exits. Run it before ``tdcr run``, not
+during one: its INIT resets the tracker's state (the SDO reads of the drives are harmless).
 
 Exit status: 0 when nothing required is missing (degraded checks only warn), 1 when the CAN bus,
 a drive or the tracker is missing, 2 for a bad rig file or a rig without a SocketCAN bus given

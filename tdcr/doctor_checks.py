@@ -44,6 +44,7 @@ __all__ = [
     "parse_cpu_list",
     "parse_ip_details",
     "realtime_checks",
+    "rom_check",
     "torch_check",
     "tracker_checks",
 ]
@@ -67,6 +68,7 @@ COMMANDS: dict[str, str] = {
     "governor": "echo performance | sudo tee /sys/devices/system/cpu/cpu*/cpufreq/scaling_governor",
     "grub": "sudo update-grub",
     "sim": "tdcr sim --lockstep --pty-link /tmp/tdcr-tracker",
+    "sim_tcp": "tdcr sim --lockstep --tracker-tcp 8765",
 }
 
 # A transmit queue of this many cycles lets a burst through (a late tick's frames, bring-up SDOs)
@@ -345,58 +347,164 @@ def drive_checks(rig: RigConfig, rig_path: str, bus_usable: bool = True,
 
 def tracker_checks(rig: RigConfig, rig_path: str, port: str | None = None,
                    probe: bool = True) -> list[Check]:
-    """The tracker port exists, is a character device this user may read and write, and (when
-    ``probe``) a tracker answers INIT on it; the tool ROM file exists when one is set."""
+    """The tracker's port and, when ``probe``, that a tracker answers INIT on it; the tool ROM.
+
+    A serial port (``/dev/...``) must exist and be a character device this user may read and
+    write; a TCP address (``tcp://HOST[:PORT]``, a Vega on Ethernet) must take a connection
+    (not tried without ``probe``). The tool ROM file must exist and hold 1..1024 bytes; once a
+    tracker has answered, a real one (not the emulated tracker, told by its VER reply) must not
+    get the shipped placeholder ROM (an empty ``tool_rom``)."""
+    from firmware_bridge.ndi.tcp import is_tcp_port
+
     port = port or rig.tracker.port
     checks: list[Check] = []
     rom = rig.tracker.tool_rom
-    if rom and not Path(rom).is_file():
-        checks.append(_check("tracker.rom", MISSING, f"tool ROM {rom!r} does not exist",
-                             "set [tracker] tool_rom to the marker's .rom file", required=True))
-    if not os.path.exists(port):
-        checks.append(_check("tracker.port", MISSING, f"{port} does not exist", "plug in the "
-                             "tracker; for a stable name install the udev rule and set "
-                             "[tracker] port = \"/dev/tdcr-tracker\"", ["udev", "udev_reload"],
-                             rig_path, required=True))
+    rom_bad = _rom_file_problem(rom)
+    if rom_bad is not None:
+        checks.append(rom_bad)
+    port_check = (_tcp_port_check(port, rig_path, probe) if is_tcp_port(port)
+                  else _serial_port_check(port, rig_path))
+    checks.append(port_check)
+    if port_check.status != OK or not probe:
         return checks
+    answers, ver = _tracker_answers(port)
+    checks.append(answers)
+    if ver and rom_bad is None:
+        checks.append(rom_check(rom, ver))
+    return checks
+
+
+def _rom_file_problem(rom: str) -> Check | None:
+    from firmware_bridge.ndi.protocol import ROM_MAX_BYTES
+
+    if not rom:
+        return None
+    if not Path(rom).is_file():
+        return _check("tracker.rom", MISSING, f"tool ROM {rom!r} does not exist",
+                      "set [tracker] tool_rom to the marker's .rom file", required=True)
+    size = Path(rom).stat().st_size
+    if not 0 < size <= ROM_MAX_BYTES:
+        return _check("tracker.rom", MISSING, f"tool ROM {rom!r} holds {size} bytes, not "
+                      f"1..{ROM_MAX_BYTES}: not a tool definition file", ROM_SOURCE,
+                      required=True)
+    return None
+
+
+#: where a tool's ROM file comes from (the fix of a placeholder or broken tool ROM)
+ROM_SOURCE = ("get the tool's own ROM file (.rom, its tool definition): from the tool's "
+              "manufacturer (NDI's passive tools: from NDI, named by the tool's part number; "
+              "another vendor's marker: from that vendor), or for a marker of your own, "
+              "characterised with NDI 6D Architect (NDI Toolbox can track it to check it); then "
+              "set [tracker] tool_rom = \"/path/to/tool.rom\" in the rig file")
+
+
+def rom_check(rom: str, ver: str) -> Check:
+    """The tool ROM against the tracker whose VER reply is ``ver``: the placeholder (an empty
+    ``tool_rom`` or the shipped file) only for the emulated tracker."""
+    from firmware_bridge.ndi import default_rom_path, is_placeholder_rom
+    from firmware_bridge.ndi.protocol import is_emulated_tracker
+
+    path = rom or default_rom_path()
+    placeholder = is_placeholder_rom(Path(path).read_bytes())
+    what = (f"tool ROM {rom!r}" if rom else "no [tracker] tool_rom") + (
+        " (the shipped placeholder)" if placeholder else "")
+    if is_emulated_tracker(ver):
+        return _check("tracker.rom", OK, f"{what}: the emulated tracker takes any ROM",
+                      required=True)
+    if placeholder:
+        return _check("tracker.rom", MISSING, f"{what}, but the tracker is a real NDI one "
+                      f"({_ver_name(ver)}): the placeholder is no NDI tool definition and it "
+                      "would not track the tip marker", ROM_SOURCE, required=True)
+    return _check("tracker.rom", OK, f"{what} for {_ver_name(ver)}", required=True)
+
+
+def _ver_name(ver: str) -> str:
+    for line in ver.splitlines():
+        if line.startswith("Freeze Tag:"):
+            return line.split(":", 1)[1].strip()
+    return ver.splitlines()[0].strip() if ver.strip() else "unnamed tracker"
+
+
+def _serial_port_check(port: str, rig_path: str) -> Check:
+    if not os.path.exists(port):
+        return _check("tracker.port", MISSING, f"{port} does not exist", "plug in the "
+                      "tracker; for a stable name install the udev rule and set "
+                      "[tracker] port = \"/dev/tdcr-tracker\" (a Vega on Ethernet: "
+                      "port = \"tcp://ADDRESS:8765\")", ["udev", "udev_reload"],
+                      rig_path, required=True)
     st = os.stat(port)
     real = os.path.realpath(port)
     where = port if real == port else f"{port} -> {real}"
     if not stat.S_ISCHR(st.st_mode):
-        checks.append(_check("tracker.port", MISSING, f"{where} is not a character device",
-                             "set [tracker] port to the tracker's serial device",
-                             required=True))
-        return checks
+        return _check("tracker.port", MISSING, f"{where} is not a character device",
+                      "set [tracker] port to the tracker's serial device", required=True)
     if not os.access(port, os.R_OK | os.W_OK):
         try:
             group = grp.getgrgid(st.st_gid).gr_name
         except KeyError:
             group = str(st.st_gid)
-        checks.append(_check("tracker.port", MISSING, f"{where} (group {group}, mode "
-                             f"{stat.filemode(st.st_mode)}) is not readable and writable by "
-                             "this user", f"join group {group} (dialout with the udev rule) and "
-                             "log in again", ["groups", "udev", "udev_reload"], rig_path,
-                             required=True))
-        return checks
-    checks.append(_check("tracker.port", OK, f"{where} readable and writable", required=True))
-    if probe:
-        checks.append(_tracker_answers(port))
-    return checks
+        return _check("tracker.port", MISSING, f"{where} (group {group}, mode "
+                      f"{stat.filemode(st.st_mode)}) is not readable and writable by "
+                      "this user", f"join group {group} (dialout with the udev rule) and "
+                      "log in again", ["groups", "udev", "udev_reload"], rig_path,
+                      required=True)
+    return _check("tracker.port", OK, f"{where} readable and writable", required=True)
 
 
-def _tracker_answers(port: str) -> Check:
-    from firmware_bridge.ndi.client import NdiClient
-    from firmware_bridge.ndi.protocol import NdiProtocolError
+def _tcp_port_check(port: str, rig_path: str, probe: bool) -> Check:
+    """A Vega over Ethernet: the address is well formed and, when ``probe``, takes a TCP
+    connection (closed again at once)."""
+    from firmware_bridge.ndi.tcp import TcpLine, format_tcp_port, parse_tcp_port
 
     try:
-        with NdiClient(port, timeout_s=1.0, reset_timeout_s=3.0) as client:
-            client.connect(9600)  # INIT (a serial break first if needed); the baud stays put
-            ver = client.version().splitlines()[0].strip()
+        host, number = parse_tcp_port(port)
+    except ValueError as exc:
+        return _check("tracker.port", MISSING, f"{port}: {exc}", "set [tracker] port = "
+                      "\"tcp://ADDRESS:8765\" (the Vega's host name or IP address)",
+                      required=True)
+    url = format_tcp_port(host, number)
+    if not probe:
+        return _check("tracker.port", OK, f"{url}: a Vega over Ethernet (not contacted: "
+                      "--offline)", required=True)
+    try:
+        TcpLine(url, connect_timeout_s=TCP_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        if host in ("127.0.0.1", "localhost", "::1"):
+            return _check("tracker.port", MISSING, str(exc), "start the emulated rig with "
+                          f"the tracker on port {number} (tdcr sim --tracker-tcp PORT; this "
+                          "serves the Vega's 8765)", ["sim_tcp"], rig_path, required=True)
+        return _check("tracker.port", MISSING, str(exc), "power the Vega, connect it to this "
+                      "PC's network (its Ethernet port, a switch or a direct cable), and check "
+                      "its address in [tracker] port (the host name or IP address the Vega "
+                      "shows or was given by DHCP; TCP port 8765, which a firewall must let "
+                      "through)", required=True)
+    return _check("tracker.port", OK, f"{url} takes TCP connections", required=True)
+
+
+#: how long the doctor waits for a TCP connection to the tracker (s)
+TCP_CONNECT_TIMEOUT_S = 2.0
+
+
+def _tracker_answers(port: str) -> tuple[Check, str]:
+    """The ``tracker.answers`` check and the tracker's VER reply (empty when it did not)."""
+    from firmware_bridge.ndi.client import NdiClient
+    from firmware_bridge.ndi.protocol import NdiProtocolError
+    from firmware_bridge.ndi.tcp import is_tcp_port
+
+    try:
+        with NdiClient(port, timeout_s=1.0, reset_timeout_s=3.0,
+                       connect_timeout_s=TCP_CONNECT_TIMEOUT_S) as client:
+            # INIT (on a serial line a break first if needed; the baud stays put)
+            client.connect(9600)
+            ver = client.version()
     except (OSError, NdiProtocolError) as exc:
+        cable = "the Ethernet cable and address" if is_tcp_port(port) else "the cable"
         return _check("tracker.answers", MISSING, f"{port}: no NDI tracker answers INIT ({exc})",
-                      "power the tracker (its system control unit), check the cable; close any "
-                      "other program using the port (fuser -v the port)", required=True)
-    return _check("tracker.answers", OK, f"{port}: INIT OKAY; {ver}", required=True)
+                      f"power the tracker (its system control unit), check {cable}; close any "
+                      "other program using the tracker (fuser -v the port; a Vega: another "
+                      "host's connection)", required=True), ""
+    first = ver.splitlines()[0].strip() if ver.strip() else ""
+    return _check("tracker.answers", OK, f"{port}: INIT OKAY; {first}", required=True), ver
 
 
 # ------------------------------------------------------------------------------- realtime

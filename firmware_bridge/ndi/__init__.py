@@ -18,6 +18,7 @@ from firmware_bridge.ndi.protocol import (
 )
 
 __all__ = [
+    "PLACEHOLDER_ROM_MAGIC",
     "HandleState",
     "HandleStatus",
     "NdiCrcError",
@@ -30,7 +31,11 @@ __all__ = [
     "crc16",
     "crc16_hex",
     "default_rom_path",
+    "is_placeholder_rom",
 ]
+
+#: how the shipped placeholder tool ROM begins (roms/README.md); no NDI tracker can track it
+PLACEHOLDER_ROM_MAGIC = b"TDCR PLACEHOLDER TOOL ROM"
 
 
 def default_rom_path() -> str:
@@ -38,3 +43,9 @@ def default_rom_path() -> str:
     from pathlib import Path
 
     return str(Path(__file__).with_name("roms") / "tdcr_tip_marker.rom")
+
+
+def is_placeholder_rom(data: bytes) -> bool:
+    """True for the shipped placeholder tool ROM (or a copy of it): the emulated tracker takes
+    it, a real NDI tracker needs the tool's own ROM file."""
+    return data.startswith(PLACEHOLDER_ROM_MAGIC)
