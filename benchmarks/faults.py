@@ -673,11 +673,9 @@ def calibrate(ctx_work: Path, rig_path: Path) -> Path:
 REALTIME_RIG = {"tpdo_timeout_cycles": "15", "heartbeat_timeout_cycles": "25"}
 
 
-def run_cases(work: Path, names: list[str] | None = None, bundle: Path | None = None,
-              lockstep: bool = True) -> dict[str, Any]:
-    """Run the cases (all, or ``names``) in ``work``; the JSON document. ``lockstep`` False:
-    against a real-time ``tdcr sim`` (the calibration is still made in lockstep: the rig
-    starts in the same state either way)."""
+def bench_rig(work: Path, lockstep: bool) -> Path:
+    """The shipped rig file as ``work/rig.toml``, with ``REALTIME_RIG`` against a real-time
+    simulator (``lockstep`` False); its path."""
     rig_path = work / "rig.toml"
     text = default_rig_path().read_text()
     if not lockstep:
@@ -685,6 +683,15 @@ def run_cases(work: Path, names: list[str] | None = None, bundle: Path | None = 
             text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {value}", text)
             assert n == 1, key
     rig_path.write_text(text)
+    return rig_path
+
+
+def run_cases(work: Path, names: list[str] | None = None, bundle: Path | None = None,
+              lockstep: bool = True) -> dict[str, Any]:
+    """Run the cases (all, or ``names``) in ``work``; the JSON document. ``lockstep`` False:
+    against a real-time ``tdcr sim`` (the calibration is still made in lockstep: the rig
+    starts in the same state either way)."""
+    rig_path = bench_rig(work, lockstep)
     rig = load_rig(rig_path)
     t0 = time.monotonic()
     if bundle is None:

@@ -28,7 +28,6 @@ import bisect
 import json
 import math
 import os
-import re
 import socket
 import subprocess
 import sys
@@ -41,10 +40,10 @@ from typing import Any
 import numpy as np
 from pyigtl.messages import MessageBase, TransformMessage
 
-from benchmarks.faults import REALTIME_RIG, calibrate
+from benchmarks.faults import bench_rig, calibrate
 from benchmarks.report import machine_info, parser, print_rows, write_json
 from controller.records.run_log import read_run_log
-from controller.rig_config import default_rig_path, load_rig
+from controller.rig_config import load_rig
 from simulator.sim_process import SimProcess
 from simulator.truth_log import read_truth_log, true_tips_for_run_log
 
@@ -214,13 +213,7 @@ def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool,
              sets: list[str] | None = None) -> dict[str, Any]:
     """Calibrate (unless ``bundle``), stream for ``stream_s``; the JSON document. ``sets``:
     ``tdcr run --set`` overrides (``SECTION.KEY=VALUE``)."""
-    rig_path = work / "rig.toml"
-    text = default_rig_path().read_text()
-    if not lockstep:
-        for key, value in REALTIME_RIG.items():
-            text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {value}", text)
-            assert n == 1, key
-    rig_path.write_text(text)
+    rig_path = bench_rig(work, lockstep)
     rig = load_rig(rig_path)
     if bundle is None:
         print("calibrating once (tdcr calibrate on tdcr sim --lockstep) ...", file=sys.stderr,

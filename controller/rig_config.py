@@ -211,6 +211,11 @@ class LearningConfig:
                                 "x s / 2D, mm): a pool on one curve far off the path is better "
                                 "left to FTRL, whose smaller step extrapolates better; with "
                                 "the excitation a far pool spans a band, and is refined")
+    replay_pools: int = _f(1, 0, 100, "an open path or streamed targets: earlier pools "
+                           "trained again with each new one, so that the model keeps what it "
+                           "learned where the path was before (0: the new pool alone, the "
+                           "paper's update); a closed path's pool is its whole loop and is "
+                           "always trained alone")
     pair_lengths: str = _f("command", doc="the cable lengths of a pool pair: command (the "
                            "setpoints sent, the model's outputs through the safety filter, as "
                            "the paper records them: the model learns the drives' lag too) | "

@@ -313,6 +313,8 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             phase = "learner start"
             spec = TrainerSpec.from_rig(
                 rig, model_name=type(model).__name__.lower(),
+                # a closed path's pool is its whole loop: trained alone (learning.replay_pools)
+                replay_pools=0 if traj.closed else rig.learning.replay_pools,
                 path_xy=tuple((float(x), float(y)) for x, y in getattr(traj, "points", ())),
                 zero_mm=tuple(calib.zero_mm) if calib is not None else (0.0,) * 4)
             learner = LearnerHandle(spec, weights.copy(),

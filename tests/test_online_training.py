@@ -111,3 +111,27 @@ def test_bad_pool_and_spec_are_named(spec: TrainerSpec, pretrained) -> None:
         TrainerSpec("ccminn", 200.0, 8.0, -20.0, 20.0, batch_size=0)
     with pytest.raises(ValueError, match="tendon limits"):
         TrainerSpec("ccminn", 200.0, 8.0, 20.0, -20.0)
+
+
+def test_replayed_pools_are_trained_again_with_the_new_one(spec: TrainerSpec, pretrained,
+                                                            ) -> None:
+    """``replay_pools``: an update of an open path's pool trains the last ones too, as one
+    full batch; dropping the replay (reset_accumulator: the plant changed) trains it alone."""
+    import dataclasses
+
+    tr = Trainer(dataclasses.replace(spec, replay_pools=1), pretrained)
+    a_tips, a_len = distorted_cc_pool(100, diameter_mm=80.0)
+    b_tips, b_len = distorted_cc_pool(100, diameter_mm=140.0, phase=0.3)
+    assert tr.update(a_tips, a_len).accepted
+    before = tr.loss(torch.from_numpy(np.vstack([a_tips, b_tips])),
+                     torch.from_numpy(tr.targets(np.vstack([a_len, b_len])).astype(np.float32)))
+    res = tr.update(b_tips, b_len)
+    assert res.loss_before == pytest.approx(before[0], rel=1e-6)  # on both pools
+    # one full batch of both: as many steps as one pool alone takes
+    assert res.steps == spec.epochs_per_update * 100 // spec.batch_size
+    tr.reset_accumulator()  # forgets the replay: the next update is of its pool alone
+    res = tr.update(a_tips, a_len)
+    tr2 = Trainer(spec, tr.weights)
+    assert res.loss_after == pytest.approx(tr2.loss(
+        torch.from_numpy(a_tips), torch.from_numpy(tr2.targets(a_len).astype(np.float32)))[0],
+        rel=1e-6)

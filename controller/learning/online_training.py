@@ -22,6 +22,7 @@ from the kept weights.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -152,6 +153,11 @@ class TrainerSpec:
     #: the desired path (m, 2) x, y mm the model is applied on (the run's trajectory points);
     #: a refined candidate whose outputs there leave the modules' travel is not taken
     path_xy: tuple[tuple[float, float], ...] = ()
+    #: earlier pools trained again with each new one (0: the new pool alone, the paper's
+    #: update); a full-batch update (batch_size >= a pool) then takes them all at once. Not
+    #: taken from the rig by from_rig: ``learning.replay_pools`` is for open paths and
+    #: streams, whose runner passes it (tdcr run)
+    replay_pools: int = 0
     seed: int = 0
     zero_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
@@ -166,6 +172,8 @@ class TrainerSpec:
             raise ValueError(f"refine_below_mm = {self.refine_below_mm} must be >= 0")
         if self.batch_size < 1:
             raise ValueError(f"batch_size = {self.batch_size} must be >= 1")
+        if self.replay_pools < 0:
+            raise ValueError(f"replay_pools = {self.replay_pools} must be >= 0")
         if not self.tendon_min_mm < self.tendon_max_mm:
             raise ValueError(f"tendon limits [{self.tendon_min_mm}, {self.tendon_max_mm}] mm "
                              "must satisfy min < max")
@@ -281,6 +289,10 @@ class Trainer:
         self._mom = np.zeros(self._flat.shape[0], dtype=np.float64)  # smoothed gradient
         self._unrefined = np.zeros(self._flat.shape[0], dtype=np.float64)  # FTRL's candidate
         self._path = None  # the desired path's prepared inputs, for the refinement's check
+        # the last replay_pools pools (tips, lengths), trained again with each new one
+        self._replay: collections.deque[tuple[np.ndarray, np.ndarray]] = \
+            collections.deque(maxlen=spec.replay_pools)
+        self._pools_in_update = 1  # pools the current update trains on
         if self._fast is not None:
             if spec.path_xy:
                 self._path = self._fast.inputs(np.asarray(spec.path_xy, dtype=np.float64))
@@ -308,13 +320,20 @@ class Trainer:
         self.spec = dataclasses.replace(self.spec, zero_mm=tuple(float(z) for z in zero_mm))
 
     def reset_accumulator(self) -> None:
-        """Restart FTRL's accumulator (bigger steps again, e.g. after the plant changed)."""
+        """Restart FTRL's accumulator (bigger steps again, e.g. after the plant changed); the
+        replayed pools, of the plant before, are dropped."""
         self.ftrl.reset(self._flat)
+        self._replay.clear()
 
     def _compiled_ok(self, n: int) -> bool:
         """True when the update can run in ``controller.learning.ccminn_fit``'s compiled loop."""
-        return (self._fast is not None and self.spec.batch_size >= n
+        return (self._fast is not None and self._batch_size() >= n
                 and self.spec.ftrl.lr_power == -0.5)
+
+    def _batch_size(self) -> int:
+        """The minibatch of this update: ``batch_size`` per pool it trains on (a full-batch
+        update stays one batch with replayed pools)."""
+        return self.spec.batch_size * self._pools_in_update
 
     def _train(self, x: torch.Tensor, y: torch.Tensor, X: np.ndarray | None,
                k: np.ndarray | None, refine: int = 0) -> tuple[int, int]:
@@ -328,7 +347,7 @@ class Trainer:
         sizes, the FNN) take FTRL's candidate."""
         spec = self.spec
         n = x.shape[0]
-        bs = spec.batch_size
+        bs = self._batch_size()
         total = spec.epochs_per_update * -(-n // bs)
         first_avg = total - round(spec.average_share * total)  # 0-based step index
         mu = spec.momentum
@@ -408,11 +427,19 @@ class Trainer:
         encoders (released tendons' targets per ``spec.released_target``); losses in the result
         are on those targets."""
         t0 = time.perf_counter()
+        if np.shape(tips_mm)[0] != np.shape(lengths_mm)[0] or np.shape(lengths_mm)[1:] != (4,) \
+                or np.shape(tips_mm)[0] == 0:
+            raise ValueError(f"pool needs tips (n, 2) and lengths (n, 4), got "
+                             f"{np.shape(tips_mm)} and {np.shape(lengths_mm)}")
+        if self.spec.replay_pools:  # the earlier pools again, then this one kept for later
+            past = list(self._replay)
+            self._replay.append((np.array(tips_mm[:, :2], dtype=np.float64),
+                                 np.array(lengths_mm, dtype=np.float64)))
+            self._pools_in_update = len(past) + 1
+            if past:
+                tips_mm = np.vstack([p[0] for p in past] + [tips_mm[:, :2]])
+                lengths_mm = np.vstack([p[1] for p in past] + [lengths_mm])
         x = torch.as_tensor(np.ascontiguousarray(tips_mm[:, :2], dtype=np.float32))
-        if x.shape[0] != np.shape(lengths_mm)[0] or np.shape(lengths_mm)[1:] != (4,) \
-                or x.shape[0] == 0:
-            raise ValueError(f"pool needs tips (n, 2) and lengths (n, 4), got {tuple(x.shape)} "
-                             f"and {np.shape(lengths_mm)}")
         y = torch.as_tensor(np.ascontiguousarray(self.targets(lengths_mm), dtype=np.float32))
         loss0, pred0 = self.loss(x, y)
         kept = self._flat.copy()

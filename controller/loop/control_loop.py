@@ -46,7 +46,7 @@ from controller.loop.safety import (
 )
 from controller.loop.target_stream import TargetStream
 from controller.loop.timing import CyclicTimer, GcPause
-from controller.loop.tip_filter import Registration, TipFilter
+from controller.loop.tip_filter import Registration, TipFilter, quat_to_matrix
 from controller.loop.tracker_link import TrackerLink
 from controller.modes import Mode
 from controller.records.run_log import RunLog, TickRecord
@@ -530,7 +530,8 @@ class ControlLoop:
                 self.filter.fuse(h.frame_number, self._p_B, now)
                 if self.publisher is not None:
                     self._p_T[:] = h.position_mm
-                    _rotation_of(h.quaternion, self._R_T)
+                    q = h.quaternion
+                    quat_to_matrix(q[0], q[1], q[2], q[3], self._R_T)
         self._request_frame()
         self.filter.predict(now)
         if not self._pair_commands:
@@ -933,21 +934,6 @@ def _one_tip_call(model) -> Callable[[float, float], list[float]]:
         return model(tip).tolist()[0]
 
     return call
-
-
-def _rotation_of(q, out: np.ndarray) -> None:
-    """The rotation matrix of the unit quaternion ``q`` (q0 qx qy qz) into ``out`` (3, 3),
-    in place."""
-    w, x, y, z = q
-    out[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    out[0, 1] = 2.0 * (x * y - w * z)
-    out[0, 2] = 2.0 * (x * z + w * y)
-    out[1, 0] = 2.0 * (x * y + w * z)
-    out[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    out[1, 2] = 2.0 * (y * z - w * x)
-    out[2, 0] = 2.0 * (x * z - w * y)
-    out[2, 1] = 2.0 * (y * z + w * x)
-    out[2, 2] = 1.0 - 2.0 * (x * x + y * y)
 
 
 def _desired_z(traj: Trajectory, s: float) -> np.ndarray:
