@@ -231,8 +231,12 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
     try:
         drives = Epos4Drives(bus, rig, lockstep=opts.lockstep)
         drives.bring_up()
-        client, handle = connect_from_rig(rig, port=opts.tracker_port)
-        io = _StoppableIO(drives, client, rig, lockstep=opts.lockstep, handle=handle, stop=stop)
+        client, tools = connect_from_rig(rig, port=opts.tracker_port)
+        if tools.reference is not None:
+            log.info("the tip is measured relative to the reference tool on the robot's base "
+                     "(port handle %#04x; tip %#04x): the registration maps its frame",
+                     tools.reference, tools.tip)
+        io = _StoppableIO(drives, client, rig, lockstep=opts.lockstep, tools=tools, stop=stop)
         t0 = io.ticks
         pre = run_preflight(io)
         pre.raise_if_failed()
@@ -300,6 +304,7 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
     summary = {"rig": rig.name, "robot_time_s": robot_s, "phases_s": st.phases,
                "wall_s": time.monotonic() - wall0, "lockstep": opts.lockstep,
                "registration_residual_rms_mm": reg.residual_rms_mm,
+               "registration_frame": calib.frame,
                "marker_axial_mm": reg.marker_offset_mm[2],
                "marker_axial": "given (rig file tracker.marker_offset_mm[2]); not observable",
                "tip_error_per_axial_mm_at_0.62_rad": axial_tip_error(1.0, CIRCLE_BEND_RAD)[0],
@@ -326,7 +331,8 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
                 "pretrain_mape_pct": f"{pre_loss:.5f}"})
         write_report(tmp, rig_name=rig.name, zero=zero, reg=reg,
                      limit_mm=c.registration_max_rms_mm, dataset=ds, training=training,
-                     forward=forward, durations={**st.phases, "total": robot_s})
+                     forward=forward, durations={**st.phases, "total": robot_s},
+                     frame=calib.frame)
         atomic_write_json(tmp / "summary.json", _json_safe(summary))
 
     if stop.is_set():  # during the offline training: still no bundle

@@ -130,7 +130,8 @@ def check_encoders(io: RigIO, move_mm: float = ENCODER_TEST_MM) -> Check:
 
 
 def check_tracker(io: RigIO, seconds: float = TRACKER_TEST_S) -> Check:
-    """The tracker answers and sees the tool, inside its measurement volume."""
+    """The tracker answers and sees the tool (and, when one is configured, the reference tool
+    on the robot's base), inside its measurement volume."""
     if io.tracker is None:
         return Check("tracker", False, "no tracker connected",
                      "the serial cable, tracker.port and tracker.baud")
@@ -147,6 +148,12 @@ def check_tracker(io: RigIO, seconds: float = TRACKER_TEST_S) -> Check:
     visible = [f for f in frames if f.visible]
     out = [f for f in visible if f.out_of_volume]
     frac = len(visible) / len(frames)
+    no_ref = sum(f.reference_missing for f in frames)
+    if (not visible or frac < MIN_VISIBLE_FRACTION) and 2 * no_ref >= len(frames) - len(visible):
+        # the reference tool, more than the tip marker, is what is missing
+        return Check("tracker", False, f"reference tool missing in {no_ref} of {len(frames)} "
+                     "frames (the tip marker seen)", "line of sight to the reference marker on "
+                     "the robot's base, its spheres, its ROM (tracker.reference_rom)")
     if not visible:
         return Check("tracker", False, f"tool missing in all {len(frames)} frames",
                      "line of sight to the tip marker, the marker spheres, the tool ROM "

@@ -100,8 +100,11 @@ def _row(*cells: Any) -> str:
 
 def write_report(bdir: Path, *, rig_name: str, zero: ZeroingResult, reg: Registration,
                  limit_mm: float, dataset: Dataset | None, training: dict[str, Any] | None,
-                 forward: dict[str, Any] | None, durations: dict[str, float]) -> Path:
-    """Write ``figures/*.png`` and ``report.md`` into the bundle directory ``bdir``."""
+                 forward: dict[str, Any] | None, durations: dict[str, float],
+                 frame: str = "tracker") -> Path:
+    """Write ``figures/*.png`` and ``report.md`` into the bundle directory ``bdir``; ``frame``:
+    what the registration maps to the base ("tracker", or "reference": the reference tool's
+    frame)."""
     figs = bdir / "figures"
     figs.mkdir(exist_ok=True)
     lines = [f"# Calibration of rig `{rig_name}`", "",
@@ -115,7 +118,12 @@ def write_report(bdir: Path, *, rig_name: str, zero: ZeroingResult, reg: Registr
         lines.append(_row(i + 1, f"{zero.taut_mm[i]:.4f}", f"{zero.zero_mm[i]:.4f}",
                           f"{zero.slope_ma_per_mm[i]:.1f}", f"{zero.current_at_zero_ma[i]:.1f}"))
     lines += ["", f"Pretension offset: {zero.pretension_mm:g} mm of module travel past each "
-              "taut point.", "", "## Registration (tracker -> base)", ""]
+              "taut point.", "", "## Registration (tracker -> base)" if frame == "tracker"
+              else "## Registration (reference tool -> base)", ""]
+    if frame != "tracker":
+        lines += ["The tip was measured relative to the reference tool fixed to the robot's "
+                  "base (`tracker.reference_rom`): T below is that tool's frame, and a moved "
+                  "camera does not move the robot's frame.", ""]
     from scipy.spatial.transform import Rotation
 
     rv = np.degrees(Rotation.from_matrix(reg.R_tb).as_rotvec())

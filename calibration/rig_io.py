@@ -15,7 +15,11 @@ The drives expect SYNC and the master's heartbeat all the time: between routines
 (``hold``), and run anything slow through ``run_while_holding``.
 
 Units: module positions in mm (+ = tendon pulled in), currents in mA, tracker positions in mm in
-the tracker frame T, quaternions (q0, qx, qy, qz) rotation T <- marker.
+the measurement frame M, quaternions (q0, qx, qy, qz) rotation M <- marker. M is the tracker
+frame T, or, with a reference tool fixed to the robot's base (``[tracker] reference_rom``), the
+reference tool's frame R: the tip marker's pose relative to it
+(``controller.loop.tool_pose``), so every calibration step (pre-flight, registration, latency,
+collection) works on that pose, and the registration maps R, not T, to the base.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
+
+from controller.loop.tool_pose import ToolFrames, ToolRead
 
 __all__ = [
     "DEFAULT_MOVE_SPEED_MM_S",
@@ -58,7 +64,9 @@ class RigIOError(RuntimeError):
 
 @dataclass(frozen=True)
 class TrackerFrameData:
-    """One tracker frame of the tip tool: position (3,) mm in T, quaternion (4,) T <- marker."""
+    """One tracker frame of the tip tool: position (3,) mm in the measurement frame M (T, or
+    the reference tool's R), quaternion (4,) M <- marker; NaN when not ``visible`` (the tip
+    marker, or the reference tool: ``reference_missing``, is missing)."""
 
     frame_number: int
     position_mm: np.ndarray
@@ -67,17 +75,20 @@ class TrackerFrameData:
     out_of_volume: bool
     tick: int  # RigIO tick at which it arrived
     time_s: float  # RigIO.clock_s of that tick
+    reference_missing: bool = False  # the tip was seen, the reference tool was not
 
 
 class RigIO:
     """Drives + tracker for calibration routines (the caller brings both up and owns them).
 
     ``drives``: an ``Epos4Drives`` after ``bring_up()``; ``tracker``: an ``NdiClient`` that is
-    tracking (or None); ``handle``: the tool's port handle (None: the first in each reply).
+    tracking (or None); ``tools``: the tools' port handles (``ToolHandles``, as
+    ``connect_from_rig`` returns them; with a reference tool the frames are the tip relative to
+    it); None: the first tool in each reply, in the tracker frame.
     """
 
     def __init__(self, drives: Any, tracker: Any | None, rig: Any, *, lockstep: bool,
-                 handle: int | None = None, reply_mode: str | None = None,
+                 tools: Any | None = None, reply_mode: str | None = None,
                  min_tick_wall_s: float | None = None,
                  stop_requested: Callable[[], str] | None = None) -> None:
         self.drives = drives
@@ -86,7 +97,7 @@ class RigIO:
         self.tracker = tracker
         self.rig = rig
         self.lockstep = bool(lockstep)
-        self.handle = handle
+        self.tools = ToolFrames(tools)
         self.reply_mode = reply_mode or rig.tracker.reply_mode
         self.rate_hz = float(rig.loop.rate_hz)
         self.cycle_s = 1.0 / self.rate_hz
@@ -167,16 +178,17 @@ class RigIO:
             self.tracker.wait_reply()
         if sample is None:
             return
-        hs = sample.reply.handles
-        h = hs[0] if self.handle is None and hs else sample.reply.handle(self.handle)
-        if h is None or h.frame_number == self._last_frame_number:
+        tf = self.tools
+        seen = tf.read(sample.reply)
+        if seen is ToolRead.NOT_LISTED or tf.frame_number == self._last_frame_number:
             return
-        self._last_frame_number = h.frame_number
-        visible = not h.missing and h.position_mm is not None and h.quaternion is not None
-        pos = np.asarray(h.position_mm, float) if visible else np.full(3, np.nan)
-        quat = np.asarray(h.quaternion, float) if visible else np.full(4, np.nan)
-        frame = TrackerFrameData(int(h.frame_number), pos, quat, visible,
-                                 bool(h.out_of_volume), self.ticks, self.clock_s)
+        self._last_frame_number = tf.frame_number
+        visible = seen is ToolRead.OK
+        pos = tf.position.copy() if visible else np.full(3, np.nan)
+        quat = tf.quaternion.copy() if visible else np.full(4, np.nan)
+        frame = TrackerFrameData(int(tf.frame_number), pos, quat, visible, tf.out_of_volume,
+                                 self.ticks, self.clock_s,
+                                 reference_missing=seen is ToolRead.REFERENCE_MISSING)
         self.last_frame = frame
         self.frames.append(frame)
 

@@ -126,6 +126,12 @@ class TrackerConfig:
                                              "marker offset in the tip frame; z (along the "
                                              "tip axis) is taken as known, x and y are "
                                              "calibrated", length=3)
+    reference_rom: str = _f("", doc="the reference tool fixed to the robot's base: its .rom file "
+                            "(the tip is then measured relative to it, so a moved camera does "
+                            "not move the robot's frame); \"placeholder\": the shipped "
+                            "placeholder reference ROM (the emulated tracker's base reference "
+                            "tool); empty: no reference, the tip is measured in the tracker "
+                            "frame")
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,10 @@ class SafetyConfig:
     tracker_lost_stop_s: float = _f(10.0, 0.1, 3600.0, "held this long without the tracker "
                                     "(marker hidden, serial line gone), the run stops")
     stop_ramp_s: float = _f(2.0, 0.1, 60.0, "ramp time to the straight pose on stop")
+    frame_jump_stop_mm: float = _f(10.0, 0.0, 1000.0, "a confirmed jump of the measured tip "
+                                   "(the tip filter's) larger than this means the frame it is "
+                                   "measured in moved (a bumped camera, or reference marker): "
+                                   "the run stops, the robot must be re-registered (0: never)")
     out_of_travel: str = _f("hold", doc="a model output beyond the modules' travel: hold (the "
                             "last safe setpoint; a run stops when it lasts) | clamp (to the "
                             "tendon limits: the paper's limit protection, for experiments "
@@ -363,6 +373,16 @@ class TrackerSimParams:
     marker_offset_mm: tuple[float, ...] = _f((0.8, -0.5, 11.2), -200.0, 200.0,
                                              "hidden: true marker offset in the tip frame",
                                              length=3)
+    reference_in_base_mm: tuple[float, ...] = _f((-90.0, 70.0, -40.0), -2000.0, 2000.0,
+                                                 "hidden: origin of the reference tool fixed "
+                                                 "to the robot's base, in the base frame "
+                                                 "(tracked when its ROM is loaded)", length=3)
+    reference_in_base_rotvec: tuple[float, ...] = _f((0.0, 0.0, 0.4), -math.pi, math.pi,
+                                                     "hidden: rotation base<-reference tool "
+                                                     "(rot. vector)", length=3)
+    reference_size_mm: float = _f(100.0, 10.0, 1000.0, "the reference tool's marker spread: "
+                                  "its rotation noise is the position noise over this lever "
+                                  "(the tip marker's: 50 mm)")
     seed: int = _f(1, 0, 2**31 - 1, "noise seed")
 
 

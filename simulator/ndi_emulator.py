@@ -7,6 +7,14 @@ back to VER), PHSR, PHRQ, PHF, PVWR, PINIT, PENA, PDIS, TSTART, TSTOP, BX and TX
 0x0001 and 0x0800). Tracking data comes from a :class:`FrameSource`: the plant's tracker model in
 ``tdcr sim``, or the built-in :class:`CircleSource` (a marker on a circle at 60 Hz).
 
+Tools: the emulator does not parse ROMs. A port whose ROM begins with the placeholder reference
+ROM's name (``firmware_bridge.ndi.tools.REFERENCE_ROM_NAME``, ``roms/tdcr_base_reference.rom``)
+reports the source's reference tool (``TrackerFrame.reference``: the tool fixed to the robot's
+base; missing when the source has none); every other loaded port reports the tip marker. Each
+port is answered by its handle, in handle order, whatever order the ROMs were loaded in;
+``TrackerState.handle_order = "descending"`` hands out handles from the top (a tracker whose
+replies list the tools in another order than they were loaded, for tests).
+
 Run it alone with ``python -m simulator.ndi_emulator``; it prints ``PTY /dev/pts/N`` once it
 answers, and serves until SIGTERM or SIGINT.
 
@@ -77,6 +85,7 @@ from firmware_bridge.ndi.protocol import (
     parse_pvwr_args,
     parse_reply_option,
 )
+from firmware_bridge.ndi.tools import REFERENCE_ROM_NAME
 from simulator.child_process import ChildService
 from simulator.tracker_model import TrackerFrame
 
@@ -120,6 +129,8 @@ class CircleSource:
     hide_s: float = 0.0
     oov_period_s: float = 0.0
     oov_s: float = 0.0
+    #: the reference tool's fixed position in T (identity rotation, always seen); None: none
+    reference_mm: tuple[float, float, float] | None = (120.0, -80.0, -1000.0)
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.period_s <= 0:
@@ -146,11 +157,14 @@ class CircleSource:
                         c[1] + self.radius_mm * math.sin(phase), c[2]])
         yaw = phase / 2.0  # tool turns about z with the motion: q = (cos(phase/2), 0, 0, sin)
         quat = np.array([math.cos(yaw), 0.0, 0.0, math.sin(yaw)])
+        ref = None if self.reference_mm is None else TrackerFrame(
+            k, t, t + self.latency_s, True, False, np.array(self.reference_mm, dtype=float),
+            np.array([1.0, 0.0, 0.0, 0.0]), self.error_mm)
         return TrackerFrame(
             frame_number=k, t_s=t, available_s=t + self.latency_s,
             visible=not self._in_window(t, self.hide_period_s, self.hide_s),
             out_of_volume=self._in_window(t, self.oov_period_s, self.oov_s),
-            position_mm=pos, quaternion=quat, error_mm=self.error_mm)
+            position_mm=pos, quaternion=quat, error_mm=self.error_mm, reference=ref)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -169,6 +183,11 @@ class _Port:
     @property
     def occupied(self) -> bool:
         return any(self.rom)
+
+    @property
+    def reference(self) -> bool:
+        """The ROM written is the placeholder reference tool's: report the base reference."""
+        return self.rom.startswith(REFERENCE_ROM_NAME)
 
     @property
     def status(self) -> int:
@@ -194,6 +213,9 @@ class TrackerState:
         #: a wired port on the first handle, enabled since power-up, reported before the tool a
         #: client loads (whose handle comes after it)
         self.second_tool_mm = second_tool_mm
+        #: PHRQ hands out the lowest free handle ("ascending", as a Polaris does) or the
+        #: highest ("descending": replies then list the tools in the other order)
+        self.handle_order = "ascending"
         self.baud = 9600
         self.resets = 0
         self.reset()
@@ -307,9 +329,14 @@ class TrackerState:
             return encode_error_reply(0x07)
         if len(self.ports) >= MAX_HANDLES:
             return encode_error_reply(0x2D)
-        handle = FIRST_HANDLE
-        while handle in self.ports:
-            handle += 1
+        if self.handle_order == "descending":
+            handle = FIRST_HANDLE + MAX_HANDLES - 1
+            while handle in self.ports:
+                handle -= 1
+        else:
+            handle = FIRST_HANDLE
+            while handle in self.ports:
+                handle += 1
         self.ports[handle] = _Port(handle)
         return encode_text_reply(f"{handle:02X}")
 
@@ -418,17 +445,21 @@ class TrackerState:
                 handles.append(HandleState(port.handle, HandleStatus.MISSING,
                                            port_status=status_bits))
                 continue
-            if frame.out_of_volume:
+            # the reference tool's port reports the tool fixed to the base, the others the tip
+            tool = frame.reference if port.reference else frame
+            if tool is not None and tool.out_of_volume:
                 status_bits |= PORT_OUT_OF_VOLUME
-            report = frame.visible and (not frame.out_of_volume or option & OPT_ALL_HANDLES)
+            report = tool is not None and tool.visible and (not tool.out_of_volume
+                                                            or option & OPT_ALL_HANDLES)
             if not report:
                 handles.append(HandleState(port.handle, HandleStatus.MISSING,
                                            port_status=status_bits,
                                            frame_number=int(frame.frame_number)))
                 continue
-            q = [float(v) for v in frame.quaternion]
-            p = [float(v) for v in frame.position_mm]
-            err = float(frame.error_mm)
+            assert tool is not None
+            q = [float(v) for v in tool.quaternion]
+            p = [float(v) for v in tool.position_mm]
+            err = float(tool.error_mm)
             if self.second_tool_mm is not None and port.handle == FIRST_HANDLE:
                 q, p = [1.0, 0.0, 0.0, 0.0], [float(v) for v in self.second_tool_mm]
             if not all(math.isfinite(v) for v in (*q, *p, err)):  # no pose: report it missing

@@ -57,6 +57,7 @@ class _LockedFrames:
     """The tracker model as the NDI emulator's frame source, read under the rig's lock.
 
     ``hide_until_s``: until this simulated time the marker is reported missing (occluded);
+    ``hide_ref_until_s``: the same for the reference tool on the robot's base;
     ``outliers_until_s``: until then every frame is displaced by ``outlier_mm`` in a direction
     of its own (a burst of reflections: the frame number seeds it, so lockstep runs repeat).
     """
@@ -65,6 +66,7 @@ class _LockedFrames:
         self._sim = sim
         self._lock = lock
         self.hide_until_s = -1.0
+        self.hide_ref_until_s = -1.0
         self.outliers_until_s = -1.0
         self.outlier_mm = 0.0
 
@@ -79,6 +81,11 @@ class _LockedFrames:
             u = np.random.default_rng(int(frame.frame_number)).normal(size=3)
             frame = dataclasses.replace(
                 frame, position_mm=frame.position_mm + self.outlier_mm * u / np.linalg.norm(u))
+        ref = frame.reference if frame is not None else None
+        if ref is not None and ref.t_s < self.hide_ref_until_s:
+            frame = dataclasses.replace(frame, reference=dataclasses.replace(
+                ref, visible=False, position_mm=np.full(3, np.nan),
+                quaternion=np.full(4, np.nan), error_mm=math.nan))
         return frame
 
 
@@ -96,8 +103,12 @@ class FaultInjector:
     so the drives' heartbeat consumers notice), ``reboot NODE`` (drive NODE resets: boot-up
     message, pre-operational, its PDO mapping back to the defaults), ``jam NODE`` (module NODE
     stops following its target, as a blocked spindle: the drive's following-error check
-    trips), ``stall MS`` (the whole rig freezes for MS ms: no frame, no SYNC answered) and
-    ``status`` (each drive's CiA 402 state and NMT state, ``OK status 1:STATE/NMT ...``).
+    trips), ``stall MS`` (the whole rig freezes for MS ms: no frame, no SYNC answered),
+    ``status`` (each drive's CiA 402 state and NMT state, ``OK status 1:STATE/NMT ...``),
+    ``hide-ref SECONDS`` (the reference tool on the robot's base occluded) and
+    ``camera DX DY DZ RZ_DEG`` (the camera moves by DX, DY, DZ mm along its own axes and turns
+    by RZ_DEG degrees about its viewing axis: every tool's pose in the tracker frame changes,
+    the robot does not move; ``TrackerModel.move_camera``).
     Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on stdout.
     """
 
@@ -162,6 +173,16 @@ class FaultInjector:
                     raise ValueError("SECONDS and MM must be > 0")
                 self.frames.outlier_mm = mm
                 self.frames.outliers_until_s = self.sim.t_s + seconds
+            elif cmd == "hide-ref":
+                self.frames.hide_ref_until_s = self.sim.t_s + float(words[1])
+            elif cmd == "camera":
+                if len(words) != 5:
+                    raise ValueError("camera DX DY DZ RZ_DEG: three mm and one degree")
+                move = [float(w) for w in words[1:]]
+                if not all(math.isfinite(v) for v in move):
+                    raise ValueError("the move must be finite")
+                with self.group.lock:  # between two plant steps, as the frames are sampled
+                    self.sim.tracker.move_camera(move[:3], move[3])
             else:
                 raise ValueError(f"unknown command {cmd!r}")
         except (IndexError, ValueError, KeyError) as exc:
@@ -422,10 +443,11 @@ class SimProcess(ChildService):
 
 @contextlib.contextmanager
 def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Iterator[tuple]:
-    """(drives, tracker client, tool handle) on the running simulator ``sp``, the client side
-    over the real transports: the drives brought up and enabled, the tracker connected. On exit
-    the tracker is closed and the bus shut down; ``shutdown``: the drives are quick-stopped and
-    disabled first (otherwise the caller does it when it wants a clean stop)."""
+    """(drives, tracker client, the tools' port handles: a ``ToolHandles``) on the running
+    simulator ``sp``, the client side over the real transports: the drives brought up and
+    enabled, the tracker connected. On exit the tracker is closed and the bus shut down;
+    ``shutdown``: the drives are quick-stopped and disabled first (otherwise the caller does it
+    when it wants a clean stop)."""
     from firmware_bridge.epos4 import Epos4Drives
     from firmware_bridge.ndi.client import connect_from_rig
     from firmware_bridge.transport import open_bus_from_url, shutdown_bus
@@ -436,8 +458,8 @@ def rig_on_sim(sp: SimProcess, rig: RigConfig, *, shutdown: bool = False) -> Ite
     try:
         drives = Epos4Drives(bus, rig, lockstep=sp.lockstep)
         drives.bring_up()
-        client, handle = connect_from_rig(rig, port=sp.pty)
-        yield drives, client, handle
+        client, tools = connect_from_rig(rig, port=sp.pty)
+        yield drives, client, tools
     finally:
         if shutdown and drives is not None:
             drives.shutdown()

@@ -32,6 +32,18 @@ return frames already available). Each frame (parameters of ``[plant.tracker]``)
 * out_of_volume: the marker is beyond ``volume_radius_mm`` of the tracker origin (the pose is
   still reported, as the Polaris does with its partly-out-of-volume flag).
 
+Each frame also carries (``TrackerFrame.reference``) the frame of a **reference tool** fixed to
+the robot's base (``reference_in_base_mm`` / ``_rotvec``, hidden): the tracker reports it when
+its ROM is loaded (``simulator.ndi_emulator``). Its errors are the tip marker's kind, drawn from
+a random stream of its own (so the tip's frames are the same with or without it): white noise,
+its own drifting bias, rotation noise of sigma / ``reference_size_mm`` per axis, the fit error;
+no outliers or dropouts (it is occluded only by a command, ``tdcr sim``'s ``hide-ref``, or
+when it faces away).
+
+The camera can be moved (:meth:`TrackerModel.move_camera`, ``tdcr sim``'s ``camera`` command):
+the tracker frame T moves with it, so every tool's pose in T changes from the next frame
+sampled on; the robot and the truth in B do not.
+
 The random stream draws the same numbers for every frame whatever its outcome (GAUSS_PER_FRAME
 normals and UNIFORM_PER_FRAME uniforms into buffers kept by the model), so a seed fixes the
 noise, bias, outliers, jitter and occlusion chain of frame k; only the facing-away test depends
@@ -100,7 +112,9 @@ class TrackerFrame:
     """One tracker frame of the tip marker (arrays read-only).
 
     ``position_mm`` (3,): marker origin in the tracker frame. ``quaternion`` (4,): (q0, qx, qy,
-    qz), rotation tracker<-marker, q0 >= 0. Both NaN when not visible.
+    qz), rotation tracker<-marker, q0 >= 0. Both NaN when not visible. ``reference``: the same
+    frame of the reference tool on the robot's base (its own ``visible``, pose and error), or
+    None where there is none.
     """
 
     frame_number: int
@@ -111,6 +125,13 @@ class TrackerFrame:
     position_mm: np.ndarray
     quaternion: np.ndarray
     error_mm: float
+    reference: TrackerFrame | None = None
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``deg`` degrees about z."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _quat_from_matrix(m: np.ndarray) -> tuple[float, float, float, float]:
@@ -152,6 +173,14 @@ class TrackerModel:
             np.asarray(params.base_in_tracker_rotvec, float)).as_matrix()
         self._t_TB = np.asarray(params.base_in_tracker_mm, float)
         self._offset = np.asarray(params.marker_offset_mm, float)
+        # the reference tool on the base: R_BR, t_BR (hidden), its own random stream
+        self._R_BR = Rotation.from_rotvec(
+            np.asarray(params.reference_in_base_rotvec, float)).as_matrix()
+        self._t_BR = np.asarray(params.reference_in_base_mm, float)
+        self._ref_rng = np.random.default_rng([int(params.seed), 0x52454600])
+        self._ref_gauss = np.empty(10)  # position 3, rotation 3, fit 1, bias steps 3
+        self._ref_bias = [float(v) * params.bias_mm for v in self._ref_rng.standard_normal(3)]
+        self.camera_moves = 0
         lat, ax = float(params.noise_mm), float(params.noise_axial_mm)
         self._sigma = math.sqrt((2.0 * lat * lat + ax * ax) / 3.0)  # per-axis RMS
         # bias: OU per frame, b <- a b + sqrt(1 - a^2) bias_mm n; stationary at the start
@@ -182,6 +211,25 @@ class TrackerModel:
     def T_tracker_base(self) -> tuple[np.ndarray, np.ndarray]:
         """Hidden truth (R (3, 3), t (3,) mm): p_tracker = R p_base + t."""
         return self._R_TB_m.copy(), self._t_TB.copy()
+
+    def reference_in_tracker(self) -> tuple[np.ndarray, np.ndarray]:
+        """Hidden truth: the reference tool's pose in T, (R (3, 3) T <- reference, t (3,) mm)."""
+        return self._R_TB_m @ self._R_BR, self._R_TB_m @ self._t_BR + self._t_TB
+
+    def move_camera(self, d_mm: tuple[float, float, float] | np.ndarray, rz_deg: float) -> None:
+        """The camera moves by ``d_mm`` (3,) mm along the axes of its frame T as it was, and
+        turns by ``rz_deg`` degrees about its own z axis (the viewing axis) at its new place:
+        a point fixed in the room, at p in the old T, is then at Rz(-rz) (p - d) in the new T.
+        Every frame sampled from now on sees the tools through the new T; the robot does not
+        move. Moves add up."""
+        d = np.asarray(d_mm, dtype=float).reshape(-1)
+        if d.shape != (3,) or not (np.all(np.isfinite(d)) and math.isfinite(rz_deg)):
+            raise TrackerModelError(f"camera move ({d_mm!r}, {rz_deg!r}): needs 3 finite mm "
+                                    "and a finite angle")
+        R = _rot_z(-float(rz_deg))
+        self._R_TB_m = R @ self._R_TB_m
+        self._t_TB = R @ (self._t_TB - d)
+        self.camera_moves += 1
 
     def marker_in_base(self, tip_pos: np.ndarray, tip_R: np.ndarray) -> np.ndarray:
         """(3,) marker origin in the base frame (mm) for tip position (3,) and rotation (3, 3)."""
@@ -306,14 +354,49 @@ class TrackerModel:
             position_mm=position,
             quaternion=quat,
             error_mm=error,
+            reference=self._sample_reference(self._frame0 + k, t_k, available),
         )
         self._ring[self._count % self._ring_n] = frame
         self._count += 1
 
+    def _sample_reference(self, number: int, t_k: float, available: float) -> TrackerFrame:
+        """The reference tool's frame sampled with the tip's (its own random stream)."""
+        par = self.params
+        g = self._ref_gauss
+        self._ref_rng.standard_normal(out=g)
+        b, a, bb = self._ref_bias, self._bias_a, self._bias_b
+        b[0] = a * b[0] + bb * float(g[7])
+        b[1] = a * b[1] + bb * float(g[8])
+        b[2] = a * b[2] + bb * float(g[9])
+        R_TR = self._R_TB_m @ self._R_BR
+        p_true = self._R_TB_m @ self._t_BR + self._t_TB
+        d = math.sqrt(float(p_true @ p_true))
+        cos_face = 1.0 if d == 0.0 else -float(R_TR[:, 2] @ p_true) / d
+        out_of_volume = bool(d > par.volume_radius_mm)
+        if cos_face < self._cos_facing:
+            nan3, nan4 = np.full(3, np.nan), np.full(4, np.nan)
+            nan3.setflags(write=False)
+            nan4.setflags(write=False)
+            return TrackerFrame(number, t_k, available, False, out_of_volume, nan3, nan4,
+                                math.nan)
+        lat, ax = par.noise_mm, par.noise_axial_mm
+        position = p_true + np.array((lat * float(g[0]) + b[0], lat * float(g[1]) + b[1],
+                                      ax * float(g[2]) + b[2]))
+        quat = self._noisy_rotation(R_TR, self._sigma / par.reference_size_mm, g)
+        fit = max(0.0, self._sigma * FIT_ERROR_PER_NOISE * (1.0 + 0.1 * float(g[6])))
+        position.setflags(write=False)
+        quat.setflags(write=False)
+        return TrackerFrame(number, t_k, available, True, out_of_volume, position, quat, fit)
+
     def _noisy_quat(self, tip_R: np.ndarray, rot_sigma: float) -> np.ndarray:
         """Quaternion (w >= 0) of R_noise R_TB tip_R, R_noise from the frame's rotation draws."""
-        g = self._gauss
-        w2, x2, y2, z2 = _quat_from_matrix(self._R_TB_m @ tip_R)
+        return self._noisy_rotation(self._R_TB_m @ tip_R, rot_sigma, self._gauss)
+
+    @staticmethod
+    def _noisy_rotation(R_true: np.ndarray, rot_sigma: float, g: np.ndarray) -> np.ndarray:
+        """Quaternion (w >= 0) of R_noise R_true, R_noise from the draws g[3:6] (per axis
+        angle RMS ``rot_sigma`` rad)."""
+        w2, x2, y2, z2 = _quat_from_matrix(R_true)
         vx, vy, vz = rot_sigma * float(g[3]), rot_sigma * float(g[4]), rot_sigma * float(g[5])
         ang = math.sqrt(vx * vx + vy * vy + vz * vz)
         if ang > 0.0:

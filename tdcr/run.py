@@ -46,7 +46,7 @@ from calibration.bundle import BundleError, load_bundle
 from calibration.calibrate import zero_and_register
 from calibration.latency import with_measured_latency
 from calibration.preflight import run_preflight
-from calibration.result import CalibrationError, CalibrationResult
+from calibration.result import CalibrationError, CalibrationResult, rig_frame
 from calibration.rig_io import RigIO, StopRequested
 from calibration.train import pretrain_de_novo
 from controller.learning.learner import LearnerHandle, LearnerOptions
@@ -299,6 +299,9 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
             if weights_path is None:
                 weights_path = bundle.weights_path
             log.info("bundle %s", bundle.path)
+        if calib is not None:  # its registration maps the frame this rig measures the tip in
+            calib.check_frame(rig, f"the calibration of bundle {opts.bundle}" if opts.bundle
+                              else f"the calibration {opts.calibration}")
         if opts.igtl is not None:  # before any motion: a port in use is refused here
             igtl = _start_igtl(opts)
             traj = TargetStream.from_rig(rig, igtl)
@@ -335,11 +338,11 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
         drives.bring_up()
         requests.check()
         phase = "tracker start"
-        client, handle = connect_from_rig(rig, port=opts.tracker_port)
+        client, tools = connect_from_rig(rig, port=opts.tracker_port)
         requests.check()
         if calib is None:
             phase = "calibration"
-            io = RigIO(drives, client, rig, lockstep=opts.lockstep, handle=handle,
+            io = RigIO(drives, client, rig, lockstep=opts.lockstep, tools=tools,
                        stop_requested=requests.why)
             run_preflight(io).raise_if_failed()
             zero, reg = zero_and_register(io, rig)
@@ -359,7 +362,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
                            learner=learner, learning=opts.learning, lockstep=opts.lockstep,
                            run_log=run_log,
                            stop_after_application_loops=opts.stop_after_application_loops,
-                           corrector=corrector, tool_handle=handle, supervisor=supervisor,
+                           corrector=corrector, tools=tools, supervisor=supervisor,
                            tracker_link=TrackerLink(
                                lambda: connect_from_rig(rig, port=opts.tracker_port)),
                            publisher=igtl)
@@ -401,6 +404,8 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
     summary["length_mm"] = rig.robot.length_mm
     summary["tracker_latency_s"] = run_rig.tracker.latency_s
     summary["tracker_latency"] = latency_note
+    # what the tip was measured in: the tracker frame, or the reference tool's on the base
+    summary["tracker_frame"] = rig_frame(rig)
     summary["can_log"] = can_log.stats() if can_log is not None else None
     summary["learner"] = ({**supervisor.summary(), "counts": learner_counts}
                           if supervisor is not None else None)

@@ -95,8 +95,8 @@ def run_on_sim(rig_path: str | Path, lockstep: bool = True) -> dict[str, Any]:
 
     rig = load_rig(rig_path)
     with SimProcess(*(["--lockstep"] if lockstep else []), "--rig", str(rig_path)) as sp, \
-            rig_on_sim(sp, rig, shutdown=True) as (drives, client, handle):
-        io = RigIO(drives, client, rig, lockstep=lockstep, handle=handle)
+            rig_on_sim(sp, rig, shutdown=True) as (drives, client, tools):
+        io = RigIO(drives, client, rig, lockstep=lockstep, tools=tools)
         wall0 = time.monotonic()
         pre = run_preflight(io)
         pre.raise_if_failed()

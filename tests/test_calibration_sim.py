@@ -49,8 +49,8 @@ def _rig_file(tmp: Path, extra: dict[str, str] | None = None) -> Path:
 def _rig_io(path: Path):
     rig = load_rig(path)
     with SimProcess("--lockstep", "--rig", str(path)) as sp, \
-            rig_on_sim(sp, rig, shutdown=True) as (drives, client, handle):
-        yield rig, RigIO(drives, client, rig, lockstep=True, handle=handle)
+            rig_on_sim(sp, rig, shutdown=True) as (drives, client, tools):
+        yield rig, RigIO(drives, client, rig, lockstep=True, tools=tools)
 
 
 @pytest.fixture(scope="module")

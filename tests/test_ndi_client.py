@@ -178,10 +178,11 @@ def test_rom_size_is_checked_before_upload(emulator):
 
 
 def test_connect_from_rig_uses_the_rig_file(emulator, rig):
-    client, handle = connect_from_rig(rig, port=emulator.path)
+    client, tools = connect_from_rig(rig, port=emulator.path)
     try:
         assert client.baud == rig.tracker.baud
-        assert client.read_frame("BX").reply.handle(handle) is not None
+        assert tools.reference is None and tools.frame == "tracker"
+        assert client.read_frame("BX").reply.handle(tools.tip) is not None
         client.stop_tracking()
     finally:
         client.close()

@@ -63,7 +63,7 @@ def _truth(model: TrackerModel) -> np.ndarray:
 def test_fields_exactly() -> None:
     names = [f.name for f in dataclasses.fields(TrackerFrame)]
     assert names == ["frame_number", "t_s", "available_s", "visible", "out_of_volume",
-                     "position_mm", "quaternion", "error_mm"]
+                     "position_mm", "quaternion", "error_mm", "reference"]
 
 
 def test_noise_rms_per_axis_larger_along_the_viewing_axis() -> None:

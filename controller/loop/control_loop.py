@@ -46,12 +46,14 @@ from controller.loop.safety import (
 )
 from controller.loop.target_stream import TargetStream
 from controller.loop.timing import CyclicTimer, GcPause
-from controller.loop.tip_filter import Registration, TipFilter
+from controller.loop.tip_filter import FuseResult, Registration, TipFilter
+from controller.loop.tool_pose import ToolFrames, ToolRead
 from controller.loop.tracker_link import TrackerLink
 from controller.modes import Mode
 from controller.records.run_log import RunLog, TickRecord
 from controller.rig_config import RigConfig
 from controller.trajectories import Trajectory
+from firmware_bridge.ndi.tools import ToolHandles
 
 if TYPE_CHECKING:  # the corrector pulls in the forward models; the loop only calls it
     from collections.abc import Callable
@@ -134,8 +136,11 @@ class ControlLoop:
     :class:`firmware_bridge.ndi.client.NdiClient`, tracking. ``model``: the scripted inverse
     model, tip (1, 2) mm -> cable lengths (1, 4) mm, whose parameters view ``weights`` (its
     float32 flat buffer as numpy). ``zero_mm``: module positions of the straight pose;
-    ``registration``: tracker -> base. ``learner``: a started ``LearnerHandle`` or None.
-    ``corrector``: closed-loop mode, a :class:`FeedbackCorrector` (None: pure feed-forward).
+    ``registration``: the frame the tip is measured in (the tracker's, or the reference
+    tool's when ``tools`` has one) -> base. ``tools``: the tools' port handles (the tip's and
+    the reference's; None: the first tool of each reply, no reference). ``learner``: a started
+    ``LearnerHandle`` or None. ``corrector``: closed-loop mode, a :class:`FeedbackCorrector`
+    (None: pure feed-forward).
     """
 
     def __init__(self, rig: RigConfig, drives, tracker, model: torch.jit.ScriptModule,
@@ -144,7 +149,7 @@ class ControlLoop:
                  lockstep: bool = False, run_log: RunLog | None = None,
                  stop_after_application_loops: int = 0,
                  corrector: FeedbackCorrector | None = None,
-                 tool_handle: int | None = None, supervisor=None,
+                 tools: ToolHandles | None = None, supervisor=None,
                  tracker_link: TrackerLink | None = None, publisher=None) -> None:
         if loops < 1:
             raise ValueError(f"loops = {loops}: must be >= 1")
@@ -154,9 +159,12 @@ class ControlLoop:
         self.rig = rig
         self.drives = drives
         self.tracker = tracker
-        # the tip tool's port handle (from loading its ROM): the frame of that tool, whatever
-        # else is in view; None takes the first tool of each reply (one tool in view)
-        self.tool_handle = tool_handle
+        # the tools' port handles (from loading their ROMs): the frames of those tools,
+        # whatever else is in view, the tip relative to the reference tool when there is one;
+        # None takes the first tool of each reply (one tool in view)
+        self.tools = ToolFrames(tools)
+        # a confirmed jump of the measured tip beyond this: its frame moved (safety)
+        self._jump_stop_mm = float(rig.safety.frame_jump_stop_mm)
         # a tracker line that fails is re-opened by the link, off the cycle thread
         self.link = tracker_link if tracker_link is not None else TrackerLink(None)
         self._tracker_up = True
@@ -514,27 +522,34 @@ class ControlLoop:
         if d.safe_state:
             return drive_stop(d)
         sample = self._poll_tracker()
+        moved = None
         if sample is not None:
-            hs = sample.reply.handles
-            h = (hs[0] if hs else None) if self.tool_handle is None \
-                else sample.reply.handle(self.tool_handle)
+            tf = self.tools
+            seen = tf.read(sample.reply)
             # (a reply that does not list the tool has no frame of it to date: nothing fused,
-            # and the filter goes stale as when the marker is hidden)
-            if h is None or h.missing or not math.isfinite(h.position_mm[0]):
+            # and the filter goes stale as when the marker is hidden; a frame whose reference
+            # tool is missing is a missing frame, as one whose tip marker is)
+            if seen is not ToolRead.OK:
                 self._p_B.fill(math.nan)  # the run log's measured columns say it is missing
                 self._p_T.fill(math.nan)
-                if h is not None:
-                    self.filter.fuse(h.frame_number, None, now)
+                if seen is not ToolRead.NOT_LISTED:
+                    self.filter.fuse(tf.frame_number, None, now)
             else:
-                self.registration.tracker_to_base(h.position_mm, h.quaternion, out=self._p_B)
-                self.filter.fuse(h.frame_number, self._p_B, now)
+                self.registration.tracker_to_base(tf.position, tf.quaternion, out=self._p_B)
+                jumps = self.filter.jumps
+                if self.filter.fuse(tf.frame_number, self._p_B, now) is \
+                        FuseResult.INITIALISED and self.filter.jumps != jumps:
+                    moved = self._frame_moved()
                 if self.publisher is not None:
+                    h = tf.tip
                     self._p_T[:] = h.position_mm
                     _rotation_of(h.quaternion, self._R_T)
         self._request_frame()
         self.filter.predict(now)
         if not self._pair_commands:
             self.pool.push_positions(now, d.position_mm)
+        if moved is not None:
+            return moved
         lost = self.filter.lost
         if quiet:
             return None
@@ -552,6 +567,30 @@ class ControlLoop:
                            f"{now - self._tracker_lost_since:.1f} s{line}")
         return None
 
+    def _frame_moved(self) -> Stop | None:
+        """After a confirmed jump of the measured tip: a stop when it is larger than
+        ``safety.frame_jump_stop_mm`` (the tip cannot do that: the frame it is measured in
+        moved, and the registration no longer holds), else None."""
+        jump = self.filter.last_jump_mm
+        limit = self._jump_stop_mm
+        if not (limit > 0.0 and jump > limit):
+            return None
+        if self.tools.frame == "reference":
+            what = ("the reference tool moved on the robot's base (or the tip marker on the "
+                    "tip)")
+            fix = "fix it and re-register the robot (tdcr calibrate)"
+        else:
+            what = ("the tracker frame moved (a bumped or moved camera, or the tip marker "
+                    "moved on the tip)")
+            fix = ("re-register the robot (tdcr calibrate); a reference tool fixed to the "
+                   "base ([tracker] reference_rom) keeps the robot's frame when the camera "
+                   "moves")
+        log.error("the measured tip jumped %.1f mm: %s", jump, what)
+        return Stop.of(StopReason.TRACKER_FRAME_MOVED,
+                       f"the measured tip jumped {jump:.1f} mm between two tracker frames "
+                       f"(over safety.frame_jump_stop_mm = {limit:g}): {what}; the "
+                       f"registration is stale: {fix}")
+
     def _poll_tracker(self):
         """The tracker's newest sample, or None; a failed line is handed to the link (which
         re-opens it off this thread) and its re-opened client taken up here when it is up."""
@@ -559,7 +598,8 @@ class ControlLoop:
             new = self.link.take()
             if new is None:
                 return None
-            self.tracker, self.tool_handle = new
+            self.tracker, handles = new
+            self.tools.tools = handles
             self._tracker_up = True
             log.warning("tracker line back: tracking again")
         try:
@@ -857,7 +897,8 @@ class ControlLoop:
             filter_counts={"accepted": self.filter.accepted, "gated": self.filter.gated,
                            "stale": self.filter.stale, "missing": self.filter.missing,
                            "reinitialised": self.filter.reinitialised,
-                           "jumps": self.filter.jumps},
+                           "jumps": self.filter.jumps,
+                           "max_jump_mm": round(self.filter.max_jump_mm, 3)},
             tracker_counts=self._tracker_counts(),
             feedback_counts=dict(self.corrector.counts) if self.corrector is not None else {},
             learning_counts={"holds": self._holds,
@@ -874,6 +915,7 @@ class ControlLoop:
             counts[key] = counts.get(key, 0) + value
         counts["line_lost"] = self.link.losses
         counts["reopened"] = self.link.reconnects
+        counts["reference_missing"] = self.tools.reference_missing
         return counts
 
     def _ramp_to_straight(self) -> None:

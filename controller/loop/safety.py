@@ -90,6 +90,9 @@ class StopReason(Enum):
     BUS_ERROR = "CAN bus error"
     TRACKER_LOST = "tracker lost"
     TRACKER_GONE = "tracker lost too long"
+    #: a confirmed jump of the measured tip over safety.frame_jump_stop_mm: the frame it is
+    #: measured in moved (a bumped camera), the registration is stale: re-register
+    TRACKER_FRAME_MOVED = "tracker frame moved"
     NON_FINITE_OUTPUT = "non-finite model output"
     OUT_OF_RANGE_OUTPUT = "model output out of range"
     DESIRED_OUTSIDE = "desired tip outside the workspace"
@@ -113,6 +116,7 @@ STOP_ACTIONS: dict[StopReason, StopAction] = {
     StopReason.BUS_ERROR: StopAction.STOP,
     StopReason.TRACKER_LOST: StopAction.HOLD,
     StopReason.TRACKER_GONE: StopAction.RAMP,
+    StopReason.TRACKER_FRAME_MOVED: StopAction.RAMP,
     StopReason.NON_FINITE_OUTPUT: StopAction.RAMP,
     StopReason.OUT_OF_RANGE_OUTPUT: StopAction.RAMP,
     StopReason.DESIRED_OUTSIDE: StopAction.RAMP,

@@ -34,7 +34,10 @@ or two and a constant-velocity prediction runs on along the old side):
   row each lie within ``max_tip_speed_mm_s`` * dt + gate * sqrt(2) * sigma of the one before,
   they are a jump of the tip, not outliers: the filter restarts at the newest with the last
   step's velocity (not zero) and the covariance of a two-point difference (counted in
-  ``jumps`` and ``reinitialised``; the chain's frames are then no longer counted as gated).
+  ``jumps`` and ``reinitialised``; the chain's frames are then no longer counted as gated;
+  ``last_jump_mm`` / ``max_jump_mm``: the newest frame's distance from the prediction at its
+  time. The tip cannot jump far in three frames: a large one is the measurement frame moving,
+  a bumped camera, and the loop stops on it, ``safety.frame_jump_stop_mm``).
   A single outlier stays rejected (the frame after it is near the prediction again), and so
   does a burst of outliers scattered round the tip (reflections: two or three of them in a
   row rarely agree); while frames are being gated the manoeuvre widening of the gate is that
@@ -282,6 +285,9 @@ class TipFilter:
         self.accepted = self.gated = self.stale = self.duplicates = 0
         self.missing = self.reinitialised = self.manoeuvres = self.jumps = 0
         self.last_distance = math.nan  # Mahalanobis distance of the last fused or gated frame
+        # a confirmed jump's size (mm): its newest frame against the prediction at its time
+        self.last_jump_mm = 0.0
+        self.max_jump_mm = 0.0
         self._pa = self._pb = self._pc = 0.0  # 2x2 covariance block [[a, b], [b, c]]
         self._rejects = 0
         self._chain = 0  # gated frames in a row, each within reach of the one before
@@ -430,6 +436,14 @@ class TipFilter:
             self.gated -= CONFIRM_FRAMES  # the chain's frames were no outliers after all
             if not lost:
                 self.jumps += 1
+                x, v = self._x, self._v
+                dtj = t_m - self.fused_time_s
+                jx = px - (x[0] + dtj * v[0])
+                jy = py - (x[1] + dtj * v[1])
+                jz = pz - (x[2] + dtj * v[2])
+                self.last_jump_mm = math.sqrt(jx * jx + jy * jy + jz * jz)
+                if self.last_jump_mm > self.max_jump_mm:
+                    self.max_jump_mm = self.last_jump_mm
             self.reinitialised += 1
             # restart from the chain: the newest position, the last step's velocity (not
             # zero), the covariance of a two-point difference

@@ -5,7 +5,9 @@ The cycle never blocks on it: when a read or write of the tracker's port fails, 
 closes the client and starts a thread that re-opens the port every ``retry_s`` and sets the
 tracker up again (``connect``: the full start-up, break, INIT, tool ROMs, tracking). The loop
 meanwhile sees no frames (the tip filter goes stale and the loop holds the pose, as when the
-marker is hidden); :meth:`take` hands it the new client, and its tool's handle, once it is up.
+marker is hidden); :meth:`take` hands it the new client, and its tools' port handles
+(``firmware_bridge.ndi.tools.ToolHandles``: loading the ROMs again may give other handles),
+once it is up.
 """
 
 from __future__ import annotations
@@ -25,10 +27,11 @@ RETRY_S = 0.5
 
 
 class TrackerLink:
-    """Re-opens the tracker after its line failed. ``connect()`` -> (client, tool handle);
-    None: a lost line is not re-opened (the loop stays without frames)."""
+    """Re-opens the tracker after its line failed. ``connect()`` -> (client, the tools' port
+    handles, a ``ToolHandles``); None: a lost line is not re-opened (the loop stays without
+    frames)."""
 
-    def __init__(self, connect: Callable[[], tuple[Any, int | None]] | None,
+    def __init__(self, connect: Callable[[], tuple[Any, Any]] | None,
                  retry_s: float = RETRY_S) -> None:
         if not retry_s > 0:
             raise ValueError(f"retry_s = {retry_s!r}: must be > 0")
@@ -37,7 +40,7 @@ class TrackerLink:
         self.losses = 0  # times the line went away
         self.reconnects = 0  # times it was set up again
         self.last_error = ""
-        self._new: tuple[Any, int | None] | None = None
+        self._new: tuple[Any, Any] | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -65,8 +68,8 @@ class TrackerLink:
                                         daemon=True)
         self._thread.start()
 
-    def take(self) -> tuple[Any, int | None] | None:
-        """The re-opened (client, tool handle), once, when it is up; else None (cycle thread,
+    def take(self) -> tuple[Any, Any] | None:
+        """The re-opened (client, tool handles), once, when it is up; else None (cycle thread,
         never blocks)."""
         if self._new is None:
             return None

@@ -45,12 +45,14 @@ from firmware_bridge.ndi.protocol import (
     parse_phrq,
     parse_phsr,
 )
+from firmware_bridge.ndi.tools import ToolHandles, reference_rom_source
 
 __all__ = [
     "LOCKSTEP_REPLY_WAIT_S",
     "ClientStats",
     "NdiClient",
     "RigWithTracker",
+    "ToolHandles",
     "TrackerSettings",
     "TrackingSample",
     "connect_from_rig",
@@ -70,6 +72,7 @@ class TrackerSettings(Protocol):
     baud: int
     tool_rom: str
     request_timeout_s: float
+    reference_rom: str
 
 
 class RigWithTracker(Protocol):
@@ -467,24 +470,40 @@ class NdiClient:
 
 
 def connect_from_rig(rig: RigWithTracker, port: str | None = None, timeout_s: float = 1.0
-                     ) -> tuple[NdiClient, int]:
+                     ) -> tuple[NdiClient, ToolHandles]:
     """Open ``rig.tracker.port`` (or ``port``), connect at ``rig.tracker.baud``, load the tool
     ROM (``rig.tracker.tool_rom``, or the placeholder when empty) and start tracking. Set-up
     commands wait up to ``timeout_s``; tracking requests are resent after
     ``rig.tracker.request_timeout_s``.
 
-    Returns the client and the tool's port handle (the loop reads that tool's frames).
+    With ``rig.tracker.reference_rom`` (``firmware_bridge.ndi.tools.reference_rom_source``) the
+    reference tool's ROM is loaded too, after the tip's, on a port handle of its own.
+
+    Returns the client and the tools' port handles (:class:`ToolHandles`: each the handle PHRQ
+    gave its ROM; the loop reads each tool's frame by its handle, never by reply order).
     """
     from firmware_bridge.ndi import default_rom_path
 
     tracker = rig.tracker
+    reference = reference_rom_source(getattr(tracker, "reference_rom", ""))
     client = NdiClient(port or tracker.port, timeout_s=timeout_s,
                        request_timeout_s=float(tracker.request_timeout_s))
     try:
         client.connect(int(tracker.baud))
-        handle = client.load_tool(tracker.tool_rom or default_rom_path())
+        tip = client.load_tool(tracker.tool_rom or default_rom_path())
+        ref = None if reference is None else client.load_tool(_rom_bytes(reference, "reference"))
+        handles = ToolHandles(tip, ref)
         client.start_tracking()
     except BaseException:
         client.close()
         raise
-    return client, handle
+    return client, handles
+
+
+def _rom_bytes(path: str, what: str) -> bytes:
+    """A ROM file's bytes; OSError naming the tool and the rig key when it cannot be read."""
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise OSError(f"cannot read the {what} tool's ROM {path!r} ([tracker] {what}_rom): "
+                      f"{exc}") from exc

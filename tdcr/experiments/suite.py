@@ -70,8 +70,8 @@ def calibrate_once(rig: RigConfig, path: Path, rig_path: str | None = None) -> P
     from simulator.sim_process import SimProcess, rig_on_sim
 
     args = ("--lockstep",) + (("--rig", rig_path) if rig_path else ())
-    with SimProcess(*args) as sp, rig_on_sim(sp, rig) as (drives, client, handle):
-        io = RigIO(drives, client, rig, lockstep=True, handle=handle)
+    with SimProcess(*args) as sp, rig_on_sim(sp, rig) as (drives, client, tools):
+        io = RigIO(drives, client, rig, lockstep=True, tools=tools)
         zero, reg = zero_and_register(io, rig)
         CalibrationResult.of(rig, zero, reg).save(path)
         drives.shutdown()
