@@ -36,6 +36,7 @@ from tdcr.doctor_checks import (
     drive_checks,
     kernel_checks,
     realtime_checks,
+    reference_checks,
     torch_check,
     tracker_checks,
 )
@@ -52,6 +53,7 @@ def run_checks(rig: RigConfig, rig_path: str, offline: bool = False) -> list[Che
     if not offline:
         checks += drive_checks(rig, rig_path, bus_usable=bus_usable)
     checks += tracker_checks(rig, rig_path, probe=not offline)
+    checks += reference_checks(rig)
     checks += realtime_checks(rig, rig_path)
     checks += kernel_checks(rig_path)
     checks.append(cpu_latency_check(rig_path))

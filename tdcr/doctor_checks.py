@@ -44,6 +44,7 @@ __all__ = [
     "parse_cpu_list",
     "parse_ip_details",
     "realtime_checks",
+    "reference_checks",
     "torch_check",
     "tracker_checks",
 ]
@@ -556,3 +557,28 @@ def torch_check() -> Check:
                      "CPU", "use a machine with 2 or more cores")
     return Check("torch.threads", OK, detail)
 
+
+
+def reference_checks(rig: RigConfig) -> list[Check]:
+    """The reference tool's ROM (``[tracker] reference_rom``), when one is set: the file
+    exists and holds 1..1024 bytes (``"placeholder"``: the shipped placeholder, which only the
+    emulated tracker reports). None set: nothing to check (the tip is measured in the tracker
+    frame, and a moved camera stops a run: docs/controller.md)."""
+    from firmware_bridge.ndi.protocol import ROM_MAX_BYTES
+    from firmware_bridge.ndi.tools import reference_rom_source
+
+    path = reference_rom_source(rig.tracker.reference_rom)
+    if path is None:
+        return []
+    fix = ("set [tracker] reference_rom to the reference tool's .rom file (its tool "
+           "definition), or \"\" for none")
+    if not Path(path).is_file():
+        return [_check("tracker.reference_rom", MISSING, f"reference ROM {path!r} does not "
+                       "exist", fix, required=True)]
+    size = Path(path).stat().st_size
+    if not 0 < size <= ROM_MAX_BYTES:
+        return [_check("tracker.reference_rom", MISSING, f"reference ROM {path!r} holds {size} "
+                       f"bytes, not 1..{ROM_MAX_BYTES}: not a tool definition file", fix,
+                       required=True)]
+    return [_check("tracker.reference_rom", OK, f"reference tool ROM {path} ({size} bytes): "
+                   "the tip is measured relative to the tool on the robot's base")]

@@ -1,0 +1,166 @@
+"""Issue 20, part 3: a reference tool fixed to the robot's base. End to end on ``tdcr sim
+--lockstep``: ``tdcr calibrate`` with ``[tracker] reference_rom``, then ``tdcr run`` on the
+circle while the camera moves by 50 mm and 5 deg (``camera 50 0 0 5`` on the simulator's
+stdin): with the reference the tip error does not change (tracker-measured and true, from the
+simulator's truth log); without one the run notices the jump and stops, named. A calibration
+made in the other frame is refused."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from _sim import ROOT, calibrate_on_sim, child_env, start_run
+from test_run import _finish, _summary
+
+from benchmarks.faults import _wait_traj
+from controller.records.run_log import read_run_log
+from controller.rig_config import default_rig_path, load_rig
+from simulator.sim_process import SimProcess
+from simulator.truth_log import read_truth_log, true_tips_for_run_log, truth_figures
+from tdcr.run import EXIT_BAD_INPUT, EXIT_OK, EXIT_SAFETY_STOP
+
+pytestmark = pytest.mark.slow
+
+LOOP_S = 4.0
+MOVE = "camera 50 0 0 5"  # 50 mm along the camera's x, 5 deg about its viewing axis
+
+
+def _reference_rig_text() -> str:
+    text = default_rig_path().read_text()
+    assert text.count('reference_rom = ""') == 1
+    return text.replace('reference_rom = ""', 'reference_rom = "placeholder"')
+
+
+@pytest.fixture(scope="module")
+def ref_lab(tmp_path_factory) -> dict:
+    """A lab folder calibrated with the reference tool (zeroing, registration of the reference
+    tool's frame to the base, CC-pretrained weights; no data collection)."""
+    cwd = tmp_path_factory.mktemp("ref-lab")
+    rig_path = cwd / "ref_rig.toml"
+    rig_path.write_text(_reference_rig_text())
+    proc = calibrate_on_sim(cwd, rig_path, "--skip-collection", "--train", "pretrain")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    bundle = cwd / "calibrations" / "current"
+    calib = json.loads((bundle / "calibration.json").read_text())
+    assert calib["registration_frame"] == "reference"
+    assert json.loads((bundle / "summary.json").read_text())["registration_frame"] == "reference"
+    return {"cwd": cwd, "rig_path": rig_path, "root": cwd / "calibrations"}
+
+
+def _points(data: dict, points: np.ndarray, xy: np.ndarray, loop: int) -> np.ndarray:
+    """``xy`` (rows, 2) at the rows where loop ``loop`` (0-based) of the run measured its
+    points (the first row whose trajectory clock reaches each point's time)."""
+    n = len(points)
+    due = (loop * n + np.arange(n)) * (LOOP_S / n)
+    rows = np.searchsorted(data["traj_t_s"], due - 1e-9)
+    return xy[rows]
+
+
+def _run_with_move(sp: SimProcess, out, args: list[str], cwd, at_s: float,
+                   then: tuple[float, str] | None = None) -> tuple[int, str, str, float]:
+    proc = start_run(sp, out, *args, cwd=cwd)
+    t = _wait_traj(out, proc, at_s)
+    assert math.isfinite(t), proc.communicate()[1][-3000:]
+    assert sp.command(MOVE) == f"OK {MOVE}"
+    if then is not None:
+        assert math.isfinite(_wait_traj(out, proc, then[0]))
+        assert sp.command(then[1]) == f"OK {then[1]}"
+    code, so, se = _finish(proc)
+    return code, so, se, t
+
+
+def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_lab, tmp_path):
+    """4 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
+    moves in loop 2, the reference is hidden for 1 s in loop 4. Loop 3 against loop 1: the
+    tip error per loop (measured and true) and the mean shift of the tip at the points differ
+    by far less than 0.5 mm; no jump; the hidden reference held the robot like a hidden tip
+    marker and the run completed."""
+    out = tmp_path / "run"
+    truth = tmp_path / "truth.csv"
+    rig_path = ref_lab["rig_path"]
+    with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth)) as sp:
+        code, _, err, t_move = _run_with_move(
+            sp, out, ["--rig", str(rig_path), "--bundle", str(ref_lab["root"]),
+                      "--no-learning", "--loops", "4", "--loop-period-s", str(LOOP_S)],
+            ref_lab["cwd"], 1.5 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
+    assert code == EXIT_OK, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "RUN_COMPLETE" and s["tracker_frame"] == "reference"
+    rig = load_rig(rig_path)
+    # no jump the size of the move (the frames after the hidden reference restart the filter
+    # as after a hidden tip marker; the relative pose's noise, ~0.37 mm per axis here against
+    # the filter's 0.25, may gate a frame and restart it by a few mm: no frame move)
+    assert s["filter"]["max_jump_mm"] < rig.safety.frame_jump_stop_mm, s["filter"]
+    assert s["tracker"]["reference_missing"] >= 50, s["tracker"]  # 1 s of 60 Hz frames
+    assert "tracker lost" in err and "tracker back" in err
+    loops = truth_figures(out, truth, rig)["loops"]
+    before, after = loops[0], loops[2]
+    assert abs(after["mvdpe_mm"] - before["mvdpe_mm"]) < 0.2, loops
+    assert abs(after["true_mvdpe_mm"] - before["true_mvdpe_mm"]) < 0.2, loops
+    data = read_run_log(out / "run_log.csv")
+    from controller.trajectories import summary_trajectory
+
+    pts = summary_trajectory(s).points
+    est = np.column_stack([data["filtered_x_mm"], data["filtered_y_mm"]])
+    tips = true_tips_for_run_log(data, read_truth_log(truth), rig.drives.counts_per_mm)
+    shift = np.mean(_points(data, pts, est, 2) - _points(data, pts, est, 0), axis=0)
+    true_shift = np.nanmean(_points(data, pts, tips[:, :2], 2)
+                            - _points(data, pts, tips[:, :2], 0), axis=0)
+    assert np.linalg.norm(shift) < 0.2, shift
+    assert np.linalg.norm(true_shift) < 0.2, true_shift
+    assert 1.4 * LOOP_S < t_move < 1.6 * LOOP_S
+    # the estimate did not step at the move: at ~94 mm/s a tick moves it ~0.4 mm
+    near = (data["traj_t_s"] > t_move - 0.1) & (data["traj_t_s"] < t_move + 0.5)
+    steps = np.linalg.norm(np.diff(est[near], axis=0), axis=1)
+    assert steps.max() < 1.0, steps.max()
+
+
+def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
+    """The same move without a reference tool: the measured tip jumps ~50 mm, the filter
+    confirms the jump in three frames and the loop stops on it (TRACKER_FRAME_MOVED: ramp to
+    straight, disable, exit 3), saying the robot must be re-registered."""
+    out = tmp_path / "run"
+    rig_path = sim_bundle["rig_path"]
+    with SimProcess("--lockstep", "--rig", str(rig_path)) as sp:
+        code, _, err, t_move = _run_with_move(
+            sp, out, ["--rig", str(rig_path), "--bundle", str(sim_bundle["root"]),
+                      "--no-learning", "--loops", "2", "--loop-period-s", str(LOOP_S)],
+            sim_bundle["cwd"], 0.5 * LOOP_S)
+        status = sp.command("status")
+    assert code == EXIT_SAFETY_STOP, err[-3000:]
+    s = _summary(out)
+    assert s["stop"]["reason"] == "TRACKER_FRAME_MOVED" and s["stop"]["action"] == "RAMP"
+    assert "re-register" in s["stop"]["detail"] and "reference_rom" in s["stop"]["detail"]
+    assert s["filter"]["jumps"] == 1 and s["filter"]["max_jump_mm"] > 40.0, s["filter"]
+    assert "OPERATION_ENABLED" not in status
+    data = read_run_log(out / "run_log.csv")
+    t = data["traj_t_s"][np.isfinite(data["traj_t_s"])]
+    # stopped within a tenth of a second of the move (the jump's third frame: 50 ms)
+    assert t[-1] - t_move < 0.15, (t_move, t[-1])
+    assert "tdcr run: safety stop: tracker frame moved" in err
+
+
+def test_a_calibration_made_in_the_other_frame_is_refused(sim_bundle, ref_lab, tmp_path):
+    """A rig file with a reference tool and a calibration made without one (its registration
+    maps the tracker frame), and the other way round: refused before anything starts."""
+    plain = tmp_path / "plain.toml"
+    shutil.copyfile(default_rig_path(), plain)
+    ref = tmp_path / "ref.toml"
+    ref.write_text(_reference_rig_text())
+    for rig_path, root, says in ((ref, sim_bundle["root"], "made without a reference tool"),
+                                 (plain, ref_lab["root"], "made with a reference tool")):
+        out = tmp_path / f"run-{rig_path.stem}"
+        cmd = [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--bundle",
+               str(root), "--quiet", "--out", str(out)]
+        proc = subprocess.run(cmd, cwd=ROOT, env=child_env(), capture_output=True, text=True,
+                              timeout=120)
+        assert proc.returncode == EXIT_BAD_INPUT, proc.stderr[-2000:]
+        assert says in proc.stderr and "calibrate again" in proc.stderr
+        s = _summary(out)
+        assert s["stop"]["reason"] == "BAD_INPUT" and s["phase"] == "set-up"
