@@ -24,8 +24,14 @@ Lockstep makes the cases repeatable; ``--realtime`` runs every case against a re
 ``tdcr sim`` instead (the relaxed TPDO and heartbeat timeouts the README gives for the emulated
 rig on a shared VM; a 300 ms freeze of the whole rig is then a lost TPDO, a safety stop), and
 ``tests/test_realtime_e2e.py`` runs a sequence of them in the suite. The truth (the real tip)
-is read in one case only, to show that the filter took no outlier for the tip; every other
-figure is what the controller's own records and the drives say.
+is read in the outlier case, to show that the filter took no outlier for the tip, and in the
+camera cases (issue 20: the camera moved by 50 mm and 5 deg mid-run, with and without a
+reference tool on the robot's base, and without the stop rule), for the tip error before and
+after the move; every other figure is what the controller's own records and the drives say.
+The camera cases run 8 loops, learning from the de novo model as the other cases do, and move
+the camera in loop 6, once the loop is in application mode (the model frozen): loop 5 is the
+tip error before, loop 7 after; the case with the reference calibrates once more, with
+``[tracker] reference_rom = "placeholder"`` (zeroing and registration only).
 """
 
 from __future__ import annotations
@@ -59,7 +65,7 @@ from firmware_bridge import cia402
 from firmware_bridge.can_log import read_can_log
 from firmware_bridge.pdo_frames import parse_tpdo1
 from simulator.sim_process import SimProcess
-from simulator.truth_log import read_truth_log, true_tips_for_run_log
+from simulator.truth_log import read_truth_log, true_tips_for_run_log, truth_figures
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOP_S = 4.0  # short loops: the matrix is about stopping, not accuracy
@@ -101,6 +107,8 @@ class Ctx:
     bundle: Path
     work: Path
     lockstep: bool = True
+    #: the rig with a reference tool and its calibration (made when a case first needs it)
+    reference: Ctx | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -554,6 +562,72 @@ def _sigterm_in(phase: str) -> Callable:
     return run
 
 
+CAMERA_MOVE = "camera 50 0 0 5"  # 50 mm along the camera's x, 5 deg about its viewing axis
+CAMERA_LOOPS = 8
+CAMERA_AT_S = 5.5 * LOOP_S  # mid loop 6: loop 5 is before the move, loop 7 after it
+
+
+def _reference_ctx(ctx: Ctx) -> Ctx:
+    """The shared rig with ``reference_rom = "placeholder"`` and a calibration made with it
+    (zeroing and registration of the reference tool's frame; once per benchmark run). The
+    filter is told the relative pose's noise, ``loop.measurement_noise_mm = 0.4`` (~0.37 mm
+    per axis measured on the simulated tracker, docs/controller.md)."""
+    if ctx.reference is None:
+        rig_path = ctx.work / "reference_rig.toml"
+        text = ctx.rig_path.read_text()
+        text, n_ref = re.subn(r'(?m)^reference_rom = ""', 'reference_rom = "placeholder"', text)
+        text, n_noise = re.subn(r"(?m)^measurement_noise_mm = \S+", "measurement_noise_mm = 0.4",
+                                text)
+        assert n_ref == n_noise == 1
+        rig_path.write_text(text)
+        print("    calibrating with the reference tool ...", file=sys.stderr, flush=True)
+        bundle = calibrate(ctx.work, rig_path, "--skip-collection", "--train", "none",
+                           root=ctx.work / "reference-calibrations").resolve()
+        ctx.reference = dataclasses.replace(ctx, rig=load_rig(rig_path), rig_path=rig_path,
+                                            calibration=bundle / "calibration.json",
+                                            bundle=bundle)
+    return ctx.reference
+
+
+def _camera(reference: bool, *run_args: str, loops: int = CAMERA_LOOPS) -> Callable:
+    """The camera moved mid-run; the row adds the tip error per loop (MVDPE of the filtered
+    tip, as the run measured it, and of the true tip from the simulator's truth log, mm) and
+    the loops before and after the move (5 and 7)."""
+    def run(ctx: Ctx, case: Case, out: Path) -> dict[str, Any]:
+        on = _reference_ctx(ctx) if reference else ctx
+        truth = out.with_name(f"{out.name}.truth.csv")
+        truth.parent.mkdir(parents=True, exist_ok=True)
+        truth.unlink(missing_ok=True)
+        row = _sim_run(on, case, out, [(CAMERA_AT_S, _sim_command(CAMERA_MOVE))],
+                       sim_args=("--truth-log", str(truth)), run_args=run_args, loops=loops)
+        summary = _summary(out) or {}
+        row["max_jump_mm"] = (summary.get("filter") or {}).get("max_jump_mm")
+        row["tracker_frame"] = summary.get("tracker_frame")
+        if (out / "run_log.csv").exists() and summary.get("loops"):
+            loops_fig = truth_figures(out, truth, on.rig)["loops"]
+            row["tip_error_loops"] = [
+                {"loop": lp["loop"], "measured_mvdpe_mm": round(lp["mvdpe_mm"], 3),
+                 "true_mvdpe_mm": round(lp["true_mvdpe_mm"], 3)} for lp in loops_fig]
+            before, after = int(CAMERA_AT_S // LOOP_S) - 1, int(CAMERA_AT_S // LOOP_S) + 1
+            if len(loops_fig) > before:
+                b = loops_fig[before]
+                row["tip_error_before_mm"] = {"measured": round(b["mvdpe_mm"], 3),
+                                              "true": round(b["true_mvdpe_mm"], 3)}
+            if len(loops_fig) > after:
+                a = loops_fig[after]
+                row["tip_error_after_mm"] = {"measured": round(a["mvdpe_mm"], 3),
+                                             "true": round(a["true_mvdpe_mm"], 3)}
+                row["tip_error_change_mm"] = {
+                    k: round(abs(row["tip_error_after_mm"][k] - row["tip_error_before_mm"][k]),
+                             3) for k in ("measured", "true")}
+        if reference and row["ok"]:  # the robot's frame held: the error did not change
+            change = row.get("tip_error_change_mm") or {}
+            row["ok"] = bool(change) and max(change.values()) < 0.5
+        return row
+
+    return run
+
+
 def _interrupted_calibration(ctx: Ctx, case: Case, out: Path) -> dict[str, Any]:
     """``tdcr calibrate`` interrupted (SIGINT) while it collects: the bundle root keeps its
     current bundle, no new or half-written one (its summary is its refusal and exit 130)."""
@@ -647,19 +721,28 @@ CASES: list[Case] = [
          r"tracker lost", _outliers),
     Case("second_tool", "a tracked pointer in view on the first port handle", 0, True, "",
          _second_tool),
+    Case("camera_moved", "the camera moved 50 mm and 5 deg, no reference tool", 3, False,
+         r"the measured tip jumped", _camera(False)),
+    Case("camera_moved_with_reference", "the camera moved 50 mm and 5 deg, the tip measured "
+         "relative to a reference tool on the base", 0, True, "", _camera(True)),
+    # what the stop rule prevents: the run goes on, learning, on the stale registration
+    Case("camera_moved_rule_off", "the camera moved 50 mm and 5 deg, no reference tool, "
+         "safety.frame_jump_stop_mm = 0 (the stop rule off)", 0, True, "",
+         _camera(False, "--set", "safety.frame_jump_stop_mm=0")),
 ]
 
 
 # ---------------------------------------------------------------------------------------------
 
 
-def calibrate(ctx_work: Path, rig_path: Path) -> Path:
-    """One ``tdcr calibrate`` on a lockstep simulator; the bundle's folder."""
-    root = ctx_work / "calibrations"
+def calibrate(ctx_work: Path, rig_path: Path, *extra: str, root: Path | None = None) -> Path:
+    """One ``tdcr calibrate`` (``extra``: its options) on a lockstep simulator; the bundle's
+    folder (under ``root``, default ``ctx_work/calibrations``)."""
+    root = root or ctx_work / "calibrations"
     with SimProcess("--lockstep", "--rig", str(rig_path)) as sp:
         cmd = [sys.executable, "-m", "tdcr.cli", "calibrate", "--rig", str(rig_path),
                "--bus", sp.bus, "--tracker-port", sp.pty, "--lockstep", "--no-progress",
-               "--out", str(root)]
+               "--out", str(root), *extra]
         done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True,
                               timeout=600)
     if done.returncode != 0:
@@ -731,11 +814,26 @@ def _rows(doc: dict[str, Any]) -> list[tuple[str, str, str, str]]:
         measured = (f"exit {r['exit_code']}; {how}; detected "
                     f"{'-' if det is None else f'{det:.0f} ms'}; safe {r['ended_safe']}, logs "
                     f"{r['logs_complete']}, summary {r['summary_written']}"
-                    + ("" if tip is None else f"; tip {tip:.1f} mm from straight"))
+                    + ("" if tip is None else f"; tip {tip:.1f} mm from straight")
+                    + _tip_errors(r))
         want = f"exit {r['expected_exit_code']}" + (", recovered" if r.get("recovered")
                                                      is not None else ", safe stop")
         rows.append((name, measured, want, "yes" if r["ok"] else "NO"))
     return rows
+
+
+def _tip_errors(r: dict[str, Any]) -> str:
+    """The camera cases' figures: the tip error before and after the move, the jump seen."""
+    out = ""
+    before, after = r.get("tip_error_before_mm"), r.get("tip_error_after_mm")
+    if before:
+        out += (f"; tip error (measured / true) before {before['measured']:.2f} / "
+                f"{before['true']:.2f} mm")
+    if after:
+        out += f", after {after['measured']:.2f} / {after['true']:.2f} mm"
+    if r.get("max_jump_mm"):
+        out += f"; jump {r['max_jump_mm']:.1f} mm"
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,12 +13,13 @@ KEYS = {"ended_safe", "logs_complete", "summary_written", "recovered", "exit_cod
         "expected_exit_code", "detected_ms"}
 
 
-def test_the_matrix_names_the_22_cases_of_issue_19():
+def test_the_matrix_names_the_22_cases_of_issue_19_and_the_camera_of_issue_20():
     names = [c.name for c in CASES]
-    assert len(names) == len(set(names)) == 22
+    assert len(names) == len(set(names)) == 25
     assert {"exception_in_cycle", "tracker_unplugged", "can_transport_lost", "drive_reboot",
             "learner_hung", "learner_crash_loop", "stall_300ms", "outlier_burst",
-            "second_tool", "sigterm_bring_up", "sigterm_calibration"} <= set(names)
+            "second_tool", "sigterm_bring_up", "sigterm_calibration", "camera_moved",
+            "camera_moved_with_reference", "camera_moved_rule_off"} <= set(names)
 
 
 @pytest.mark.slow

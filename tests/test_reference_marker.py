@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -32,9 +33,14 @@ MOVE = "camera 50 0 0 5"  # 50 mm along the camera's x, 5 deg about its viewing 
 
 
 def _reference_rig_text() -> str:
+    """The shipped rig with the placeholder reference tool, and the filter told the relative
+    pose's noise: ~0.37 mm per axis on the simulated tracker (the reference's rotation noise
+    over the ~270 mm to the tip), against 0.12-0.25 mm of the tip alone (docs/controller.md)."""
     text = default_rig_path().read_text()
     assert text.count('reference_rom = ""') == 1
-    return text.replace('reference_rom = ""', 'reference_rom = "placeholder"')
+    assert text.count("measurement_noise_mm = 0.25") == 1
+    return text.replace('reference_rom = ""', 'reference_rom = "placeholder"').replace(
+        "measurement_noise_mm = 0.25", "measurement_noise_mm = 0.4")
 
 
 @pytest.fixture(scope="module")
@@ -115,10 +121,14 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_lab, tmp_path)
     assert np.linalg.norm(shift) < 0.2, shift
     assert np.linalg.norm(true_shift) < 0.2, true_shift
     assert 1.4 * LOOP_S < t_move < 1.6 * LOOP_S
-    # the estimate did not step at the move: at ~94 mm/s a tick moves it ~0.4 mm
-    near = (data["traj_t_s"] > t_move - 0.1) & (data["traj_t_s"] < t_move + 0.5)
-    steps = np.linalg.norm(np.diff(est[near], axis=0), axis=1)
-    assert steps.max() < 1.0, steps.max()
+    # the frames themselves did not move: in the 0.5 s after the move the measured tip is
+    # where it was at the same trajectory time a loop earlier (the same commands)
+    meas = np.column_stack([data[f"measured_{a}_mm"] for a in "xyz"])
+    clock = data["traj_t_s"]
+    after = np.flatnonzero((clock >= t_move) & (clock < t_move + 0.5))
+    earlier = np.searchsorted(clock, clock[after] - LOOP_S)
+    diff = np.nanmean(meas[after] - meas[earlier], axis=0)
+    assert np.linalg.norm(diff) < 0.5, diff
 
 
 def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
@@ -164,3 +174,42 @@ def test_a_calibration_made_in_the_other_frame_is_refused(sim_bundle, ref_lab, t
         assert says in proc.stderr and "calibrate again" in proc.stderr
         s = _summary(out)
         assert s["stop"]["reason"] == "BAD_INPUT" and s["phase"] == "set-up"
+
+
+@pytest.mark.realtime
+def test_in_real_time_a_moved_camera_with_a_reference_changes_nothing(ref_lab, tmp_path):
+    """The same against a real-time ``tdcr sim`` (nothing waits for the controller): 2 loops,
+    the camera moved in the first; the run completes, no jump of the move's size, loop 2's tip
+    error within 0.5 mm of loop 1's (measured and true)."""
+    from test_realtime_e2e import QUICK, _skip_while_stolen
+
+    _skip_while_stolen()
+    text = ref_lab["rig_path"].read_text()
+    for key in ("tpdo_timeout_cycles", "heartbeat_timeout_cycles"):
+        text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {QUICK[key]}", text)
+        assert n == 1, key
+    rig_path = tmp_path / "rt_rig.toml"
+    rig_path.write_text(text)
+    out, truth = tmp_path / "run", tmp_path / "truth.csv"
+    with SimProcess("--rig", str(rig_path), "--truth-log", str(truth)) as sp:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--bundle",
+             str(ref_lab["root"]), "--no-learning", "--loops", "2", "--loop-period-s",
+             str(LOOP_S), "--bus", sp.bus, "--tracker-port", sp.pty, "--quiet", "--out",
+             str(out)], cwd=ref_lab["cwd"], env=child_env(), stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True)
+        try:
+            assert math.isfinite(_wait_traj(out, proc, 0.5 * LOOP_S))
+            assert sp.command(MOVE) == f"OK {MOVE}"
+            code, _, err = _finish(proc, 120.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert code == EXIT_OK, err[-3000:]
+    s = _summary(out)
+    assert s["lockstep"] is False and s["stop"]["reason"] == "RUN_COMPLETE"
+    assert s["filter"]["max_jump_mm"] < load_rig(rig_path).safety.frame_jump_stop_mm
+    loops = truth_figures(out, truth, load_rig(rig_path))["loops"]
+    assert abs(loops[1]["mvdpe_mm"] - loops[0]["mvdpe_mm"]) < 0.5, loops
+    assert abs(loops[1]["true_mvdpe_mm"] - loops[0]["true_mvdpe_mm"]) < 0.5, loops

@@ -137,6 +137,31 @@ def test_two_frame_jump_is_a_manoeuvre(rig):
     assert abs(f.velocity[0]) < 0.3 * vy
 
 
+def test_a_jump_beyond_the_tips_reach_is_measured(rig):
+    """``last_jump_mm``: how much farther a confirmed jump's first frame lies from the last
+    accepted estimate than the tip can move meanwhile. A turn (the test above) is within
+    reach: 0. A camera moved by 50 mm: the frames step 50 mm in one frame and go on: ~50 mm
+    less the reach of one frame (max_tip_speed_mm_s / 60 Hz + the jump tolerance)."""
+    lat = rig.tracker.latency_s
+    f = TipFilter.from_rig(rig)
+    _ramp(f, rig, 120, np.array([40.0, 0.0, 0.0]))
+    corner = 119 / RATE * np.array([40.0, 0.0, 0.0])
+    for j in range(1, CONFIRM_FRAMES + 1):
+        f.fuse(N0 + 119 + j, corner + np.array([0.0, 150.0 * j / RATE, 200.0]),
+               (119 + j) / RATE + lat)
+    assert f.jumps == 1 and f.last_jump_mm == 0.0 == f.max_jump_mm
+    f = TipFilter.from_rig(rig)
+    _ramp(f, rig, 120, np.array([40.0, 0.0, 0.0]))
+    shift = np.array([-50.0, 3.0, 1.0])  # the camera moved: every frame after it is offset
+    for j in range(120, 120 + CONFIRM_FRAMES):
+        f.fuse(N0 + j, j / RATE * np.array([40.0, 0.0, 0.0]) + [0.0, 0.0, 200.0] + shift,
+               j / RATE + lat)
+    reach = f.max_speed / RATE + f.jump_tol
+    assert f.jumps == 1 and f.last_jump_mm == f.max_jump_mm
+    step = shift + np.array([40.0 / RATE, 0.0, 0.0])  # and the frame's own motion
+    assert abs(f.last_jump_mm - (np.linalg.norm(step) - reach)) < 0.5
+
+
 def test_jump_to_rest_restarts_without_ringing(rig):
     """A marker knocked 30 mm (two frames agree): restart there with ~zero velocity."""
     f = TipFilter.from_rig(rig)

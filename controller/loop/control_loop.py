@@ -568,9 +568,10 @@ class ControlLoop:
         return None
 
     def _frame_moved(self) -> Stop | None:
-        """After a confirmed jump of the measured tip: a stop when it is larger than
-        ``safety.frame_jump_stop_mm`` (the tip cannot do that: the frame it is measured in
-        moved, and the registration no longer holds), else None."""
+        """After a confirmed jump of the measured tip: a stop when it lands farther than the
+        tip can move (``loop.max_tip_speed_mm_s`` over the time since the last accepted frame)
+        by more than ``safety.frame_jump_stop_mm`` (the frame the tip is measured in moved, and
+        the registration no longer holds), else None."""
         jump = self.filter.last_jump_mm
         limit = self._jump_stop_mm
         if not (limit > 0.0 and jump > limit):
@@ -585,9 +586,9 @@ class ControlLoop:
             fix = ("re-register the robot (tdcr calibrate); a reference tool fixed to the "
                    "base ([tracker] reference_rom) keeps the robot's frame when the camera "
                    "moves")
-        log.error("the measured tip jumped %.1f mm: %s", jump, what)
+        log.error("the measured tip jumped %.1f mm beyond its reach: %s", jump, what)
         return Stop.of(StopReason.TRACKER_FRAME_MOVED,
-                       f"the measured tip jumped {jump:.1f} mm between two tracker frames "
+                       f"the measured tip jumped {jump:.1f} mm farther than the tip can move "
                        f"(over safety.frame_jump_stop_mm = {limit:g}): {what}; the "
                        f"registration is stale: {fix}")
 

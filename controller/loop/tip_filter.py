@@ -35,9 +35,11 @@ or two and a constant-velocity prediction runs on along the old side):
   they are a jump of the tip, not outliers: the filter restarts at the newest with the last
   step's velocity (not zero) and the covariance of a two-point difference (counted in
   ``jumps`` and ``reinitialised``; the chain's frames are then no longer counted as gated;
-  ``last_jump_mm`` / ``max_jump_mm``: the newest frame's distance from the prediction at its
-  time. The tip cannot jump far in three frames: a large one is the measurement frame moving,
-  a bumped camera, and the loop stops on it, ``safety.frame_jump_stop_mm``).
+  ``last_jump_mm`` / ``max_jump_mm``: how much farther the chain's first frame lies from the
+  last accepted estimate than the tip can move in the time between, ``max_tip_speed_mm_s`` x
+  dt + the tolerance above; 0 for a turn or a start, which the tip makes within its reach. A
+  step beyond it is the measurement frame moving, a bumped camera, and the loop stops on it,
+  ``safety.frame_jump_stop_mm``).
   A single outlier stays rejected (the frame after it is near the prediction again), and so
   does a burst of outliers scattered round the tip (reflections: two or three of them in a
   row rarely agree); while frames are being gated the manoeuvre widening of the gate is that
@@ -285,12 +287,14 @@ class TipFilter:
         self.accepted = self.gated = self.stale = self.duplicates = 0
         self.missing = self.reinitialised = self.manoeuvres = self.jumps = 0
         self.last_distance = math.nan  # Mahalanobis distance of the last fused or gated frame
-        # a confirmed jump's size (mm): its newest frame against the prediction at its time
+        # a confirmed jump's size (mm): how much farther its first frame lies from the last
+        # accepted estimate than the tip can move in the time between (0: within reach)
         self.last_jump_mm = 0.0
         self.max_jump_mm = 0.0
         self._pa = self._pb = self._pc = 0.0  # 2x2 covariance block [[a, b], [b, c]]
         self._rejects = 0
         self._chain = 0  # gated frames in a row, each within reach of the one before
+        self._chain_step = 0.0  # mm the chain's first frame lies beyond the tip's reach
         self._pend_t = -math.inf  # frame time of the pending (gated) frame; -inf: none
         self._k_seen: float | None = None  # unwrapped number of the newest frame seen
         self._raw_seen = 0
@@ -426,6 +430,11 @@ class TipFilter:
         lim = self.max_speed * dtp + self.jump_tol
         self._chain = self._chain + 1 if (dtp < math.inf and
                                           ex * ex + ey * ey + ez * ez <= lim * lim) else 1
+        if self._chain == 1:  # a chain starts here: how far from the estimate it begins
+            x = self._x
+            fx, fy, fz = px - x[0], py - x[1], pz - x[2]
+            reach = self.max_speed * max(0.0, t_m - self.fused_time_s) + self.jump_tol
+            self._chain_step = math.sqrt(fx * fx + fy * fy + fz * fz) - reach
         ring = self._ring
         n = len(ring)
         slot = ring[self._rejects % n]
@@ -436,12 +445,7 @@ class TipFilter:
             self.gated -= CONFIRM_FRAMES  # the chain's frames were no outliers after all
             if not lost:
                 self.jumps += 1
-                x, v = self._x, self._v
-                dtj = t_m - self.fused_time_s
-                jx = px - (x[0] + dtj * v[0])
-                jy = py - (x[1] + dtj * v[1])
-                jz = pz - (x[2] + dtj * v[2])
-                self.last_jump_mm = math.sqrt(jx * jx + jy * jy + jz * jz)
+                self.last_jump_mm = max(0.0, self._chain_step)
                 if self.last_jump_mm > self.max_jump_mm:
                     self.max_jump_mm = self.last_jump_mm
             self.reinitialised += 1
