@@ -150,9 +150,19 @@ def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
     assert s["filter"]["jumps"] == 1 and s["filter"]["max_jump_mm"] > 40.0, s["filter"]
     assert "OPERATION_ENABLED" not in status
     data = read_run_log(out / "run_log.csv")
-    t = data["traj_t_s"][np.isfinite(data["traj_t_s"])]
-    # stopped within a tenth of a second of the move (the jump's third frame: 50 ms)
-    assert t[-1] - t_move < 0.15, (t_move, t[-1])
+    clock = data["traj_t_s"]
+    meas = np.column_stack([data[f"measured_{a}_mm"] for a in "xyz"])
+    est = np.column_stack([data[f"filtered_{a}_mm"] for a in "xyz"])
+    with np.errstate(invalid="ignore"):
+        moved = np.flatnonzero(np.linalg.norm(meas - est, axis=1) > 20.0)
+    assert len(moved) and moved[0] > 0, "no frame of the moved camera in the run log"
+    # the loop stopped at the jump's third frame (50 ms after the first; a tick more for the
+    # reply's pipeline): its last trajectory row is within a tenth of a second of the first
+    # moved frame, and the estimate never took a moved frame
+    last = np.flatnonzero(np.isfinite(clock))[-1]
+    assert clock[last] - clock[moved[0]] < 0.1, (clock[moved[0]], clock[last])
+    assert np.all(np.linalg.norm(np.diff(est[:last + 1], axis=0), axis=1) < 10.0)
+    assert t_move < clock[moved[0]]
     assert "tdcr run: safety stop: tracker frame moved" in err
 
 
