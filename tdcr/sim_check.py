@@ -26,11 +26,26 @@ from controller.records.atomic_io import atomic_write_json
 from controller.rig_config import load_rig
 from simulator.sim_process import SimProcess, rig_on_sim
 
-__all__ = ["TIP_CHECK_BEND_RAD", "main", "run_on_sim", "tip_errors_at_bend", "truth_errors"]
+__all__ = ["TIP_CHECK_BEND_RAD", "main", "run_on_sim", "tip_errors_at_bend", "true_frame_pose",
+           "truth_errors"]
 
 
 TIP_CHECK_BEND_RAD = CIRCLE_BEND_RAD  # the default circle (radius 60 mm) under CC
 TIP_CHECK_DIRECTIONS = 16
+
+
+def true_frame_pose(rig: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The hidden pose of the base in the frame the registration maps (R (3, 3), t (3,) mm,
+    p_M = R p_B + t): the tracker frame's ``base_in_tracker_*``, or, with ``[tracker]
+    reference_rom``, the reference tool's (``reference_in_base_*`` inverted)."""
+    from calibration.result import rig_frame
+
+    tp = rig.plant.tracker
+    if rig_frame(rig) == "reference":
+        R_br = Rotation.from_rotvec(tp.reference_in_base_rotvec).as_matrix()
+        return R_br.T, -R_br.T @ np.asarray(tp.reference_in_base_mm, float)
+    return (Rotation.from_rotvec(tp.base_in_tracker_rotvec).as_matrix(),
+            np.asarray(tp.base_in_tracker_mm, float))
 
 
 def tip_errors_at_bend(rig: Any, reg: Registration, bend_rad: float = TIP_CHECK_BEND_RAD,
@@ -42,8 +57,7 @@ def tip_errors_at_bend(rig: Any, reg: Registration, bend_rad: float = TIP_CHECK_
     simulator's tracker has them); what is left is the registration's error as the controller
     sees the tip, the marker's axial offset included."""
     tp = rig.plant.tracker
-    R_tb = Rotation.from_rotvec(tp.base_in_tracker_rotvec).as_matrix()
-    t_tb = np.asarray(tp.base_in_tracker_mm, float)
+    R_tb, t_tb = true_frame_pose(rig)
     o = np.asarray(tp.marker_offset_mm, float)
     s, b = float(rig.robot.length_mm), float(bend_rad)
     r, z = s * (1.0 - math.cos(b)) / b, s * math.sin(b) / b
@@ -60,7 +74,8 @@ def tip_errors_at_bend(rig: Any, reg: Registration, bend_rad: float = TIP_CHECK_
 
 
 def truth_errors(rig: Any, zero: ZeroingResult, reg: Registration) -> dict[str, float]:
-    """Errors against the hidden truth: zero (mm, worst tendon), T_T<-B (mm, deg; the base
+    """Errors against the hidden truth: zero (mm, worst tendon), T_T<-B (or, with a reference
+    tool, T_R<-B: :func:`true_frame_pose`) (mm, deg; the base
     origin's error also split into its part along B's z and across: along z it is where the
     robot's true length and the given axial marker offset put it, neither observable), the
     marker offset across the tip axis (mm, calibrated) and along it (mm, signed: given - true,
@@ -69,8 +84,8 @@ def truth_errors(rig: Any, zero: ZeroingResult, reg: Registration) -> dict[str, 
     pp = rig.plant
     tp = pp.tracker
     truth_zero = np.asarray(pp.tendon_slack_mm) + pp.pretension_n / pp.tendon_stiffness_n_per_mm
-    R_true = Rotation.from_rotvec(tp.base_in_tracker_rotvec).as_matrix()
-    d_origin = R_true.T @ (reg.t_tb - np.asarray(tp.base_in_tracker_mm))  # in the true B
+    R_true, t_true = true_frame_pose(rig)  # T <- B, or the reference tool's R <- B
+    d_origin = R_true.T @ (reg.t_tb - t_true)  # in the true B
     tip_xy, tip_3d = tip_errors_at_bend(rig, reg)
     return {
         "pretension_error_mm": float(np.max(np.abs(np.asarray(zero.zero_mm) - truth_zero))),

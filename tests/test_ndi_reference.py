@@ -146,3 +146,18 @@ def test_tdcr_sim_tracks_both_tools_and_moves_its_camera(ref_rig):
         assert all(np.isfinite(t).all() for r, _, t in hidden if r is ToolRead.REFERENCE_MISSING)
         assert kinds[-1] is ToolRead.OK  # back after 0.2 s
         assert sp.command("camera 1 2").startswith("ERR camera")
+
+
+def test_the_doctor_checks_the_reference_rom(tmp_path):
+    from tdcr.doctor_checks import MISSING, OK, reference_checks
+
+    rig = load_rig()
+    assert reference_checks(rig) == []  # no reference: nothing to check
+    (c,) = reference_checks(_with_reference(rig))
+    assert c.name == "tracker.reference_rom" and c.status == OK
+    (c,) = reference_checks(_with_reference(rig, str(tmp_path / "nowhere.rom")))
+    assert c.status == MISSING and c.required and "does not exist" in c.detail
+    big = tmp_path / "big.rom"
+    big.write_bytes(b"\x01" * 1025)
+    (c,) = reference_checks(_with_reference(rig, str(big)))
+    assert c.status == MISSING and "1025 bytes" in c.detail
