@@ -54,8 +54,10 @@ def test_a_streamed_lissajous_is_tracked_learned_and_the_watchdog_ends_the_run(
     port = free_port()
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
+        # the last pool is not replayed here (learning.replay_pools 0): that takes a segment
+        # more to converge (benchmarks.igtl measures the default); three segments suffice
         proc = start_run(sp, out, "--bundle", str(bundle), "--igtl", str(port),
-                         "--set", "igtl.timeout_s=3")
+                         "--set", "igtl.timeout_s=3", "--set", "learning.replay_pools=0")
         client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=port)
         tips: list[tuple[float, float, float]] = []  # run time, x, y of TipToBase
         sent, statuses = 0, []

@@ -130,10 +130,10 @@ def test_bring_up_tool_and_frames_over_tcp(emulator):
 
 def test_connect_from_rig_over_tcp(emulator):
     rig = load_rig(overrides={"tracker": {"port": emulator.tcp}})
-    client, handle = connect_from_rig(rig)
+    client, tools = connect_from_rig(rig)
     try:
         assert client.tcp and client.request_timeout_s == rig.tracker.request_timeout_s
-        assert client.read_frame("BX").reply.handle(handle) is not None
+        assert client.read_frame("BX").reply.handle(tools.tip) is not None
         client.stop_tracking()
     finally:
         client.close()

@@ -128,9 +128,9 @@ def test_the_tracker_is_served_over_tcp_too_and_a_pulled_cable_is_reopened(rig):
     with SimProcess("--lockstep") as sp:
         assert sp.tcp.startswith("tcp://127.0.0.1:")
         vega = dataclasses.replace(rig, tracker=dataclasses.replace(rig.tracker, port=sp.tcp))
-        client, handle = connect_from_rig(vega)
+        client, tools = connect_from_rig(vega)
         # (no SYNC, no simulated time: the marker's first frame is not measured yet)
-        assert client.tcp and client.read_frame("BX").reply.handle(handle) is not None
+        assert client.tcp and client.read_frame("BX").reply.handle(tools.tip) is not None
         with NdiClient(sp.pty) as serial:  # the same tracker's serial line, at the same time
             serial.connect(115200)
             assert "Freeze Tag:" in serial.version()
@@ -151,9 +151,9 @@ def test_the_tracker_is_served_over_tcp_too_and_a_pulled_cable_is_reopened(rig):
             while (new := link.take()) is None:
                 assert time.monotonic() < deadline, link.last_error
                 time.sleep(0.02)
-            client, handle = new
+            client, tools = new
             assert link.losses == link.reconnects == 1
-            assert client.read_frame("TX").reply.handle(handle) is not None
+            assert client.read_frame("TX").reply.handle(tools.tip) is not None
             client.stop_tracking()
         finally:
             client.close()
