@@ -124,17 +124,23 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
 def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
     """Lockstep runs do not depend on the machine's speed: the tracker answers before the next
     SYNC, a due current is waited for and the learner's weights come at a fixed simulated time
-    after the pool, so two runs write the same run log, byte for byte, learning included."""
+    after the pool, so two runs write the same run log, byte for byte, learning included.
+
+    Both with a second tool in view (issue 19, defect 3): a tracked pointer on the bench, on
+    the tracker's first port handle, is in every reply before the tip tool; the loop follows
+    the tool whose ROM it loaded (the truth log says the estimate is on the robot's tip, not
+    on the pointer 150 mm away)."""
     logs = []
     truth = tmp_path / "truth.csv"
     for name in ("a", "b"):
         out = tmp_path / name
         # the first simulator also writes its truth log (the run cannot see it, and does not
         # change: the logs are compared below)
-        with SimProcess("--lockstep", *(("--truth-log", str(truth)) if name == "a" else ())
-                        ) as sp:
+        with SimProcess("--lockstep", "--second-tool",
+                        *(("--truth-log", str(truth)) if name == "a" else ())) as sp:
             code, _, err = _finish(_start_run(sp, calibration_file, out, "--loops", "2"))
         assert code == 0, err[-3000:]
+        assert _summary(out)["stop"]["reason"] == "RUN_COMPLETE"
         versions = _summary(out)["weights_versions"]
         assert versions, "no update was adopted: the test would not cover the learner"
         logs.append(((out / "run_log.csv").read_bytes(), versions))
@@ -145,13 +151,14 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
     from simulator.truth_log import truth_figures
 
     fig = truth_figures(tmp_path / "a", truth, load_rig())
-    assert fig["matched"] == 1.0
+    assert fig["matched"] == 1.0 and len(fig["loops"]) == 2
     for got, want in zip(fig["loops"], _summary(tmp_path / "a")["loops"], strict=True):
         # (the run log keeps 0.1 um: a single point differs by that much, measured 3e-5 mm)
         assert got["mvdpe_mm"] == pytest.approx(want["mvdpe_mm"], abs=1e-3)
         assert got["max_vdpe_mm"] == pytest.approx(want["max_vdpe_mm"], abs=1e-3)
-        # the filter's estimate is within a few mm of the truth (tracker noise, marker offset)
-        assert abs(got["true_mvdpe_mm"] - got["mvdpe_mm"]) < 3.0
+        # the filter's estimate is within a few mm of the truth (tracker noise, marker offset):
+        # on the robot's tip, not on the second tool
+        assert abs(got["true_mvdpe_mm"] - got["mvdpe_mm"]) < 3.0, fig["loops"]
 
 
 @pytest.mark.parametrize("command, reason, text", [

@@ -1,7 +1,9 @@
 """Every way a run ends goes through the one stop path (issue 19, defects 1-5): an exception in
 the cycle, a signal before the loop runs, a second tool in view, a hung learner, and the
 learner's travel check against the zero the loop commands from. End to end against
-``tdcr sim --lockstep`` unless the defect is one function's."""
+``tdcr sim --lockstep`` unless the defect is one function's. The second tool (defect 3) is
+in view in both runs of tests/test_run.py's repeatability test (their truth log says the
+loop follows the robot's tip)."""
 
 from __future__ import annotations
 
@@ -23,7 +25,6 @@ from controller.learning.online_training import TrainerSpec, travel_violation
 from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
 from simulator.sim_process import SimProcess
-from simulator.truth_log import truth_figures
 from tdcr.run import EXIT_CRASH, EXIT_OK, EXIT_OPERATOR_STOP
 
 pytestmark = pytest.mark.slow
@@ -102,23 +103,6 @@ def test_sigterm_during_calibration_disables_the_drives_and_writes_the_summary(t
     assert "disabled" in err
     assert not (out / "calibration.json").exists()
     assert not (out / "run_log.csv").exists()  # the loop never ran
-
-
-def test_a_second_tool_in_view_is_not_followed(calibration_file, tmp_path):
-    """Defect 3: a tracked pointer on the bench, on the tracker's first port handle, is in every
-    reply before the tip tool; the loop follows the tool whose ROM it loaded (the truth log
-    says the estimate is on the robot's tip, not on the pointer 150 mm away)."""
-    out = tmp_path / "run"
-    truth = tmp_path / "truth.csv"
-    with SimProcess("--lockstep", "--second-tool", "--truth-log", str(truth)) as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "2", "--no-learning")
-        code, _, err = _finish(proc)
-    assert code == EXIT_OK, err[-3000:]
-    assert _summary(out)["stop"]["reason"] == "RUN_COMPLETE"
-    fig = truth_figures(out, truth, load_rig())
-    assert fig["loops"]
-    for loop in fig["loops"]:  # tracker noise and the marker offset: a few mm at most
-        assert abs(loop["true_mvdpe_mm"] - loop["mvdpe_mm"]) < 3.0, fig["loops"]
 
 
 def test_the_supervisor_restarts_a_dead_learner_then_kills_a_hung_one_within_its_budget(
