@@ -76,17 +76,25 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
     circle brings RMVDPE below 1 % and the controller switches to application mode."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--loop-period-s", "10")
+        # --stop-after-application 1: the run ends after the first loop on the frozen weights
+        # (what the paper's protocol measures); --loops 5 stays the limit
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--loop-period-s", "10",
+                          "--stop-after-application", "1")
         code, _, err = _finish(proc)
     assert code == 0, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
     loops = s["loops"]
-    assert len(loops) == 5  # it switches in loop 3 here; 5 leaves room for another CPU's 4
     assert loops[0]["rmvdpe_pct"] > 5.0  # the pretrained model is far off on this rig
     assert s["application_mode_reached"]
     switched = next(r for r in loops if r["mode_after"] == "APPLICATION")
     assert switched["rmvdpe_pct"] < 1.0
+    # it switches in loop 3 here; 5 loops leave room for another CPU's 4. One loop follows the
+    # switch (the application loop), unless the switch came in the last loop the run allows
+    assert len(loops) == min(switched["loop"] + 1, 5), [r["mode_after"] for r in loops]
+    if len(loops) > switched["loop"]:
+        assert loops[-1]["mode_before"] == "APPLICATION"
+        assert "1 loop(s) in application mode done" in s["stop"]["text"], s["stop"]
     assert loops[-1]["rmvdpe_pct"] < 1.0  # and it stays there with the learned weights
     versions = [v["version"] for v in s["weights_versions"]]
     assert len(versions) >= switched["loop"] - 1 and versions == sorted(versions)
