@@ -55,16 +55,48 @@ def _rig_io(path: Path):
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
-    """One calibration run: pre-flight, zeroing, registration (about 45 s of robot time)."""
+    """One calibration run: pre-flight, zeroing, registration (about 45 s of robot time), by
+    ``tdcr.sim_check.run_on_sim`` (``python -m tdcr.sim_check``; the online replica's
+    calibration on ``tdcr sim``, benchmarks.online_replica.calibrate_on_sim). Its steps are
+    watched: the results as they were returned, and a marker frame at the straight pose the
+    zeroing ends in (0.3 s after it, before the registration sweep)."""
+    import tdcr.sim_check as sim_check
+
     path = _rig_file(tmp_path_factory.mktemp("calib"))
-    with _rig_io(path) as (rig, io):
-        pre = run_preflight(io)
-        zero = zero_tendons(io)
+    rig = load_rig(path)
+    seen: dict = {}
+
+    def preflight(io):
+        seen["preflight"] = run_preflight(io)
+        return seen["preflight"]
+
+    def zeroing(io):
+        seen["zero"] = zero_tendons(io)
+        return seen["zero"]
+
+    def registration(io, rig_, zero_mm):
         io.hold(0.3)
         f = io.last_frame
-        reg = register(io, rig, zero.zero_mm)
-        yield {"rig": rig, "preflight": pre, "zero": zero, "reg": reg,
-               "robot_s": io.robot_time_s, "straight_marker": (f.position_mm, f.quaternion)}
+        seen["straight_marker"] = (f.position_mm, f.quaternion)
+        seen["reg"] = register(io, rig_, zero_mm)
+        return seen["reg"]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sim_check, "run_preflight", preflight)
+        mp.setattr(sim_check, "zero_tendons", zeroing)
+        mp.setattr(sim_check, "register", registration)
+        res = sim_check.run_on_sim(path)
+    # what run_on_sim reports is what the steps returned
+    assert res["preflight"] == seen["preflight"].to_dict()
+    assert res["zeroing"] == seen["zero"].to_dict()
+    assert res["registration"] == seen["reg"].to_dict()
+    assert res["zeroing_s"] == seen["zero"].duration_s > 0
+    assert res["registration_s"] == seen["reg"].duration_s > 0
+    assert 0 < res["preflight_s"] < res["duration_s"] and res["wall_s"] > 0
+    errs = truth_errors(rig, seen["zero"], seen["reg"])
+    assert all(res[k] == v for k, v in errs.items()), (res, errs)
+    return {"rig": rig, "preflight": seen["preflight"], "zero": seen["zero"], "reg": seen["reg"],
+            "robot_s": res["duration_s"], "straight_marker": seen["straight_marker"]}
 
 
 def test_preflight_passes_on_a_working_rig(calibrated):

@@ -62,15 +62,25 @@ def test_proposed_update_switches_by_loop_5_and_applies_below_the_goal(runs) -> 
 
 def test_benchmark_prints_proposed_beside_before(tmp_path, capsys) -> None:
     """The comparison the suite no longer asserts: both settings case by case, in the printed
-    table and the JSON, the ratio of the last loops beside the reference."""
+    table and the JSON, the ratio of the last loops beside the reference. Measured through a
+    calibration file (``--calibration``: what a calibration of the shipped rig finds, the
+    marker's axial offset the rig file's), not the benchmark's own calibration on ``tdcr sim``
+    (15-25 s, paid here and again in tests/test_cpu_paths.py): that one is
+    ``tdcr.sim_check.run_on_sim`` (tests/test_calibration_sim.py's calibration) under
+    ``calibrate_on_sim`` (test_calibrate_on_sim_makes_the_replicas_calibration)."""
+    rig = load_rig()
+    found = (*rig.plant.tracker.marker_offset_mm[:2], rig.tracker.marker_offset_mm[2])
+    cal_path = tmp_path / "calibration.json"
+    _calibration(rig, found).save(cal_path)
     out = tmp_path / "replica.json"
     threads = torch.get_num_threads()
     try:
         assert main(["--json", str(out), "--quick", "--loops", "2",
-                     "--refine-iterations", "0"]) == 0
+                     "--refine-iterations", "0", "--calibration", str(cal_path)]) == 0
     finally:
         torch.set_num_threads(threads)  # the benchmark runs torch on one thread
     doc = json.loads(out.read_text())
+    assert doc["measured_with"] == str(cal_path)
     cases = {c["learning"]: c for c in doc["cases"]}
     assert set(cases) == {"before", "proposed"}
     (row,) = doc["proposed_vs_before"]
@@ -152,3 +162,29 @@ def test_the_replica_measures_through_a_calibration_as_the_controller_does() -> 
     # the true figure is kept beside (the measured one has the replica's 0.125 mm noise)
     assert exact.true_rmvdpe_pct == truth.true_rmvdpe_pct
     assert abs(truth.true_rmvdpe_pct[0] - truth.rmvdpe_pct[0]) < 0.1
+
+
+def test_calibrate_on_sim_makes_the_replicas_calibration(monkeypatch) -> None:
+    """The benchmark's default calibration: ``tdcr.sim_check.run_on_sim``'s zeroing and
+    registration (that run itself: tests/test_calibration_sim.py) as the calibration result of
+    the rig file it calibrated, and a line saying so."""
+    import tdcr.sim_check
+    from benchmarks.online_replica import calibrate_on_sim
+    from controller.rig_config import default_rig_path
+
+    rig = load_rig()
+    made = _calibration(rig, rig.plant.tracker.marker_offset_mm)
+    seen: list[str] = []
+
+    def run_on_sim(path, lockstep=True):
+        seen.append(str(path))
+        assert lockstep
+        return {"zeroing": made.zeroing.to_dict(), "registration": made.registration.to_dict(),
+                "wall_s": 12.0}
+
+    monkeypatch.setattr(tdcr.sim_check, "run_on_sim", run_on_sim)
+    said: list[str] = []
+    cal = calibrate_on_sim(say=said.append)
+    assert seen == [str(default_rig_path())]
+    assert cal.to_dict() == made.to_dict()
+    assert len(said) == 1 and "lockstep, 12 s" in said[0] and "residual 0.000 mm" in said[0]
