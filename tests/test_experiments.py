@@ -199,14 +199,25 @@ def test_goals_and_report_say_what_was_missed():
 
 
 @pytest.mark.slow
-def test_short_free_space_experiment_end_to_end(tmp_path):
-    """One short experiment through the real stack: the report, the JSON and the figures."""
+def test_short_free_space_experiment_end_to_end(sim_bundle, tmp_path):
+    """One short experiment through the real stack: the report, the JSON and the figures.
+
+    Its output folder starts with the suite's calibration of the shipped rig (the sim_bundle
+    fixture's calibration.json, zeroed and registered on ``tdcr sim --lockstep`` as the
+    experiment's own ``calibrate_once`` does): the experiment takes a calibration it finds
+    there and runs on it. ``calibrate_once`` itself: the test after this one."""
+    import shutil
+
     from tdcr.experiments.cli import run_and_report
 
     out = tmp_path / "exp"
+    out.mkdir()
+    given = sim_bundle["root"] / "current" / "calibration.json"
+    shutil.copyfile(given, out / "calibration.json")
     opts = SuiteOptions(repeats=1, max_loops=2, fnn_loops=1, loop_period_s=3.0,
                         trajectories=("circle",), jobs=2)
     results = run_and_report(["free-space"], out, opts)
+    assert (out / "calibration.json").read_bytes() == given.read_bytes()  # used, not remade
     on_disk = json.loads((out / "results.json").read_text())
     cc = on_disk["free_space"]["circle"]["ccminn"]
     fnn = on_disk["free_space"]["circle"]["fnn"]
@@ -255,6 +266,36 @@ def test_short_free_space_experiment_end_to_end(tmp_path):
     gap = np.hypot(log["filtered_x_mm"] - tips[:, 0], log["filtered_y_mm"] - tips[:, 1])[moving]
     assert 0.15 < float(np.median(gap)) < 5.0, np.median(gap)
     assert row["true_lmvdpe_mm"] != row["lmvdpe_mm"]
+
+
+def test_calibrate_once_zeroes_and_registers_on_the_simulated_rig(tmp_path, monkeypatch):
+    """The experiment's calibration: a ``tdcr sim --lockstep`` of the rig, the rig brought up
+    on it and ``zero_and_register`` given a lockstep RigIO on the live rig, its result saved as
+    the calibration file of that rig. The zeroing and registration themselves are stood in
+    for (they are ``tdcr calibrate``'s and ``tdcr run --calibrate``'s: the sim_bundle fixture
+    and tests/test_realtime_e2e.py): they hold the rig 0.2 s and return a known result."""
+    from test_online_replica import _calibration
+
+    import calibration.calibrate
+    from calibration.result import CalibrationResult
+    from tdcr.experiments.suite import calibrate_once
+
+    rig = load_rig()
+    known = _calibration(rig, rig.plant.tracker.marker_offset_mm)
+    seen = {}
+
+    def zero_and_register(io, rig_):
+        seen["rig"], seen["lockstep"] = rig_, io.lockstep
+        io.hold(0.2)
+        seen["robot_s"], seen["frame"] = io.robot_time_s, io.last_frame
+        return known.zeroing, known.registration
+
+    monkeypatch.setattr(calibration.calibrate, "zero_and_register", zero_and_register)
+    path = calibrate_once(rig, tmp_path / "calibration.json")
+    assert path == tmp_path / "calibration.json"
+    assert seen["rig"] is rig and seen["lockstep"] is True
+    assert seen["robot_s"] >= 0.2 and seen["frame"] is not None  # the rig ticked and tracked
+    assert CalibrationResult.load(path, rig).to_dict() == known.to_dict()
 
 
 def test_session_result_names_a_failed_start(tmp_path):
