@@ -76,17 +76,25 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
     circle brings RMVDPE below 1 % and the controller switches to application mode."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--loop-period-s", "10")
+        # --stop-after-application 1: the run ends after the first loop on the frozen weights
+        # (what the paper's protocol measures); --loops 5 stays the limit
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--loop-period-s", "10",
+                          "--stop-after-application", "1")
         code, _, err = _finish(proc)
     assert code == 0, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE"
     loops = s["loops"]
-    assert len(loops) == 5  # it switches in loop 3 here; 5 leaves room for another CPU's 4
     assert loops[0]["rmvdpe_pct"] > 5.0  # the pretrained model is far off on this rig
     assert s["application_mode_reached"]
     switched = next(r for r in loops if r["mode_after"] == "APPLICATION")
     assert switched["rmvdpe_pct"] < 1.0
+    # it switches in loop 3 here; 5 loops leave room for another CPU's 4. One loop follows the
+    # switch (the application loop), unless the switch came in the last loop the run allows
+    assert len(loops) == min(switched["loop"] + 1, 5), [r["mode_after"] for r in loops]
+    if len(loops) > switched["loop"]:
+        assert loops[-1]["mode_before"] == "APPLICATION"
+        assert "1 loop(s) in application mode done" in s["stop"]["text"], s["stop"]
     assert loops[-1]["rmvdpe_pct"] < 1.0  # and it stays there with the learned weights
     versions = [v["version"] for v in s["weights_versions"]]
     assert len(versions) >= switched["loop"] - 1 and versions == sorted(versions)
@@ -124,17 +132,23 @@ def test_online_learning_reaches_application_mode(calibration_file, tmp_path):
 def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
     """Lockstep runs do not depend on the machine's speed: the tracker answers before the next
     SYNC, a due current is waited for and the learner's weights come at a fixed simulated time
-    after the pool, so two runs write the same run log, byte for byte, learning included."""
+    after the pool, so two runs write the same run log, byte for byte, learning included.
+
+    Both with a second tool in view (issue 19, defect 3): a tracked pointer on the bench, on
+    the tracker's first port handle, is in every reply before the tip tool; the loop follows
+    the tool whose ROM it loaded (the truth log says the estimate is on the robot's tip, not
+    on the pointer 150 mm away)."""
     logs = []
     truth = tmp_path / "truth.csv"
     for name in ("a", "b"):
         out = tmp_path / name
         # the first simulator also writes its truth log (the run cannot see it, and does not
         # change: the logs are compared below)
-        with SimProcess("--lockstep", *(("--truth-log", str(truth)) if name == "a" else ())
-                        ) as sp:
+        with SimProcess("--lockstep", "--second-tool",
+                        *(("--truth-log", str(truth)) if name == "a" else ())) as sp:
             code, _, err = _finish(_start_run(sp, calibration_file, out, "--loops", "2"))
         assert code == 0, err[-3000:]
+        assert _summary(out)["stop"]["reason"] == "RUN_COMPLETE"
         versions = _summary(out)["weights_versions"]
         assert versions, "no update was adopted: the test would not cover the learner"
         logs.append(((out / "run_log.csv").read_bytes(), versions))
@@ -145,17 +159,18 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
     from simulator.truth_log import truth_figures
 
     fig = truth_figures(tmp_path / "a", truth, load_rig())
-    assert fig["matched"] == 1.0
+    assert fig["matched"] == 1.0 and len(fig["loops"]) == 2
     for got, want in zip(fig["loops"], _summary(tmp_path / "a")["loops"], strict=True):
         # (the run log keeps 0.1 um: a single point differs by that much, measured 3e-5 mm)
         assert got["mvdpe_mm"] == pytest.approx(want["mvdpe_mm"], abs=1e-3)
         assert got["max_vdpe_mm"] == pytest.approx(want["max_vdpe_mm"], abs=1e-3)
-        # the filter's estimate is within a few mm of the truth (tracker noise, marker offset)
-        assert abs(got["true_mvdpe_mm"] - got["mvdpe_mm"]) < 3.0
+        # the filter's estimate is within a few mm of the truth (tracker noise, marker offset):
+        # on the robot's tip, not on the second tool
+        assert abs(got["true_mvdpe_mm"] - got["mvdpe_mm"]) < 3.0, fig["loops"]
 
 
 @pytest.mark.parametrize("command, reason, text", [
-    ("fault 2 2310", "EMCY", "overcurrent"),
+    # a drive's EMCY ("fault 2 2310", overcurrent): the end of the tracker-fault run below
     ("mute 3", "HEARTBEAT_LOST", "heartbeat"),
 ])
 def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command, reason, text):
@@ -165,38 +180,48 @@ def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command
         _wait_run_time(out, proc, 2.0)
         assert sp.command(command).startswith("OK")
         code, _, err = _finish(proc)
-    assert code == 3  # a safety stop: not a normal end, not a crash (the unit's restart policy)
+    _assert_safety_stop(out, code, err, reason, text)
+
+
+def _assert_safety_stop(out: Path, code: int, err: str, reason: str, text: str) -> dict:
+    """A run that a drive fault stopped: its exit status, reason and text, said on stderr."""
+    # a safety stop: not a normal end, not a crash (the unit's restart policy)
+    assert code == 3, err[-3000:]
     s = _summary(out)
-    assert s["stop"]["reason"] == reason
+    assert s["stop"]["reason"] == reason, s["stop"]
     assert f"tdcr run: safety stop: {s['stop']['text']}" in err
     assert text in s["stop"]["text"].lower()
     assert f"stopping: {s['stop']['text']}" in err
     data = _log_intact(out)
     assert data["t_s"][-1] < 5 * LOOP_S  # it did stop early
+    return s
 
 
-def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted(calibration_file,
-                                                                          tmp_path):
+def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_an_emcy_stops(
+        calibration_file, tmp_path):
     """One learning run, two tracker faults it rides through: the marker hidden for 2 s
-    (held, learning paused, resumed), then 30 damaged replies (rejected, counted, said)."""
+    (held, learning paused, resumed), then 30 damaged replies (rejected, counted, said). Then
+    a drive's EMCY (overcurrent) ends it: a safety stop with its reason, the run having gone
+    on through both tracker faults to it (the EMCY, not a tracker fault, is what stopped it)."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "3")
+        proc = _start_run(sp, calibration_file, out, "--loops", "5")
         _wait_run_time(out, proc, 2.0)
         assert sp.command("hide 2").startswith("OK")
         _wait_run_time(out, proc, 7.0)
         assert sp.command("corrupt 30").startswith("OK")
+        _wait_run_time(out, proc, 9.5)
+        assert sp.command("fault 2 2310").startswith("OK")
         code, _out, err = _finish(proc)
-    assert code == 0, err[-3000:]
-    s = _summary(out)
-    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    s = _assert_safety_stop(out, code, err, "EMCY", "overcurrent")
     assert "tracker lost: holding the pose, learning paused" in err
     assert "tracker back after" in err
     assert s["filter"]["missing"] > 60  # two seconds of 60 Hz frames, at least
     assert s["safety"]["HELD_TRACKER_LOST"] > 100  # held while lost
     data = _log_intact(out)
+    assert data["t_s"][-1] > 9.5  # on to the EMCY, past both tracker faults
     # the measured columns say the tool is missing (NaN), not the last frame over again
-    hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0)
+    hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0) & (data["t_s"] < 9.5)
     assert hidden.sum() > 0.8 * 2.0 * load_rig().loop.rate_hz, hidden.sum()
     assert np.all(np.isfinite(data["filtered_x_mm"][hidden]))  # the filter predicts on
     # the damaged replies: counted, and a person is told, while it happens and at the end
