@@ -14,10 +14,11 @@ watchdog. It prints, beside their references:
   client -> server thread -> the loop's tick -> the publisher -> the client;
 * ``tracking_lag_ms``: how far in time the tip (``TipToBase``) trails the streamed path (the
   shift that brings them closest), the robot's own response on top of the latency;
-* ``mvdpe_before_mm`` / ``mvdpe_after_mm``: the controller's judgement of the first and the
-  last segment (a pool's worth of points, the target in force against the filtered tip), and
-  ``true_mvdpe_after_mm``: the simulator's true tip against the same targets over the last
-  segment (joined afterwards from the truth log; the run never sees it);
+* ``mvdpe_before_mm`` / ``mvdpe_after_mm``: the controller's judgement (a segment: a pool's
+  worth of points, the target in force against the filtered tip) of the first segment, and of
+  the last whole figure (``FIGURE_S``: the last two segments, each half a figure, whose errors
+  differ by the half), and ``true_mvdpe_after_mm``: the simulator's true tip against the same
+  targets over that figure (joined afterwards from the truth log; the run never sees it);
 * ``watchdog_ms``: from the last target sent to the ``Mode`` STRING ``STOPPING`` (the
   watchdog's stop; ``igtl.timeout_s`` of it is the wait by design).
 """
@@ -193,14 +194,15 @@ def tracking_lag_ms(sent: list[tuple[float, float, float]],
 
 
 def true_last_segment(out: Path, truth_path: Path, rig, segment_s: float) -> dict[str, float]:
-    """Over the last ``segment_s`` of the trajectory clock, every 0.2 s: the target in force
-    (run log's desired) against the filtered and the true tip (mm)."""
+    """Over the last ``segment_s`` of the trajectory clock (before the watchdog's hold), every
+    0.2 s: the target in force (run log's desired) against the filtered and the true tip
+    (mm)."""
     log = read_run_log(out / "run_log.csv")
     tips = true_tips_for_run_log(log, read_truth_log(truth_path), rig.drives.counts_per_mm)
     t = log["traj_t_s"]
     ok = np.isfinite(t) & np.isfinite(log["desired_x_mm"])
-    end = float(np.max(t[ok]))
-    rows = np.flatnonzero(ok & (t > end - segment_s))[::50]  # 250 Hz rows: every 0.2 s
+    end = float(np.max(t[ok])) - rig.igtl.timeout_s  # the watchdog's wait: a held target
+    rows = np.flatnonzero(ok & (t > end - segment_s) & (t <= end))[::50]  # 250 Hz: every 0.2 s
     want = np.column_stack([log["desired_x_mm"][rows], log["desired_y_mm"][rows]])
     est = np.column_stack([log["filtered_x_mm"][rows], log["filtered_y_mm"][rows]])
     true = tips[rows, :2]
@@ -247,7 +249,9 @@ def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool,
     lag, lag_mm = tracking_lag_ms(sent, client.received)
     segs = summary["loops"]
     seg_s = summary["segment_points"] * 0.2
-    last = true_last_segment(out, truth, rig, seg_s)
+    per_figure = max(1, round(FIGURE_S / seg_s))  # segments of one figure
+    last = true_last_segment(out, truth, rig, per_figure * seg_s)
+    after = segs[-per_figure:]
     tips_sent = sum(1 for _, dev, _ in client.received if dev == "TipToBase")
     return {
         "machine": machine_info(), "lockstep": lockstep, "stream_s": stream_s,
@@ -260,8 +264,10 @@ def run_igtl(work: Path, stream_s: float, bundle: Path | None, lockstep: bool,
                       "rmvdpe_pct": r["rmvdpe_pct"], "mode_after": r["mode_after"]}
                      for r in segs],
         "mvdpe_before_mm": segs[0]["mvdpe_mm"] if segs else math.nan,
-        "mvdpe_after_mm": segs[-1]["mvdpe_mm"] if segs else math.nan,
-        "last_segment_resampled": last,
+        "mvdpe_after_mm": (float(np.mean([r["mvdpe_mm"] for r in after])) if after
+                           else math.nan),
+        "mvdpe_last_segment_mm": segs[-1]["mvdpe_mm"] if segs else math.nan,
+        "last_figure_resampled": last,
         "true_mvdpe_after_mm": last["true_mvdpe_mm"],
         "application_mode_reached": summary["application_mode_reached"],
         "watchdog_ms": 1e3 * (stops[0] - last_sent) if stops else math.nan,
@@ -300,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         ("tip behind the streamed path", f"{doc['tracking_lag_ms']:.0f} ms "
          f"({doc['tracking_lag_mvdpe_mm']:.2f} mm there)", "-", ""),
         ("first segment MVDPE (before learning)", f"{doc['mvdpe_before_mm']:.2f} mm", "-", ""),
-        ("last segment MVDPE (tracker / true)", f"{doc['mvdpe_after_mm']:.2f} / "
+        ("last figure's MVDPE (tracker / true)", f"{doc['mvdpe_after_mm']:.2f} / "
          f"{doc['true_mvdpe_after_mm']:.2f} mm", f"<= {MVDPE_GOAL_MM:g} mm",
          "ok" if doc["mvdpe_after_mm"] <= MVDPE_GOAL_MM else "MISSED"),
         ("watchdog: last target -> STOPPING", f"{doc['watchdog_ms']:.0f} ms",
