@@ -178,7 +178,7 @@ class SafetyConfig:
     tracker_lost_stop_s: float = _f(10.0, 0.1, 3600.0, "held this long without the tracker "
                                     "(marker hidden, serial line gone), the run stops")
     stop_ramp_s: float = _f(2.0, 0.1, 60.0, "ramp time to the straight pose on stop")
-    frame_jump_stop_mm: float = _f(5.0, 0.0, 1000.0, "a confirmed jump of the measured tip (the "
+    frame_jump_stop_mm: float = _f(15.0, 0.0, 1000.0, "a confirmed jump of the measured tip (the "
                                    "tip filter's) that lands farther than the tip can move "
                                    "(loop.max_tip_speed_mm_s) by more than this means the frame "
                                    "it is measured in moved (a bumped camera, or reference "
