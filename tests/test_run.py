@@ -170,7 +170,7 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, tmp_path):
 
 
 @pytest.mark.parametrize("command, reason, text", [
-    ("fault 2 2310", "EMCY", "overcurrent"),
+    # a drive's EMCY ("fault 2 2310", overcurrent): the end of the tracker-fault run below
     ("mute 3", "HEARTBEAT_LOST", "heartbeat"),
 ])
 def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command, reason, text):
@@ -180,36 +180,46 @@ def test_drive_faults_stop_with_their_reason(calibration_file, tmp_path, command
         _wait_run_time(out, proc, 2.0)
         assert sp.command(command).startswith("OK")
         code, _, err = _finish(proc)
-    assert code == 3  # a safety stop: not a normal end, not a crash (the unit's restart policy)
+    _assert_safety_stop(out, code, err, reason, text)
+
+
+def _assert_safety_stop(out: Path, code: int, err: str, reason: str, text: str) -> dict:
+    """A run that a drive fault stopped: its exit status, reason and text, said on stderr."""
+    # a safety stop: not a normal end, not a crash (the unit's restart policy)
+    assert code == 3, err[-3000:]
     s = _summary(out)
-    assert s["stop"]["reason"] == reason
+    assert s["stop"]["reason"] == reason, s["stop"]
     assert f"tdcr run: safety stop: {s['stop']['text']}" in err
     assert text in s["stop"]["text"].lower()
     assert f"stopping: {s['stop']['text']}" in err
     data = _log_intact(out)
     assert data["t_s"][-1] < 5 * LOOP_S  # it did stop early
+    return s
 
 
-def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted(calibration_file,
-                                                                          tmp_path):
+def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_an_emcy_stops(
+        calibration_file, tmp_path):
     """One learning run, two tracker faults it rides through: the marker hidden for 2 s
-    (held, learning paused, resumed), then 30 damaged replies (rejected, counted, said)."""
+    (held, learning paused, resumed), then 30 damaged replies (rejected, counted, said). Then
+    a drive's EMCY (overcurrent) ends it: a safety stop with its reason, the run having gone
+    on through both tracker faults to it (the EMCY, not a tracker fault, is what stopped it)."""
     out = tmp_path / "run"
     with SimProcess("--lockstep") as sp:
-        proc = _start_run(sp, calibration_file, out, "--loops", "3")
+        proc = _start_run(sp, calibration_file, out, "--loops", "5")
         _wait_run_time(out, proc, 2.0)
         assert sp.command("hide 2").startswith("OK")
         _wait_run_time(out, proc, 7.0)
         assert sp.command("corrupt 30").startswith("OK")
+        _wait_run_time(out, proc, 9.5)
+        assert sp.command("fault 2 2310").startswith("OK")
         code, _out, err = _finish(proc)
-    assert code == 0, err[-3000:]
-    s = _summary(out)
-    assert s["stop"]["reason"] == "RUN_COMPLETE"
+    s = _assert_safety_stop(out, code, err, "EMCY", "overcurrent")
     assert "tracker lost: holding the pose, learning paused" in err
     assert "tracker back after" in err
     assert s["filter"]["missing"] > 60  # two seconds of 60 Hz frames, at least
     assert s["safety"]["HELD_TRACKER_LOST"] > 100  # held while lost
     data = _log_intact(out)
+    assert data["t_s"][-1] > 9.5  # on to the EMCY, past both tracker faults
     # the measured columns say the tool is missing (NaN), not the last frame over again
     hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0)
     assert hidden.sum() > 0.8 * 2.0 * load_rig().loop.rate_hz, hidden.sum()
