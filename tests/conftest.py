@@ -22,11 +22,18 @@ def rig():
 
 
 #: The slowest modules first (measured with --durations), so that pytest-xdist's workers start
-#: on the long work and end together. run_bundle first: it makes the suite's one calibration
-#: (sim_bundle) that test_run waits for, while the other worker runs the real-time tests.
+#: on the long work and end together: every module with a test over ~4 s is here, so that the
+#: last tests handed out are short ones (a worker holds up to 3 tests ahead: a long one among
+#: the last leaves the other worker idle at the end). run_bundle first: it makes the suite's
+#: one calibration (sim_bundle) that test_run waits for, while the other worker runs the
+#: real-time tests. (The xdist_group modules go out before all others anyway, largest first.)
 LONG_FIRST = ("test_run_bundle.py", "test_realtime_e2e.py", "test_cpu_paths.py",
-              "test_experiments.py", "test_run.py", "test_calibrate.py",
-              "test_experiment_controller_host.py", "test_calibration_sim.py")
+              "test_experiments.py", "test_run.py", "test_run_exits.py", "test_calibrate.py",
+              "test_experiment_controller_host.py", "test_calibration_sim.py",
+              "test_allocations.py", "test_faults_benchmark.py", "test_closed_loop.py",
+              "test_deploy.py", "test_fkm.py", "test_master_heartbeat.py",
+              "test_loop_benchmark.py", "test_learner_start.py", "test_learner.py",
+              "test_plain_adam.py", "test_doctor.py", "test_online_replica.py")
 
 
 #: the allocation-free-tick tests (tracemalloc): their names say "allocat"
