@@ -33,7 +33,9 @@ LONG_FIRST = ("test_run_bundle.py", "test_realtime_e2e.py", "test_cpu_paths.py",
               "test_allocations.py", "test_faults_benchmark.py", "test_closed_loop.py",
               "test_deploy.py", "test_fkm.py", "test_master_heartbeat.py",
               "test_loop_benchmark.py", "test_learner_start.py", "test_learner.py",
-              "test_plain_adam.py", "test_doctor.py", "test_online_replica.py")
+              "test_plain_adam.py", "test_doctor.py", "test_online_replica.py",
+              "test_igtl_run.py", "test_reference_marker.py", "test_open_path_run.py",
+              "test_ndi_reference.py", "test_doctor_vega.py", "test_ndi_tcp.py")
 
 
 #: the allocation-free-tick tests (tracemalloc): their names say "allocat"
