@@ -120,7 +120,9 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_lab, tmp_path)
                             - _points(data, pts, tips[:, :2], 0), axis=0)
     assert np.linalg.norm(shift) < 0.2, shift
     assert np.linalg.norm(true_shift) < 0.2, true_shift
-    assert 1.4 * LOOP_S < t_move < 1.6 * LOOP_S
+    # the move fell in loop 2, between the loops compared (injected at 1.5 loops by the run
+    # log, which a loaded machine reads late: 6.41 s was seen)
+    assert LOOP_S < t_move < 2.0 * LOOP_S
     # the frames themselves did not move: in the 0.5 s after the move the measured tip is
     # where it was at the same trajectory time a loop earlier (the same commands)
     meas = np.column_stack([data[f"measured_{a}_mm"] for a in "xyz"])
