@@ -449,6 +449,8 @@ class SimProcess(ChildService):
         self.pty = ""
         self.tcp = ""
         self.lockstep = "--lockstep" in args
+        #: the rig file it was started with ("": the shipped one)
+        self.rig = args[args.index("--rig") + 1] if "--rig" in args[:-1] else ""
 
     def __enter__(self) -> SimProcess:
         self.stdin_pipe = True

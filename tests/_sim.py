@@ -21,6 +21,27 @@ def child_env(**extra: str) -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=str(ROOT), **extra)
 
 
+#: the control rate of the lockstep runs whose subject is not the loop's timing. A lockstep
+#: tick costs about 1.4 ms of CPU in the controller and as much in the simulator, whatever the
+#: rate, so a run at the shipped 250 Hz costs 2.5x the CPU of the same robot time at 100 Hz
+#: (measured: the same CC-pretrained circle, 28.4 mm MVDPE at both rates). The calibrations,
+#: the real-time runs and the loop's own timing tests keep the shipped rate.
+LOCKSTEP_TEST_RATE_HZ = 100.0
+
+
+def lockstep_rig(dest: Path, src: Path | None = None) -> Path:
+    """The rig file ``src`` (default: the shipped one) at ``LOCKSTEP_TEST_RATE_HZ``, written to
+    ``dest``; give it to both ``tdcr sim --lockstep --rig`` and ``tdcr run --rig``."""
+    from controller.rig_config import default_rig_path, load_rig
+
+    text = (src or default_rig_path()).read_text()
+    rate = f"rate_hz = {load_rig(src or default_rig_path()).loop.rate_hz}"
+    assert text.count(rate) == 1, rate
+    dest.write_text(text.replace(rate, f"rate_hz = {LOCKSTEP_TEST_RATE_HZ}"))
+    assert load_rig(dest).loop.rate_hz == LOCKSTEP_TEST_RATE_HZ
+    return dest
+
+
 def calibrate_on_sim(cwd: Path, rig_path: Path, *extra: str, timeout_s: float = 240.0
                      ) -> subprocess.CompletedProcess:
     """``tdcr calibrate --rig RIG`` run in ``cwd`` as docs/deploy.md says (bundle root
@@ -36,7 +57,9 @@ def start_run(sp: SimProcess, out: Path | None, *args: str, cwd: Path = ROOT
               ) -> subprocess.Popen:
     """``tdcr run ARGS`` against the lockstep simulator ``sp``, output folder ``out`` (None: the
     default ``runs/<time>-<rig>-<trajectory>`` under ``cwd``), in its own process (stdout and
-    stderr piped, text)."""
+    stderr piped, text). Without ``--rig`` in ``args`` it runs on the simulator's rig file."""
+    if sp.rig and "--rig" not in args:
+        args = ("--rig", sp.rig, *args)
     cmd = [sys.executable, "-m", "tdcr.cli", "run", *args, "--bus", sp.bus,
            "--tracker-port", sp.pty, "--lockstep", "--quiet"]
     if out is not None:

@@ -65,29 +65,26 @@ def _shared_dir(tmp_path_factory) -> Path:
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
-@pytest.fixture(scope="session")
-def sim_bundle(tmp_path_factory) -> dict:
-    """A lab folder after docs/deploy.md's ``tdcr calibrate --rig "$RIG"`` on the emulated rig:
-    ``{"cwd", "rig_path", "root"}``; ``root`` is ``cwd/calibrations`` (bundles/ and current).
-    Zeroing, registration and the CC-pretrained weights; the data collection is skipped.
+def _shared_lab(tmp_path_factory, name: str, rig_text: str) -> dict:
+    """A lab folder after ``tdcr calibrate --rig RIG --skip-collection --train pretrain`` on
+    the emulated rig with the rig file ``rig_text``: ``{"cwd", "rig_path", "root"}``; ``root``
+    is ``cwd/calibrations`` (bundles/ and current).
 
-    One calibration per test run: the first worker to need it makes it (the others wait on a
-    file lock), and each worker gets its own copy of the lab folder to work in."""
+    One calibration per test run and ``name``: the first worker to need it makes it (the
+    others wait on a file lock), and each worker gets its own copy of the lab folder."""
     import shutil
 
     from _sim import calibrate_on_sim
     from filelock import FileLock
 
-    from controller.rig_config import default_rig_path
-
     shared = _shared_dir(tmp_path_factory)
-    made = shared / "sim-bundle-lab"
-    with FileLock(str(shared / "sim-bundle.lock")):
+    made = shared / f"{name}-lab"
+    with FileLock(str(shared / f"{name}.lock")):
         if not (made / ".complete").exists():
             shutil.rmtree(made, ignore_errors=True)
             made.mkdir()
             rig_path = made / "my_rig.toml"
-            shutil.copyfile(default_rig_path(), rig_path)
+            rig_path.write_text(rig_text)
             proc = calibrate_on_sim(made, rig_path, "--skip-collection", "--train", "pretrain")
             assert proc.returncode == 0, proc.stderr[-3000:]
             (made / ".complete").write_text("ok\n")
@@ -95,3 +92,41 @@ def sim_bundle(tmp_path_factory) -> dict:
     shutil.copytree(made, cwd, symlinks=True, dirs_exist_ok=True,
                     ignore=shutil.ignore_patterns(".complete"))
     return {"cwd": cwd, "rig_path": cwd / "my_rig.toml", "root": cwd / "calibrations"}
+
+
+@pytest.fixture(scope="session")
+def sim_bundle(tmp_path_factory) -> dict:
+    """A lab folder after docs/deploy.md's ``tdcr calibrate --rig "$RIG"`` on the emulated rig
+    with the shipped rig file (see ``_shared_lab``): zeroing, registration and the
+    CC-pretrained weights; the data collection is skipped."""
+    from controller.rig_config import default_rig_path
+
+    return _shared_lab(tmp_path_factory, "sim-bundle", default_rig_path().read_text())
+
+
+def reference_rig_text() -> str:
+    """The shipped rig with the placeholder reference tool, and the filter told the relative
+    pose's noise: ~0.37 mm per axis on the simulated tracker (the reference's rotation noise
+    over the ~270 mm to the tip), against 0.12-0.25 mm of the tip alone (docs/controller.md)."""
+    from controller.rig_config import default_rig_path
+
+    text = default_rig_path().read_text()
+    assert text.count('reference_rom = ""') == 1
+    assert text.count("measurement_noise_mm = 0.25") == 1
+    return text.replace('reference_rom = ""', 'reference_rom = "placeholder"').replace(
+        "measurement_noise_mm = 0.25", "measurement_noise_mm = 0.4")
+
+
+@pytest.fixture(scope="session")
+def fast_rig(tmp_path_factory) -> Path:
+    """The shipped rig file at the lockstep tests' control rate (``_sim.lockstep_rig``)."""
+    from _sim import lockstep_rig
+
+    return lockstep_rig(tmp_path_factory.mktemp("fast-rig") / "rig.toml")
+
+
+@pytest.fixture(scope="session")
+def ref_bundle(tmp_path_factory) -> dict:
+    """Like ``sim_bundle``, calibrated with the reference tool: the registration maps the
+    reference tool's frame to the base."""
+    return _shared_lab(tmp_path_factory, "ref-bundle", reference_rig_text())

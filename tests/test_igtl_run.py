@@ -50,10 +50,10 @@ def bundle(sim_bundle) -> Path:
 
 
 def test_a_streamed_lissajous_is_tracked_learned_and_the_watchdog_ends_the_run(
-        bundle, tmp_path):
+        bundle, fast_rig, tmp_path):
     port = free_port()
     out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
+    with SimProcess("--lockstep", "--rig", str(fast_rig)) as sp:  # and the run on its rig
         # the last pool is not replayed here (learning.replay_pools 0): that takes a segment
         # more to converge (benchmarks.igtl measures the default); three segments suffice
         proc = start_run(sp, out, "--bundle", str(bundle), "--igtl", str(port),

@@ -26,7 +26,7 @@ def calibration_file(sim_bundle) -> Path:
     return path
 
 
-def test_an_open_path_runs_once_learning_a_pool_at_a_time(calibration_file, tmp_path):
+def test_an_open_path_runs_once_learning_a_pool_at_a_time(calibration_file, fast_rig, tmp_path):
     path = tmp_path / "arc.csv"
     # a half circle of r = 50 mm and back along a smaller one, 11 s in its own timing
     rows = [(0.2 * k, 50 * math.cos(math.pi * k / 30), 50 * math.sin(math.pi * k / 30))
@@ -36,7 +36,7 @@ def test_an_open_path_runs_once_learning_a_pool_at_a_time(calibration_file, tmp_
     path.write_text("# path: open\nt_s,x_mm,y_mm\n"
                     + "".join(f"{t:.3f},{x:.4f},{y:.4f}\n" for t, x, y in rows))
     out, truth = tmp_path / "run", tmp_path / "truth.csv"
-    with SimProcess("--lockstep", "--truth-log", str(truth)) as sp:
+    with SimProcess("--lockstep", "--rig", str(fast_rig), "--truth-log", str(truth)) as sp:
         proc = start_run(sp, out, "--calibration", str(calibration_file), "--trajectory",
                          str(path), "--set", f"learning.pool_capacity={POOL}")
         _, err = proc.communicate(timeout=240)
@@ -50,7 +50,7 @@ def test_an_open_path_runs_once_learning_a_pool_at_a_time(calibration_file, tmp_
     assert "segment 3:" in err and "loop 3:" not in err
     # a pool of each full learning segment went to the learner and came back
     assert len(s["weights_versions"]) >= 2
-    fig = truth_figures(out, truth, load_rig())
+    fig = truth_figures(out, truth, load_rig(fast_rig))
     assert fig["matched"] == 1.0
     assert [f["points"] for f in fig["loops"]] == [POOL, POOL, n - 2 * POOL]
     for got, want in zip(fig["loops"], s["loops"], strict=True):

@@ -16,7 +16,8 @@ import sys
 
 import numpy as np
 import pytest
-from _sim import ROOT, calibrate_on_sim, child_env, start_run
+from _sim import ROOT, child_env, lockstep_rig, start_run
+from conftest import reference_rig_text
 from test_run import _finish, _summary
 
 from benchmarks.faults import _wait_traj
@@ -30,33 +31,6 @@ pytestmark = pytest.mark.slow
 
 LOOP_S = 4.0
 MOVE = "camera 50 0 0 5"  # 50 mm along the camera's x, 5 deg about its viewing axis
-
-
-def _reference_rig_text() -> str:
-    """The shipped rig with the placeholder reference tool, and the filter told the relative
-    pose's noise: ~0.37 mm per axis on the simulated tracker (the reference's rotation noise
-    over the ~270 mm to the tip), against 0.12-0.25 mm of the tip alone (docs/controller.md)."""
-    text = default_rig_path().read_text()
-    assert text.count('reference_rom = ""') == 1
-    assert text.count("measurement_noise_mm = 0.25") == 1
-    return text.replace('reference_rom = ""', 'reference_rom = "placeholder"').replace(
-        "measurement_noise_mm = 0.25", "measurement_noise_mm = 0.4")
-
-
-@pytest.fixture(scope="module")
-def ref_lab(tmp_path_factory) -> dict:
-    """A lab folder calibrated with the reference tool (zeroing, registration of the reference
-    tool's frame to the base, CC-pretrained weights; no data collection)."""
-    cwd = tmp_path_factory.mktemp("ref-lab")
-    rig_path = cwd / "ref_rig.toml"
-    rig_path.write_text(_reference_rig_text())
-    proc = calibrate_on_sim(cwd, rig_path, "--skip-collection", "--train", "pretrain")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    bundle = cwd / "calibrations" / "current"
-    calib = json.loads((bundle / "calibration.json").read_text())
-    assert calib["registration_frame"] == "reference"
-    assert json.loads((bundle / "summary.json").read_text())["registration_frame"] == "reference"
-    return {"cwd": cwd, "rig_path": rig_path, "root": cwd / "calibrations"}
 
 
 def _points(data: dict, points: np.ndarray, xy: np.ndarray, loop: int) -> np.ndarray:
@@ -81,7 +55,7 @@ def _run_with_move(sp: SimProcess, out, args: list[str], cwd, at_s: float,
     return code, so, se, t
 
 
-def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_lab, tmp_path):
+def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_path):
     """4 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
     moves in loop 2, the reference is hidden for 1 s in loop 4. Loop 3 against loop 1: the
     tip error per loop (measured and true) and the mean shift of the tip at the points differ
@@ -89,12 +63,12 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_lab, tmp_path)
     marker and the run completed."""
     out = tmp_path / "run"
     truth = tmp_path / "truth.csv"
-    rig_path = ref_lab["rig_path"]
+    rig_path = lockstep_rig(tmp_path / "rig.toml", ref_bundle["rig_path"])
     with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth)) as sp:
         code, _, err, t_move = _run_with_move(
-            sp, out, ["--rig", str(rig_path), "--bundle", str(ref_lab["root"]),
+            sp, out, ["--rig", str(rig_path), "--bundle", str(ref_bundle["root"]),
                       "--no-learning", "--loops", "4", "--loop-period-s", str(LOOP_S)],
-            ref_lab["cwd"], 1.5 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
+            ref_bundle["cwd"], 1.5 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
     assert code == EXIT_OK, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE" and s["tracker_frame"] == "reference"
@@ -138,7 +112,7 @@ def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
     confirms the jump in three frames and the loop stops on it (TRACKER_FRAME_MOVED: ramp to
     straight, disable, exit 3), saying the robot must be re-registered."""
     out = tmp_path / "run"
-    rig_path = sim_bundle["rig_path"]
+    rig_path = lockstep_rig(tmp_path / "rig.toml", sim_bundle["rig_path"])
     with SimProcess("--lockstep", "--rig", str(rig_path)) as sp:
         code, _, err, t_move = _run_with_move(
             sp, out, ["--rig", str(rig_path), "--bundle", str(sim_bundle["root"]),
@@ -168,15 +142,20 @@ def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
     assert "tdcr run: safety stop: tracker frame moved" in err
 
 
-def test_a_calibration_made_in_the_other_frame_is_refused(sim_bundle, ref_lab, tmp_path):
+def test_a_calibration_made_in_the_other_frame_is_refused(sim_bundle, ref_bundle, tmp_path):
     """A rig file with a reference tool and a calibration made without one (its registration
-    maps the tracker frame), and the other way round: refused before anything starts."""
+    maps the tracker frame), and the other way round: refused before anything starts. The
+    reference calibration says which frame it registered."""
+    bundle = ref_bundle["root"] / "current"
+    assert json.loads((bundle / "calibration.json").read_text())["registration_frame"] \
+        == "reference"
+    assert json.loads((bundle / "summary.json").read_text())["registration_frame"] == "reference"
     plain = tmp_path / "plain.toml"
     shutil.copyfile(default_rig_path(), plain)
     ref = tmp_path / "ref.toml"
-    ref.write_text(_reference_rig_text())
+    ref.write_text(reference_rig_text())
     for rig_path, root, says in ((ref, sim_bundle["root"], "made without a reference tool"),
-                                 (plain, ref_lab["root"], "made with a reference tool")):
+                                 (plain, ref_bundle["root"], "made with a reference tool")):
         out = tmp_path / f"run-{rig_path.stem}"
         cmd = [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--bundle",
                str(root), "--quiet", "--out", str(out)]
@@ -189,14 +168,14 @@ def test_a_calibration_made_in_the_other_frame_is_refused(sim_bundle, ref_lab, t
 
 
 @pytest.mark.realtime
-def test_in_real_time_a_moved_camera_with_a_reference_changes_nothing(ref_lab, tmp_path):
+def test_in_real_time_a_moved_camera_with_a_reference_changes_nothing(ref_bundle, tmp_path):
     """The same against a real-time ``tdcr sim`` (nothing waits for the controller): 2 loops,
     the camera moved in the first; the run completes, no jump of the move's size, loop 2's tip
     error within 0.5 mm of loop 1's (measured and true)."""
     from test_realtime_e2e import QUICK, _skip_while_stolen
 
     _skip_while_stolen()
-    text = ref_lab["rig_path"].read_text()
+    text = ref_bundle["rig_path"].read_text()
     for key in ("tpdo_timeout_cycles", "heartbeat_timeout_cycles"):
         text, n = re.subn(rf"(?m)^{key} = \S+", f"{key} = {QUICK[key]}", text)
         assert n == 1, key
@@ -206,9 +185,9 @@ def test_in_real_time_a_moved_camera_with_a_reference_changes_nothing(ref_lab, t
     with SimProcess("--rig", str(rig_path), "--truth-log", str(truth)) as sp:
         proc = subprocess.Popen(
             [sys.executable, "-m", "tdcr.cli", "run", "--rig", str(rig_path), "--bundle",
-             str(ref_lab["root"]), "--no-learning", "--loops", "2", "--loop-period-s",
+             str(ref_bundle["root"]), "--no-learning", "--loops", "2", "--loop-period-s",
              str(LOOP_S), "--bus", sp.bus, "--tracker-port", sp.pty, "--quiet", "--out",
-             str(out)], cwd=ref_lab["cwd"], env=child_env(), stdout=subprocess.PIPE,
+             str(out)], cwd=ref_bundle["cwd"], env=child_env(), stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True)
         try:
             assert math.isfinite(_wait_traj(out, proc, 0.5 * LOOP_S))
