@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _sim import ROOT, child_env, start_run
-from test_run import LOOP_S, _finish, _log_intact, _start_run, _summary, _wait_run_time
+from test_run import LOOP_S, _finish, _log_intact, _sim, _start_run, _summary, _wait_run_time
 from test_run import calibration_file as calibration_file
+from test_run import rig_path as rig_path
 
 from controller.learning.learner import PROCESS_NAME
 from controller.learning.online_training import TrainerSpec, travel_violation
@@ -42,7 +43,7 @@ def _learner_pid(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
 
 
 def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibration_file,
-                                                                           tmp_path):
+                                                                           rig_path, tmp_path):
     """The tracker's serial line goes away (``unplug``: its pty closed, as a pulled USB cable
     does) and comes back at a new pty behind the same link (``replug``, as udev's by-id link):
     the loop holds, re-opens it off the cycle and tracks on. Then defect 1: an exception raised
@@ -50,11 +51,12 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
     the logs, writes summary.json naming the error, and exits 1."""
     out = tmp_path / "run"
     link = tmp_path / "tracker"
-    with SimProcess("--lockstep", "--pty-link", str(link)) as sp:
+    with _sim(rig_path, "--pty-link", str(link)) as sp:
         # lockstep runs several times faster than real time: the planted bug comes late
         # enough in the run that the re-opening (about a second of wall time) is done
         cmd = [sys.executable, "-m", "benchmarks.fault_hooks", "raise-in-cycle", "22.0", "--",
-               "--calibration", str(calibration_file), "--loop-period-s", str(LOOP_S),
+               "--rig", str(rig_path), "--calibration", str(calibration_file),
+               "--loop-period-s", str(LOOP_S),
                "--loops", "7", "--no-learning", "--bus", sp.bus, "--tracker-port", str(link),
                "--lockstep", "--quiet", "--out", str(out)]
         proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE,
@@ -78,7 +80,8 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
     back = np.isfinite(data["measured_x_mm"]) & (data["traj_t_s"] > 20.0)
     assert back.sum() > 100, back.sum()
     ramp = np.isnan(data["traj_t_s"]) & (data["t_s"] > 5.0)
-    assert ramp.sum() >= load_rig().safety.stop_ramp_s * load_rig().loop.rate_hz
+    rig = load_rig(rig_path)
+    assert ramp.sum() >= rig.safety.stop_ramp_s * rig.loop.rate_hz
     assert s["can_log"] and s["can_log"]["dropped"] == 0, s["can_log"]
 
 
@@ -106,13 +109,13 @@ def test_sigterm_during_calibration_disables_the_drives_and_writes_the_summary(t
 
 
 def test_the_supervisor_restarts_a_dead_learner_then_kills_a_hung_one_within_its_budget(
-        calibration_file, tmp_path):
+        calibration_file, rig_path, tmp_path):
     """Defect 4: the learner supervised from outside the cycle. Killed, it is restarted (the
     run learns on); the restarted one stopped by SIGSTOP keeps its process but not its
     heartbeat: hung, and with the budget of one restart spent, learning is switched off and the
     run goes on to its end in application mode, saying why."""
     out = tmp_path / "run"
-    with SimProcess("--lockstep") as sp:
+    with _sim(rig_path) as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "4",
                           "--set", "learning.learner_hung_s=1.0",
                           "--set", "learning.max_learner_restarts=1")
