@@ -19,7 +19,7 @@ from controller.rig_config import default_rig_path, load_rig
 from simulator.plant import Plant
 from simulator.sim_process import SimProcess, rig_on_sim
 from tdcr.sim_check import truth_errors
-from tests._sim import assert_registration_of_the_built_robot
+from tests._sim import assert_registration_of_the_built_robot, lockstep_rig
 
 # one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
 pytestmark = pytest.mark.xdist_group("calibration_sim")
@@ -62,7 +62,10 @@ def calibrated(tmp_path_factory):
     zeroing ends in (0.3 s after it, before the registration sweep)."""
     import tdcr.sim_check as sim_check
 
-    path = _rig_file(tmp_path_factory.mktemp("calib"))
+    # at the lockstep tests' control rate (tests/_sim.py): the calibration's accuracy at the
+    # shipped rate is tests/test_calibrate.py's
+    drawn = _rig_file(tmp_path_factory.mktemp("calib"))
+    path = lockstep_rig(drawn.with_name("rig-100hz.toml"), drawn)
     rig = load_rig(path)
     seen: dict = {}
 

@@ -98,12 +98,14 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
     # log, which a loaded machine reads late: 6.41 s was seen)
     assert LOOP_S < t_move < 2.0 * LOOP_S
     # the frames themselves did not move: in the 0.5 s after the move the measured tip is
-    # where it was at the same trajectory time a loop earlier (the same commands)
+    # where it was at the same trajectory time a loop earlier (the same commands); the median
+    # of the frames, since a tracker outlier among the ~30 moved their mean by 0.53 mm once
+    # (without the reference the move puts the tip ~50 mm off)
     meas = np.column_stack([data[f"measured_{a}_mm"] for a in "xyz"])
     clock = data["traj_t_s"]
     after = np.flatnonzero((clock >= t_move) & (clock < t_move + 0.5))
     earlier = np.searchsorted(clock, clock[after] - LOOP_S)
-    diff = np.nanmean(meas[after] - meas[earlier], axis=0)
+    diff = np.nanmedian(meas[after] - meas[earlier], axis=0)
     assert np.linalg.norm(diff) < 0.5, diff
 
 
