@@ -199,13 +199,14 @@ def test_goals_and_report_say_what_was_missed():
 
 
 @pytest.mark.slow
-def test_short_free_space_experiment_end_to_end(sim_bundle, tmp_path):
+def test_short_free_space_experiment_end_to_end(sim_bundle, fast_rig, tmp_path):
     """One short experiment through the real stack: the report, the JSON and the figures.
 
     Its output folder starts with the suite's calibration of the shipped rig (the sim_bundle
     fixture's calibration.json, zeroed and registered on ``tdcr sim --lockstep`` as the
     experiment's own ``calibrate_once`` does): the experiment takes a calibration it finds
-    there and runs on it. ``calibrate_once`` itself: the test after this one."""
+    there and runs on it. ``calibrate_once`` itself: the test after this one. The sessions run
+    at the lockstep tests' control rate (tests/_sim.py)."""
     import shutil
 
     from tdcr.experiments.cli import run_and_report
@@ -216,7 +217,7 @@ def test_short_free_space_experiment_end_to_end(sim_bundle, tmp_path):
     shutil.copyfile(given, out / "calibration.json")
     opts = SuiteOptions(repeats=1, max_loops=2, fnn_loops=1, loop_period_s=3.0,
                         trajectories=("circle",), jobs=2)
-    results = run_and_report(["free-space"], out, opts)
+    results = run_and_report(["free-space"], out, opts, str(fast_rig))
     assert (out / "calibration.json").read_bytes() == given.read_bytes()  # used, not remade
     on_disk = json.loads((out / "results.json").read_text())
     cc = on_disk["free_space"]["circle"]["ccminn"]

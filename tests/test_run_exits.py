@@ -43,7 +43,7 @@ def _learner_pid(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
 
 
 def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibration_file,
-                                                                           rig_path, tmp_path):
+                                                                           tmp_path):
     """The tracker's serial line goes away (``unplug``: its pty closed, as a pulled USB cable
     does) and comes back at a new pty behind the same link (``replug``, as udev's by-id link):
     the loop holds, re-opens it off the cycle and tracks on. Then defect 1: an exception raised
@@ -51,12 +51,13 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
     the logs, writes summary.json naming the error, and exits 1."""
     out = tmp_path / "run"
     link = tmp_path / "tracker"
-    with _sim(rig_path, "--pty-link", str(link)) as sp:
+    with SimProcess("--lockstep", "--pty-link", str(link)) as sp:
         # lockstep runs several times faster than real time: the planted bug comes late
-        # enough in the run that the re-opening (about a second of wall time) is done
+        # enough in the run that the re-opening (about a second of wall time) is done. At the
+        # shipped 250 Hz, not the lockstep tests' 100 Hz: there the run's 10 s of tracker_lost_s
+        # passed in ~2 s of wall time on a loaded machine, before the re-opening
         cmd = [sys.executable, "-m", "benchmarks.fault_hooks", "raise-in-cycle", "22.0", "--",
-               "--rig", str(rig_path), "--calibration", str(calibration_file),
-               "--loop-period-s", str(LOOP_S),
+               "--calibration", str(calibration_file), "--loop-period-s", str(LOOP_S),
                "--loops", "7", "--no-learning", "--bus", sp.bus, "--tracker-port", str(link),
                "--lockstep", "--quiet", "--out", str(out)]
         proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE,
@@ -80,8 +81,7 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
     back = np.isfinite(data["measured_x_mm"]) & (data["traj_t_s"] > 20.0)
     assert back.sum() > 100, back.sum()
     ramp = np.isnan(data["traj_t_s"]) & (data["t_s"] > 5.0)
-    rig = load_rig(rig_path)
-    assert ramp.sum() >= rig.safety.stop_ramp_s * rig.loop.rate_hz
+    assert ramp.sum() >= load_rig().safety.stop_ramp_s * load_rig().loop.rate_hz
     assert s["can_log"] and s["can_log"]["dropped"] == 0, s["can_log"]
 
 
