@@ -130,32 +130,3 @@ def ref_bundle(tmp_path_factory) -> dict:
     """Like ``sim_bundle``, calibrated with the reference tool: the registration maps the
     reference tool's frame to the base."""
     return _shared_lab(tmp_path_factory, "ref-bundle", reference_rig_text())
-
-
-#: niceness of a test that is not marked ``realtime`` (and of the processes it starts): a lockstep
-#: run waits for nothing, so on a loaded machine it yields the CPUs to the real-time tests'
-#: simulator and controller, whose threads outside SCHED_FIFO (and the GIL they hold) a busy
-#: neighbour at equal priority delayed into heartbeat errors
-BACKGROUND_NICE = 10
-_WORKER_NICE = os.getpriority(os.PRIO_PROCESS, 0)  # as the worker was started
-
-
-@pytest.fixture(autouse=True)
-def _realtime_first(request):
-    """Run every test but the ``realtime`` ones at ``BACKGROUND_NICE``, then back at the
-    worker's own priority where the system allows it (raising a priority needs CAP_SYS_NICE:
-    elsewhere the worker stays lowered, as every other worker does, which is today's order)."""
-    realtime = request.node.get_closest_marker("realtime") is not None
-    _set_nice(_WORKER_NICE if realtime else _WORKER_NICE + BACKGROUND_NICE)
-    yield
-    _set_nice(_WORKER_NICE)
-
-
-def _set_nice(value: int) -> None:
-    """Every thread of this process at niceness ``value`` (Linux: niceness is per thread)."""
-    import contextlib
-
-    tasks = os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ["0"]
-    for tid in (int(t) for t in tasks):
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, tid, value)
