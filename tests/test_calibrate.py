@@ -28,7 +28,7 @@ from controller.records.dataset import Dataset
 from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
 from tdcr.sim_check import TIP_CHECK_BEND_RAD, truth_errors
-from tests._sim import LOCKSTEP_TEST_RATE_HZ, assert_registration_of_the_built_robot
+from tests._sim import assert_registration_of_the_built_robot, lockstep_rig
 
 # one worker runs this module: its module fixture is set up once (pytest-xdist, loadgroup)
 pytestmark = pytest.mark.xdist_group("calibrate")
@@ -232,11 +232,11 @@ def test_sigint_during_collection_leaves_the_previous_bundle(calibrated):
     quick = calibrated["rig_path"].with_name("quick.toml")
     text = calibrated["rig_path"].read_text()
     for old, new in (("move_speed_mm_s = 5.0", "move_speed_mm_s = 10.0"),
-                     ("registration_directions = 8", "registration_directions = 4"),
-                     ("rate_hz = 250.0", f"rate_hz = {LOCKSTEP_TEST_RATE_HZ}")):
+                     ("registration_directions = 8", "registration_directions = 4")):
         assert old in text, old
         text = text.replace(old, new)
     quick.write_text(text)
+    lockstep_rig(quick, quick)
     with SimProcess("--lockstep", "--rig", str(quick)) as sp:
         proc = subprocess.Popen(_calibrate_cmd(sp, quick, out, 4025),
                                 cwd=ROOT, env=_env(), stdout=subprocess.PIPE,

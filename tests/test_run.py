@@ -34,14 +34,8 @@ def calibration_file(sim_bundle) -> Path:
     return path
 
 
-@pytest.fixture(scope="module")
-def rig_path(fast_rig) -> Path:
-    """The rig file of this module's runs (simulator and controller)."""
-    return fast_rig
-
-
 def _sim(rig_path: Path, *args: str) -> SimProcess:
-    """``tdcr sim --lockstep`` on the rig file ``rig_path``."""
+    """``tdcr sim --lockstep`` on the rig file ``rig_path`` (the fast_rig fixture's)."""
     return SimProcess("--lockstep", "--rig", str(rig_path), *args)
 
 
@@ -84,11 +78,11 @@ def _log_intact(out: Path) -> dict[str, np.ndarray]:
     return data
 
 
-def test_online_learning_reaches_application_mode(calibration_file, rig_path, tmp_path):
+def test_online_learning_reaches_application_mode(calibration_file, fast_rig, tmp_path):
     """Issue 5's end-to-end run: from the 100-sample pretrained CCMINN, online learning on the
     circle brings RMVDPE below 1 % and the controller switches to application mode."""
     out = tmp_path / "run"
-    with _sim(rig_path) as sp:
+    with _sim(fast_rig) as sp:
         # --stop-after-application 1: the run ends after the first loop on the frozen weights
         # (what the paper's protocol measures); --loops 5 stays the limit
         proc = _start_run(sp, calibration_file, out, "--loops", "5", "--loop-period-s", "10",
@@ -142,7 +136,7 @@ def test_online_learning_reaches_application_mode(calibration_file, rig_path, tm
     assert switched["model_mvdpe_mm"] == pytest.approx(switched["mvdpe_mm"])
 
 
-def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, rig_path, tmp_path):
+def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, fast_rig, tmp_path):
     """Lockstep runs do not depend on the machine's speed: the tracker answers before the next
     SYNC, a due current is waited for and the learner's weights come at a fixed simulated time
     after the pool, so two runs write the same run log, byte for byte, learning included.
@@ -157,7 +151,7 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, rig_path, tmp
         out = tmp_path / name
         # the first simulator also writes its truth log (the run cannot see it, and does not
         # change: the logs are compared below)
-        with _sim(rig_path, "--second-tool",
+        with _sim(fast_rig, "--second-tool",
                         *(("--truth-log", str(truth)) if name == "a" else ())) as sp:
             code, _, err = _finish(_start_run(sp, calibration_file, out, "--loops", "2"))
         assert code == 0, err[-3000:]
@@ -171,7 +165,7 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, rig_path, tmp
     # every loop (the sampling is the controller's), and the true tip its own, close by
     from simulator.truth_log import truth_figures
 
-    fig = truth_figures(tmp_path / "a", truth, load_rig(rig_path))
+    fig = truth_figures(tmp_path / "a", truth, load_rig(fast_rig))
     assert fig["matched"] == 1.0 and len(fig["loops"]) == 2
     for got, want in zip(fig["loops"], _summary(tmp_path / "a")["loops"], strict=True):
         # (the run log keeps 0.1 um: a single point differs by that much, measured 3e-5 mm)
@@ -186,10 +180,10 @@ def test_a_lockstep_run_is_repeatable_to_the_bit(calibration_file, rig_path, tmp
     # a drive's EMCY ("fault 2 2310", overcurrent): the end of the tracker-fault run below
     ("mute 3", "HEARTBEAT_LOST", "heartbeat"),
 ])
-def test_drive_faults_stop_with_their_reason(calibration_file, rig_path, tmp_path, command, reason,
+def test_drive_faults_stop_with_their_reason(calibration_file, fast_rig, tmp_path, command, reason,
                                             text):
     out = tmp_path / "run"
-    with _sim(rig_path) as sp:
+    with _sim(fast_rig) as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
         _wait_run_time(out, proc, 2.0)
         assert sp.command(command).startswith("OK")
@@ -212,13 +206,13 @@ def _assert_safety_stop(out: Path, code: int, err: str, reason: str, text: str) 
 
 
 def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_an_emcy_stops(
-        calibration_file, rig_path, tmp_path):
+        calibration_file, fast_rig, tmp_path):
     """One learning run, two tracker faults it rides through: the marker hidden for 2 s
     (held, learning paused, resumed), then 30 damaged replies (rejected, counted, said). Then
     a drive's EMCY (overcurrent) ends it: a safety stop with its reason, the run having gone
     on through both tracker faults to it (the EMCY, not a tracker fault, is what stopped it)."""
     out = tmp_path / "run"
-    with _sim(rig_path) as sp:
+    with _sim(fast_rig) as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "5")
         _wait_run_time(out, proc, 2.0)
         assert sp.command("hide 2").startswith("OK")
@@ -236,7 +230,7 @@ def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_a
     assert data["t_s"][-1] > 9.5  # on to the EMCY, past both tracker faults
     # the measured columns say the tool is missing (NaN), not the last frame over again
     hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0) & (data["t_s"] < 9.5)
-    assert hidden.sum() > 0.8 * 2.0 * load_rig(rig_path).loop.rate_hz, hidden.sum()
+    assert hidden.sum() > 0.8 * 2.0 * load_rig(fast_rig).loop.rate_hz, hidden.sum()
     assert np.all(np.isfinite(data["filtered_x_mm"][hidden]))  # the filter predicts on
     # the damaged replies: counted, and a person is told, while it happens and at the end
     assert s["tracker"]["crc_errors"] + s["tracker"]["framing_errors"] >= 20
@@ -246,9 +240,9 @@ def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_a
     assert s["records"] == {"run_log_dropped": 0, "drives_tx_dropped": 0, "drives_rx_bad": 0}
 
 
-def test_sigterm_ramps_to_straight_and_disables(calibration_file, rig_path, tmp_path):
+def test_sigterm_ramps_to_straight_and_disables(calibration_file, fast_rig, tmp_path):
     out = tmp_path / "run"
-    with _sim(rig_path) as sp:
+    with _sim(fast_rig) as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
         _wait_run_time(out, proc, 3.0)
         proc.send_signal(signal.SIGTERM)
@@ -263,7 +257,7 @@ def test_sigterm_ramps_to_straight_and_disables(calibration_file, rig_path, tmp_
     # the ramp is in the run log (its rows have no trajectory time) and it ended with the
     # modules at the straight pose, before the drives were disabled
     ramp = np.isnan(data["traj_t_s"])
-    rig = load_rig(rig_path)
+    rig = load_rig(fast_rig)
     assert ramp.sum() >= rig.safety.stop_ramp_s * rig.loop.rate_hz, ramp.sum()
     assert ramp[-1] and not ramp[0]
     zero = CalibrationResult.load(calibration_file, load_rig()).zero_mm
@@ -274,7 +268,7 @@ def test_sigterm_ramps_to_straight_and_disables(calibration_file, rig_path, tmp_
     assert np.max(np.abs(act[~ramp][-1] - zero)) > 1.0  # it was bent when the ramp began
 
 
-def test_non_finite_model_output_holds_then_stops(calibration_file, rig_path, tmp_path):
+def test_non_finite_model_output_holds_then_stops(calibration_file, fast_rig, tmp_path):
     """The loop in this process against the simulator; the model turns to NaN after 2 s."""
     import torch
 
@@ -284,7 +278,7 @@ def test_non_finite_model_output_holds_then_stops(calibration_file, rig_path, tm
     from controller.trajectories import make_trajectory
     from tdcr.run import prepare_model
 
-    rig = load_rig(rig_path)
+    rig = load_rig(fast_rig)
     _, scripted, weights, _ = prepare_model(rig, None)
 
     class TurnsNaN:
@@ -304,7 +298,7 @@ def test_non_finite_model_output_holds_then_stops(calibration_file, rig_path, tm
             return out * float("nan") if self.moving > 2 * rig.loop.rate_hz else out
 
     calib = CalibrationResult.load(calibration_file, rig)
-    with _sim(rig_path) as sp, rig_on_sim(sp, rig) as (drives, client, _):
+    with _sim(fast_rig) as sp, rig_on_sim(sp, rig) as (drives, client, _):
         log = RunLog(tmp_path / "run_log.csv")
         loop = ControlLoop(rig, drives, client, TurnsNaN(), weights, calib.zero_mm,
                            Registration.from_calibration(calib.registration),

@@ -19,7 +19,6 @@ import pytest
 from _sim import ROOT, child_env, start_run
 from test_run import LOOP_S, _finish, _log_intact, _sim, _start_run, _summary, _wait_run_time
 from test_run import calibration_file as calibration_file
-from test_run import rig_path as rig_path
 
 from controller.learning.learner import PROCESS_NAME
 from controller.learning.online_training import TrainerSpec, travel_violation
@@ -109,13 +108,13 @@ def test_sigterm_during_calibration_disables_the_drives_and_writes_the_summary(t
 
 
 def test_the_supervisor_restarts_a_dead_learner_then_kills_a_hung_one_within_its_budget(
-        calibration_file, rig_path, tmp_path):
+        calibration_file, fast_rig, tmp_path):
     """Defect 4: the learner supervised from outside the cycle. Killed, it is restarted (the
     run learns on); the restarted one stopped by SIGSTOP keeps its process but not its
     heartbeat: hung, and with the budget of one restart spent, learning is switched off and the
     run goes on to its end in application mode, saying why."""
     out = tmp_path / "run"
-    with _sim(rig_path) as sp:
+    with _sim(fast_rig) as sp:
         proc = _start_run(sp, calibration_file, out, "--loops", "4",
                           "--set", "learning.learner_hung_s=1.0",
                           "--set", "learning.max_learner_restarts=1")
