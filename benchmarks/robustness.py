@@ -1,6 +1,7 @@
 """Will it work on my robot? The whole learning session on a seeded family of plants.
 
     python -m benchmarks.robustness --json PATH [--plants 12] [--seed 0] [--jobs 2] [--out DIR]
+                                    [--base-tilt-deg DEG]
 
 Each plant is a robot of another length, built with other errors, with another tracker and
 payload, drawn from :data:`RANGES` (seeded: plant i of seed S is the same whatever ``--plants``
@@ -51,6 +52,8 @@ payload                          0 - 100 g       hung after calibration, hanging
 
 The disks' spacing spread, sheath exit offsets, base tilt, tracker placement and marker
 offset stay the shipped rig's; ``geometry_seed`` and ``tracker.seed`` are drawn per plant.
+``--base-tilt-deg DEG`` puts every base DEG from level instead (in the shipped tilt's
+direction): what a lab that levelled its base gets (docs/robustness.md, "A levelled base").
 
 Per plant in the JSON (``plants``): its parameters, ``completed`` (calibrated, and the
 session's ``summary.json`` says "run complete") with ``reason`` when not, ``mvdpe_mm`` (the
@@ -219,14 +222,31 @@ class PlantSample:
                 "tracker_noise_axial_mm": tr.get("noise_axial_mm"),
                 "tracker_latency_s": tr.get("latency_s"),
                 "payload_g": self.payload_g,
+                "base_tilt_deg": list(p.get("base_tilt_deg", load_rig().plant.base_tilt_deg)),
                 "geometry_seed": p["geometry_seed"], "tracker_seed": tr["seed"],
                 "circle_diameter_mm": self.circle_diameter_mm}
 
 
-def sample_plants(n: int, seed: int = 0) -> list[PlantSample]:
-    """``n`` plants of the family (:data:`RANGES`); plant i depends on (``seed``, i) only."""
+def leveled_tilt_deg(tilt_deg: float) -> tuple[float, float]:
+    """``plant.base_tilt_deg`` (about x, y of B) for a base ``tilt_deg`` from level in the
+    shipped rig's direction (0.4, -0.3 deg: 0.5 deg; x when the shipped base is level)."""
+    if not 0.0 <= tilt_deg <= 10.0 or not math.isfinite(tilt_deg):
+        raise ValueError(f"base tilt {tilt_deg!r} deg: must be in [0, 10]")
+    tx, ty = load_rig().plant.base_tilt_deg
+    norm = math.hypot(tx, ty)
+    if norm == 0.0:
+        return float(tilt_deg), 0.0
+    return tx / norm * tilt_deg, ty / norm * tilt_deg
+
+
+def sample_plants(n: int, seed: int = 0, base_tilt_deg: float | None = None
+                  ) -> list[PlantSample]:
+    """``n`` plants of the family (:data:`RANGES`); plant i depends on (``seed``, i) only.
+    ``base_tilt_deg``: every base tilted this far from level (:func:`leveled_tilt_deg`)
+    instead of the shipped rig's tilt; not a draw, so the draws stay the same."""
     if n < 1:
         raise ValueError(f"n = {n}: must be >= 1")
+    tilt = None if base_tilt_deg is None else list(leveled_tilt_deg(base_tilt_deg))
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed, i])
@@ -248,6 +268,8 @@ def sample_plants(n: int, seed: int = 0) -> list[PlantSample]:
             "geometry_seed": geometry_seed,
             "tracker": {"seed": tracker_seed, "noise_mm": drawn["plant.tracker.noise_axial_mm"]
                         / drawn["tracker_depth_ratio"]}}
+        if tilt is not None:
+            plant["base_tilt_deg"] = tilt
         skipped = []
         for r in RANGES:
             if not r.key.startswith("plant."):
@@ -627,14 +649,16 @@ def print_goals(results: Mapping[str, Any]) -> None:
 
 
 def run(n: int, seed: int, jobs: int, out: Path,
-        say: Callable[[str], None] = print) -> dict[str, Any]:
-    """Sample ``n`` plants, run each (``jobs`` at a time) into ``out/<plant>``; the results."""
+        say: Callable[[str], None] = print, base_tilt_deg: float | None = None
+        ) -> dict[str, Any]:
+    """Sample ``n`` plants, run each (``jobs`` at a time) into ``out/<plant>``; the results.
+    ``base_tilt_deg``: see :func:`sample_plants`."""
     from tdcr.experiments.controller_host import ControllerHost, session_env
 
     if jobs < 1:
         raise ValueError(f"jobs = {jobs}: must be >= 1")
     t0 = time.monotonic()
-    samples = sample_plants(n, seed)
+    samples = sample_plants(n, seed, base_tilt_deg)
     notes = skipped_notes(samples)
     for note in notes:
         say(f"note: {note}")
@@ -670,7 +694,8 @@ def run(n: int, seed: int, jobs: int, out: Path,
         host.close()
     return summarize([records[s.index] for s in samples], time.monotonic() - t0, notes,
                      {"plants": n, "seed": seed, "jobs": jobs, "out": str(out),
-                      "session_loops": SESSION_LOOPS, "loop_period_s": LOOP_PERIOD_S})
+                      "session_loops": SESSION_LOOPS, "loop_period_s": LOOP_PERIOD_S,
+                      "base_tilt_deg": base_tilt_deg})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -682,14 +707,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=2, help="plants run at once (default 2)")
     p.add_argument("--out", type=Path, help="keep every plant's rig files, calibration "
                    "bundle and run folder here (default: a new temporary folder)")
+    p.add_argument("--base-tilt-deg", type=float, metavar="DEG",
+                   help="every robot's base this far from level (deg, in the shipped rig's "
+                        "direction), as a lab that levelled its base has it (default: the "
+                        "shipped rig's 0.4, -0.3 deg)")
     args = p.parse_args(argv)
     if args.plants < 1 or args.jobs < 1:
         p.error("--plants and --jobs must be >= 1")
+    if args.base_tilt_deg is not None and not 0.0 <= args.base_tilt_deg <= 10.0:
+        p.error(f"--base-tilt-deg {args.base_tilt_deg:g}: must be in [0, 10]")
     out = args.out or Path(tempfile.mkdtemp(prefix="tdcr-robustness-"))
     out.mkdir(parents=True, exist_ok=True)
-    print(f"benchmarks.robustness: {args.plants} plants (seed {args.seed}), {args.jobs} at "
-          f"a time -> {out}")
-    results = run(args.plants, args.seed, args.jobs, out)
+    tilt = ("" if args.base_tilt_deg is None else
+            f", every base {args.base_tilt_deg:g} deg from level")
+    print(f"benchmarks.robustness: {args.plants} plants (seed {args.seed}{tilt}), {args.jobs} "
+          f"at a time -> {out}")
+    results = run(args.plants, args.seed, args.jobs, out, base_tilt_deg=args.base_tilt_deg)
     results["machine"] = machine_info()
     print_plants(results["plants"])
     print_goals(results)
