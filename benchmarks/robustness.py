@@ -227,7 +227,7 @@ class PlantSample:
                 "circle_diameter_mm": self.circle_diameter_mm}
 
 
-def leveled_tilt_deg(tilt_deg: float) -> tuple[float, float]:
+def levelled_tilt_deg(tilt_deg: float) -> tuple[float, float]:
     """``plant.base_tilt_deg`` (about x, y of B) for a base ``tilt_deg`` from level in the
     shipped rig's direction (0.4, -0.3 deg: 0.5 deg; x when the shipped base is level)."""
     if not 0.0 <= tilt_deg <= 10.0 or not math.isfinite(tilt_deg):
@@ -242,11 +242,11 @@ def leveled_tilt_deg(tilt_deg: float) -> tuple[float, float]:
 def sample_plants(n: int, seed: int = 0, base_tilt_deg: float | None = None
                   ) -> list[PlantSample]:
     """``n`` plants of the family (:data:`RANGES`); plant i depends on (``seed``, i) only.
-    ``base_tilt_deg``: every base tilted this far from level (:func:`leveled_tilt_deg`)
+    ``base_tilt_deg``: every base tilted this far from level (:func:`levelled_tilt_deg`)
     instead of the shipped rig's tilt; not a draw, so the draws stay the same."""
     if n < 1:
         raise ValueError(f"n = {n}: must be >= 1")
-    tilt = None if base_tilt_deg is None else list(leveled_tilt_deg(base_tilt_deg))
+    tilt = None if base_tilt_deg is None else list(levelled_tilt_deg(base_tilt_deg))
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed, i])

@@ -19,7 +19,7 @@ from benchmarks.robustness import (
     GOALS,
     RANGES,
     _has_field,
-    leveled_tilt_deg,
+    levelled_tilt_deg,
     plant_record,
     plant_session,
     rig_toml,
@@ -130,13 +130,13 @@ def test_rig_files_load_and_the_plant_builds_them(tmp_path):
 def test_a_levelled_base_changes_the_tilt_and_no_draw(tmp_path):
     shipped = load_rig().plant.base_tilt_deg
     assert math.hypot(*shipped) > 0.0  # the default family's bases are tilted
-    tx, ty = leveled_tilt_deg(0.1)
+    tx, ty = levelled_tilt_deg(0.1)
     assert math.hypot(tx, ty) == pytest.approx(0.1)  # 0.1 deg from level
     assert math.atan2(ty, tx) == pytest.approx(math.atan2(shipped[1], shipped[0]))
-    assert leveled_tilt_deg(0.0) == (0.0, 0.0)
+    assert levelled_tilt_deg(0.0) == (0.0, 0.0)
     for bad in (-0.1, math.nan, 11.0):
         with pytest.raises(ValueError, match="base tilt"):
-            leveled_tilt_deg(bad)
+            levelled_tilt_deg(bad)
     default, levelled = sample_plants(3, seed=0), sample_plants(3, seed=0, base_tilt_deg=0.1)
     assert [s.drawn for s in default] == [s.drawn for s in levelled]
     for a, b in zip(default, levelled, strict=True):
