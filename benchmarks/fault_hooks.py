@@ -20,7 +20,7 @@ import sys
 
 from controller.loop import control_loop
 from controller.loop.control_loop import ControlLoop
-from tdcr.run import main as run_main
+from tdcr.run_args import main as run_main
 
 
 def plant_raise_in_cycle(at_s: float) -> None:

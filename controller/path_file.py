@@ -37,7 +37,6 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.kinematics import cable_lengths_from_tip
 from controller.rig_config import RigConfig
 from controller.trajectories import (
     DEFAULT_LOOP_PERIOD_S,
@@ -275,6 +274,10 @@ def _resample_open(p: Path, rows: list[_Row], timed: bool) -> tuple[np.ndarray, 
 def _check_rates(p: Path, rows: list[_Row], traj: Trajectory, rig: RigConfig) -> None:
     """The constant-curvature tendon rates and accelerations along the path at its timing (a
     closed loop's last point goes on to its first)."""
+    # here, not at the top: `tdcr run` checks --trajectory with this module before it imports
+    # torch (which controller.kinematics does), so that a bad argument is refused at once
+    from controller.kinematics import cable_lengths_from_tip
+
     s, d = rig.robot.length_mm, rig.robot.tendon_radius_mm
     # (N + 1, 2): the loop closed; an open path's end is held
     pts = np.vstack([traj.points, traj.points[:1] if traj.closed else traj.points[-1:]])

@@ -29,7 +29,7 @@ __all__ = ["COMMANDS", "main", "version"]
 #: ``tdcr NAME ARGS`` calls ``function(ARGS)``, so that ``tdcr NAME --help`` shows its options.
 _DELEGATED: dict[str, tuple[str, str]] = {
     "run": ("track a path with the learning controller (the rig or tdcr sim)",
-            "tdcr.run:main"),
+            "tdcr.run_args:main"),
     "calibrate": ("zeroing, tracker registration, training: a calibration bundle",
                   "calibration.calibrate:main"),
     "sim": ("the emulated rig: EPOS4 drives on a CAN bus, NDI tracker on a pty",

@@ -185,7 +185,7 @@ def test_a_tampered_bundle_is_refused(calibrated, tmp_path, name):
 
 
 def test_tdcr_run_refuses_a_tampered_bundle(calibrated, tmp_path, capsys):
-    from tdcr.run import main as run_main
+    from tdcr.run_args import main as run_main
 
     copy = tmp_path / "bundle"
     shutil.copytree(load_bundle(calibrated["out"], calibrated["rig"]).path, copy)

@@ -116,7 +116,7 @@ def test_feedback_reduces_the_error_of_the_learned_feed_forward(rig, learned):
 
 
 def test_closed_loop_needs_a_forward_model(tmp_path, capsys):
-    from tdcr.run import main
+    from tdcr.run_args import main
 
     code = main(["--calibrate", "--closed-loop", "--out", str(tmp_path / "a"), "--quiet"])
     assert code == 2

@@ -120,7 +120,7 @@ def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     assert svc["Restart"] == "no" and svc["KillSignal"] == "SIGTERM"
     assert svc["KillMode"] == "mixed"  # the controller, not its learner, gets the SIGTERM
     assert float(svc["TimeoutStopSec"]) > rig.safety.stop_ramp_s + 5
-    from tdcr.run import EXIT_OPERATOR_STOP
+    from tdcr.run_args import EXIT_OPERATOR_STOP
 
     assert svc["SuccessExitStatus"].split() == [str(EXIT_OPERATOR_STOP)]
     assert "RestartPreventExitStatus" not in svc and "RestartSec" not in svc

@@ -4,11 +4,14 @@ tested with the drive faults in tests/test_run.py, a complete run (0) throughout
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import pytest
+from _sim import ROOT, child_env
 
 from controller.rig_config import default_rig_path
-from tdcr.run import EXIT_CODES, main
+from tdcr.run_args import EXIT_CODES, main
 
 
 def test_exit_codes_are_documented_in_the_help(capsys):
@@ -48,6 +51,25 @@ def test_a_bad_rig_file_trajectory_or_bus_is_bad_input(tmp_path, capsys):
     assert "has no scheme" in capsys.readouterr().err
 
 
+def test_a_bad_rig_file_or_size_is_refused_before_torch_is_imported(tmp_path):
+    """``tdcr run`` checks the rig file, ``--set`` and the trajectory's sizes before it imports
+    the controller: a typo is refused in a fraction of a second, not after torch's 3 s."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(default_rig_path().read_text().replace("rate_hz = 250.0", "rate_hz = -1.0"))
+    script = (
+        "import sys\n"
+        "from tdcr.cli import main\n"
+        f"codes = [main(['run', '--rig', {str(bad)!r}, '--calibrate']),\n"
+        "         main(['run', '--calibrate', '--trajectory', 'circle:diameter_mm=wide']),\n"
+        "         main(['run', '--calibrate', '--set', 'loop.rate_hz=-1'])]\n"
+        "print(codes, 'torch' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=child_env(),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["[2,", "2,", "2]", "False"], proc.stdout + proc.stderr
+    assert "rate_hz" in proc.stderr and "diameter_mm=wide" in proc.stderr
+
+
 def test_a_bad_trajectory_size_is_bad_input(tmp_path, capsys):
     for item, said in (("diameter_mm", "expected KEY=MM"), ("diameter_mm=wide", "KEY=MM"),
                        ("loop_period_s=5", "--loop-period-s"), ("radius_mm=40", "radius_mm"),
@@ -58,7 +80,7 @@ def test_a_bad_trajectory_size_is_bad_input(tmp_path, capsys):
 
 
 def test_trajectory_size_parses_to_mm():
-    from tdcr.run import parse_trajectory_size
+    from tdcr.run_args import parse_trajectory_size
 
     assert parse_trajectory_size(["diameter_mm=90", " width_mm = 12.5"]) == {
         "diameter_mm": 90.0, "width_mm": 12.5}
@@ -91,7 +113,7 @@ def test_a_malformed_path_file_is_one_line_naming_line_and_column(tmp_path, caps
 
 
 def test_a_shape_takes_its_sizes_in_the_trajectory_argument(tmp_path, capsys):
-    from tdcr.run import parse_trajectory_spec
+    from tdcr.run_args import parse_trajectory_spec
 
     assert parse_trajectory_spec("circle:diameter_mm=80") == ("circle", {"diameter_mm": 80.0})
     assert parse_trajectory_spec("rectangle:width_mm=120, height_mm=80") == (
