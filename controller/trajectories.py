@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "DEFAULT_LOOPS",
     "DEFAULT_LOOP_PERIOD_S",
     "TRAJECTORY_NAMES",
     "Trajectory",
@@ -40,6 +41,7 @@ __all__ = [
     "workspace_ok",
 ]
 
+DEFAULT_LOOPS = 10  # loops of a closed path when a run names no count
 DEFAULT_LOOP_PERIOD_S = 20.0  # 100 points at 5 Hz; a 120 mm circle at ~19 mm/s tip speed
 DATA_COLLECTION_DIAMETERS_MM = (36.0, 72.0, 108.0, 144.0, 180.0, 216.0)
 

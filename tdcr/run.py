@@ -20,12 +20,12 @@ received, ``candump -L`` format: :mod:`firmware_bridge.can_log`), ``summary.json
 ``calibration.json`` (when made now), ``weights_final.safetensors``; ``tdcr runs`` lists them,
 ``tdcr report`` reports one.
 
-Exit status (``tdcr.run_args.EXIT_CODES``: the command line, which refuses a bad rig file or
-argument before this module and torch are imported): 0 the run completed; 4 stopped by SIGINT /
-SIGTERM; 3 a safety stop (its reason on stderr and in summary.json); 2 bad input (rig file,
-arguments, bundle, calibration, weights, bus address); 1 a crash (an unexpected error: the robot
-is stopped the same way, the traceback is on stderr). Every one of them ends through the same
-stop path (``run``).
+The command line is ``tdcr.run_args``: it refuses a bad rig file or argument before this module
+and torch are imported. Exit status (``tdcr.exit_status.EXIT_CODES``): 0 the run completed; 4
+stopped by SIGINT / SIGTERM; 3 a safety stop (its reason on stderr and in summary.json); 2 bad
+input (rig file, arguments, bundle, calibration, weights, bus address); 1 a crash (an unexpected
+error: the robot is stopped the same way, the traceback is on stderr). Every one of them ends
+through the same stop path (``run``).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ from controller.path_file import is_path_file, load_path
 from controller.records.atomic_io import atomic_write_bytes, atomic_write_json
 from controller.records.run_log import RunLog
 from controller.rig_config import RigConfig
-from controller.trajectories import Trajectory, TrajectoryError, make_trajectory
+from controller.trajectories import DEFAULT_LOOPS, Trajectory, TrajectoryError, make_trajectory
 from firmware_bridge.can_log import CanLog, LoggedBus, channel_name
 from firmware_bridge.epos4 import Epos4Drives
 from firmware_bridge.igtl.server import IgtlError, IgtlServer, parse_igtl_address
@@ -81,7 +81,7 @@ from firmware_bridge.transport import (
     parse_bus_url,
     shutdown_bus,
 )
-from tdcr.run_args import DEFAULT_LOOPS, stop_record
+from tdcr.exit_status import stop_record
 
 __all__ = ["INPUT_ERRORS", "RunInputError", "RunOptions", "StopRequests", "prepare_model", "run"]
 
@@ -670,10 +670,3 @@ def _print_summary(summary: dict[str, Any]) -> None:
         c.print(f"[bold]{summary['learning_off']}[/bold]")
     if summary.get("problems"):
         c.print("lost or refused on the way: " + "; ".join(summary["problems"]))
-
-
-if __name__ == "__main__":
-    from tdcr.run_args import main
-
-    raise SystemExit(main())
-

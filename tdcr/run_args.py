@@ -3,8 +3,8 @@ torch (the rig file, ``--set``, the trajectory's sizes).
 
 ``main`` refuses a bad rig file or argument before it imports the controller (torch, the
 learner, the drives: 3-4 s), so that a typo costs a fraction of a second; the run itself is
-``tdcr.run.run``. Exit status (:data:`EXIT_CODES`): 0 the run completed; 4 stopped by SIGINT /
-SIGTERM; 3 a safety stop; 2 bad input; 1 a crash.
+``tdcr.run.run``. Exit status (``tdcr.exit_status.EXIT_CODES``): 0 the run completed; 4 stopped
+by SIGINT / SIGTERM; 3 a safety stop; 2 bad input; 1 a crash.
 """
 
 from __future__ import annotations
@@ -13,60 +13,24 @@ import argparse
 import logging
 import math
 import sys
-import time
 from pathlib import Path
 
-from controller.loop.safety import Stop, StopReason
+from controller.loop.safety import StopReason
 from controller.path_file import is_path_file
-from controller.records.atomic_io import atomic_write_json
 from controller.rig_config import RigConfigError, load_rig, overrides_from_assignments
+from controller.trajectories import DEFAULT_LOOPS
+from tdcr.exit_status import (
+    EXIT_BAD_INPUT,
+    EXIT_CODES,
+    EXIT_CRASH,
+    EXIT_OPERATOR_STOP,
+    EXIT_SAFETY_STOP,
+    exit_code,
+    write_refusal,
+)
 from tdcr.runs import run_dir_name
 
-__all__ = ["DEFAULT_LOOPS", "EXIT_BAD_INPUT", "EXIT_CODES", "EXIT_CRASH", "EXIT_OK",
-           "EXIT_OPERATOR_STOP", "EXIT_SAFETY_STOP", "exit_code", "main",
-           "parse_trajectory_size", "parse_trajectory_spec", "stop_record", "write_refusal"]
-
-OPERATOR_STOPS = (StopReason.SIGINT, StopReason.SIGTERM)
-DEFAULT_LOOPS = 10  # loops of a closed path without --loops
-EXIT_OK, EXIT_CRASH, EXIT_BAD_INPUT, EXIT_SAFETY_STOP, EXIT_OPERATOR_STOP = 0, 1, 2, 3, 4
-EXIT_CODES = {EXIT_OK: "run complete",
-              EXIT_CRASH: "crash: an unexpected error, stopped safely (summary.json and the "
-                          "traceback on stderr say where)",
-              EXIT_BAD_INPUT: "bad input: rig file, arguments, bundle, calibration, weights, bus",
-              EXIT_SAFETY_STOP: "safety stop (drive fault, lost link, tracker lost, model "
-                                "output...): its reason on stderr and in summary.json",
-              EXIT_OPERATOR_STOP: "stopped by a person: SIGINT (Ctrl-C) or SIGTERM (systemctl "
-                                  "stop)"}
-
-
-def exit_code(reason: StopReason) -> int:
-    """The exit status of a run that stopped for ``reason`` (:data:`EXIT_CODES`)."""
-    if reason is StopReason.RUN_COMPLETE:
-        return EXIT_OK
-    if reason in OPERATOR_STOPS:
-        return EXIT_OPERATOR_STOP
-    if reason is StopReason.CRASH:
-        return EXIT_CRASH
-    if reason is StopReason.BAD_INPUT:
-        return EXIT_BAD_INPUT
-    return EXIT_SAFETY_STOP
-
-
-def stop_record(stop: Stop) -> dict[str, str]:
-    """``summary.json``'s ``stop``: reason and action names, detail, and the text shown."""
-    return {"reason": stop.reason.name, "action": stop.action.name, "detail": stop.detail,
-            "text": str(stop)}
-
-
-def write_refusal(out: Path | None, text: str) -> None:
-    """``summary.json`` of a run refused before it began (a bad rig file or argument) in
-    ``out``, when a folder was named: a record of what was refused and why."""
-    if out is None:
-        return
-    atomic_write_json(out / "summary.json", {
-        "stop": stop_record(Stop.of(StopReason.BAD_INPUT, text)), "phase": "set-up",
-        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "problems": [text]})
-
+__all__ = ["main", "parse_trajectory_size", "parse_trajectory_spec"]
 
 def parse_trajectory_spec(text: str) -> tuple[str, dict[str, float]]:
     """``"circle:diameter_mm=80"`` -> ``("circle", {"diameter_mm": 80.0})`` (``--trajectory``

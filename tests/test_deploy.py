@@ -120,7 +120,7 @@ def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     assert svc["Restart"] == "no" and svc["KillSignal"] == "SIGTERM"
     assert svc["KillMode"] == "mixed"  # the controller, not its learner, gets the SIGTERM
     assert float(svc["TimeoutStopSec"]) > rig.safety.stop_ramp_s + 5
-    from tdcr.run_args import EXIT_OPERATOR_STOP
+    from tdcr.exit_status import EXIT_OPERATOR_STOP
 
     assert svc["SuccessExitStatus"].split() == [str(EXIT_OPERATOR_STOP)]
     assert "RestartPreventExitStatus" not in svc and "RestartSec" not in svc
@@ -130,7 +130,7 @@ def test_unit_runs_tdcr_run_with_capabilities_and_a_safe_stop(rig):
     assert pre[0] == "+/opt/tdcr-control/deploy/can-up.sh" and pre[1] == argv[argv.index("--rig")
                                                                              + 1]
     # every option the unit passes is one tdcr run knows
-    helptext = subprocess.run([sys.executable, "-m", "tdcr.run", "--help"], cwd=ROOT,
+    helptext = subprocess.run([sys.executable, "-m", "tdcr.cli", "run", "--help"], cwd=ROOT,
                               env=_env(), capture_output=True, text=True, check=True).stdout
     for opt in (a for a in argv if a.startswith("--")):
         assert opt in helptext, opt

@@ -25,7 +25,7 @@ from controller.records.run_log import read_run_log
 from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
 from simulator.truth_log import read_truth_log, true_tips_for_run_log, truth_figures
-from tdcr.run_args import EXIT_BAD_INPUT, EXIT_OK, EXIT_SAFETY_STOP
+from tdcr.exit_status import EXIT_BAD_INPUT, EXIT_OK, EXIT_SAFETY_STOP
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,8 @@ import pytest
 from _sim import ROOT, child_env
 
 from controller.rig_config import default_rig_path
-from tdcr.run_args import EXIT_CODES, main
+from tdcr.exit_status import EXIT_CODES
+from tdcr.run_args import main
 
 
 def test_exit_codes_are_documented_in_the_help(capsys):

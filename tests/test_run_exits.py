@@ -25,7 +25,7 @@ from controller.learning.online_training import TrainerSpec, travel_violation
 from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
 from simulator.sim_process import SimProcess
-from tdcr.run_args import EXIT_CRASH, EXIT_OK, EXIT_OPERATOR_STOP
+from tdcr.exit_status import EXIT_CRASH, EXIT_OK, EXIT_OPERATOR_STOP
 
 pytestmark = pytest.mark.slow
 
