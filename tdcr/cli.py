@@ -83,6 +83,28 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+#: delegated commands whose rig file is checked before their module is imported (torch, scipy:
+#: 1-3 s), so that a typo in it is refused at once; ``tdcr run`` checks its own (with ``--set``,
+#: and writes the refusal to its run folder: tdcr.run_args)
+RIG_CHECKED_FIRST = ("calibrate", "sim")
+
+
+def _rig_argument(argv: list[str]) -> str | None:
+    """The ``--rig PATH`` (or ``--rig=PATH``) of a command's arguments, None without one."""
+    for i, arg in enumerate(argv):
+        if arg == "--rig" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--rig="):
+            return arg.partition("=")[2]
+    return None
+
+
+def _load_only(path: str) -> int:
+    """Load the rig file ``path`` (RigConfigError when it is bad); 0."""
+    load_rig(path)
+    return 0
+
+
 def _delegated(target: str) -> Callable[[list[str]], int]:
     """The ``main(argv)`` of a delegated command, imported only when it runs."""
     module, _, function = target.partition(":")
@@ -136,7 +158,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``tdcr``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] and argv[0] in _DELEGATED:  # own parsers: ``tdcr run --help`` shows theirs
-        return _guarded(_delegated(_DELEGATED[argv[0]][1]), argv[1:])
+        rest = argv[1:]
+        rig = _rig_argument(rest)
+        if argv[0] in RIG_CHECKED_FIRST and rig is not None and not {"-h", "--help"} & set(rest):
+            if _guarded(lambda _: _load_only(rig), rest):
+                return 2
+        return _guarded(_delegated(_DELEGATED[argv[0]][1]), rest)
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
