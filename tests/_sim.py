@@ -4,6 +4,7 @@ Used by several test modules."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -19,6 +20,33 @@ ROOT = Path(__file__).resolve().parents[1]
 def child_env(**extra: str) -> dict[str, str]:
     """Environment for a child ``python -m ...`` of this project."""
     return dict(os.environ, PYTHONPATH=str(ROOT), **extra)
+
+
+def bad_rig(dest: Path) -> Path:
+    """The shipped rig file with an out-of-range control rate (``loop.rate_hz = -1``), at
+    ``dest``."""
+    from controller.rig_config import default_rig_path
+
+    text = default_rig_path().read_text()
+    assert text.count("rate_hz = 250.0") == 1
+    dest.write_text(text.replace("rate_hz = 250.0", "rate_hz = -1.0"))
+    return dest
+
+
+def tdcr_in_a_fresh_interpreter(commands: list[list[str]], modules: tuple[str, ...]
+                                ) -> tuple[list[int], list[str], str]:
+    """``tdcr COMMAND ...`` (``tdcr.cli.main``) for each of ``commands`` in one new Python
+    process: their exit statuses, which of ``modules`` that process had imported at the end,
+    and its stderr."""
+    script = ("import json, sys\n"
+              "from tdcr.cli import main\n"
+              f"codes = [main(c) for c in {commands!r}]\n"
+              f"print(json.dumps([codes, [m for m in {list(modules)!r} if m in sys.modules]]))\n")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=child_env(),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    codes, loaded = json.loads(proc.stdout.strip().splitlines()[-1])
+    return codes, loaded, proc.stderr
 
 
 #: the control rate of the lockstep runs whose subject is not the loop's timing. A lockstep

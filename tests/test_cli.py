@@ -57,22 +57,17 @@ def test_a_bad_rig_file_is_refused_before_the_command_imports_torch(tmp_path):
     """``tdcr calibrate`` and ``tdcr sim`` check ``--rig`` before their modules (torch, scipy)
     are imported: a typo in the rig file is refused at once, with the same message; a good rig
     file goes on to the command (here its parser, which names the bogus option)."""
+    from _sim import bad_rig, tdcr_in_a_fresh_interpreter
+
     from controller.rig_config import default_rig_path
 
-    bad = tmp_path / "bad.toml"
-    bad.write_text(default_rig_path().read_text().replace("rate_hz = 250.0", "rate_hz = -1.0"))
-    script = (
-        "import sys\n"
-        "from tdcr.cli import main\n"
-        f"codes = [main(['calibrate', '--rig', {str(bad)!r}]), main(['sim', '--rig={bad}'])]\n"
-        "print(codes, 'torch' in sys.modules, 'scipy' in sys.modules)\n")
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.split() == ["[2,", "2]", "False", "False"], proc.stdout + proc.stderr
-    assert proc.stderr.count("tdcr: bad rig file:") == 2 and "rate_hz" in proc.stderr
+    bad = bad_rig(tmp_path / "bad.toml")
+    codes, loaded, err = tdcr_in_a_fresh_interpreter(
+        [["calibrate", "--rig", str(bad)], ["sim", f"--rig={bad}"]], ("torch", "scipy"))
+    assert codes == [2, 2] and loaded == [], (codes, loaded, err[-2000:])
+    assert err.count("tdcr: bad rig file:") == 2 and "rate_hz" in err
     good = subprocess.run([sys.executable, "-m", "tdcr.cli", "sim", "--rig",
-                           str(default_rig_path()), "--bogus"], cwd=root, capture_output=True,
+                           str(default_rig_path()), "--bogus"],
+                          cwd=Path(__file__).resolve().parents[1], capture_output=True,
                           text=True, timeout=60)
     assert good.returncode == 2 and "--bogus" in good.stderr, good.stderr[-2000:]

@@ -4,11 +4,9 @@ tested with the drive faults in tests/test_run.py, a complete run (0) throughout
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
-from _sim import ROOT, child_env
+from _sim import bad_rig, tdcr_in_a_fresh_interpreter
 
 from controller.rig_config import default_rig_path
 from tdcr.exit_status import EXIT_CODES
@@ -55,20 +53,13 @@ def test_a_bad_rig_file_trajectory_or_bus_is_bad_input(tmp_path, capsys):
 def test_a_bad_rig_file_or_size_is_refused_before_torch_is_imported(tmp_path):
     """``tdcr run`` checks the rig file, ``--set`` and the trajectory's sizes before it imports
     the controller: a typo is refused in a fraction of a second, not after torch's 3 s."""
-    bad = tmp_path / "bad.toml"
-    bad.write_text(default_rig_path().read_text().replace("rate_hz = 250.0", "rate_hz = -1.0"))
-    script = (
-        "import sys\n"
-        "from tdcr.cli import main\n"
-        f"codes = [main(['run', '--rig', {str(bad)!r}, '--calibrate']),\n"
-        "         main(['run', '--calibrate', '--trajectory', 'circle:diameter_mm=wide']),\n"
-        "         main(['run', '--calibrate', '--set', 'loop.rate_hz=-1'])]\n"
-        "print(codes, 'torch' in sys.modules)\n")
-    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=child_env(),
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.split() == ["[2,", "2,", "2]", "False"], proc.stdout + proc.stderr
-    assert "rate_hz" in proc.stderr and "diameter_mm=wide" in proc.stderr
+    bad = bad_rig(tmp_path / "bad.toml")
+    codes, loaded, err = tdcr_in_a_fresh_interpreter(
+        [["run", "--rig", str(bad), "--calibrate"],
+         ["run", "--calibrate", "--trajectory", "circle:diameter_mm=wide"],
+         ["run", "--calibrate", "--set", "loop.rate_hz=-1"]], ("torch",))
+    assert codes == [2, 2, 2] and loaded == [], (codes, loaded, err[-2000:])
+    assert "rate_hz" in err and "diameter_mm=wide" in err
 
 
 def test_a_bad_trajectory_size_is_bad_input(tmp_path, capsys):
