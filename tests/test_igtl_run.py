@@ -105,7 +105,7 @@ def test_a_streamed_lissajous_is_tracked_learned_and_the_watchdog_ends_the_run(
     # gap of 3 s of robot time is this loop stalled for ~0.5 s of wall time, a stream that
     # stopped is tens of seconds
     stamps = np.array([row[0] for row in tips])
-    assert stamps[0] < 1.0 and np.max(np.diff(stamps)) < 3.0, (
+    assert len(stamps) > 20 and np.max(np.diff(stamps)) < 3.0, (
         stamps[:3], stamps[-3:], np.max(np.diff(stamps)))
     assert ig["transforms_sent"] >= len(tips)
     # online learning on the stream: pools of its points went to the learner and came back
