@@ -32,6 +32,11 @@ from tdcr.runs import run_dir_name
 
 __all__ = ["main", "parse_trajectory_size", "parse_trajectory_spec"]
 
+#: what ``tdcr run --help`` says it is
+DESCRIPTION = ("``tdcr run``: the controller a lab runs, learning online while it tracks a "
+               "trajectory.")
+
+
 def parse_trajectory_spec(text: str) -> tuple[str, dict[str, float]]:
     """``"circle:diameter_mm=80"`` -> ``("circle", {"diameter_mm": 80.0})`` (``--trajectory``
     with sizes; several as ``rectangle:width_mm=120,height_mm=80``). A path file or a plain
@@ -80,7 +85,7 @@ def _unique(path: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     """CLI of ``tdcr run``."""
     p = argparse.ArgumentParser(
-        "tdcr run", description=__doc__.splitlines()[0],
+        "tdcr run", description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="exit status:\n" + "\n".join(f"  {k}  {v}" for k, v in EXIT_CODES.items()))
     p.add_argument("--rig", help="rig file (default: the shipped example rig)")
