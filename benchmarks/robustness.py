@@ -230,7 +230,7 @@ class PlantSample:
 def levelled_tilt_deg(tilt_deg: float) -> tuple[float, float]:
     """``plant.base_tilt_deg`` (about x, y of B) for a base ``tilt_deg`` from level in the
     shipped rig's direction (0.4, -0.3 deg: 0.5 deg; x when the shipped base is level)."""
-    if not 0.0 <= tilt_deg <= 10.0 or not math.isfinite(tilt_deg):
+    if not 0.0 <= tilt_deg <= 10.0:  # (NaN too)
         raise ValueError(f"base tilt {tilt_deg!r} deg: must be in [0, 10]")
     tx, ty = load_rig().plant.base_tilt_deg
     norm = math.hypot(tx, ty)
@@ -714,8 +714,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.plants < 1 or args.jobs < 1:
         p.error("--plants and --jobs must be >= 1")
-    if args.base_tilt_deg is not None and not 0.0 <= args.base_tilt_deg <= 10.0:
-        p.error(f"--base-tilt-deg {args.base_tilt_deg:g}: must be in [0, 10]")
+    if args.base_tilt_deg is not None:
+        try:
+            levelled_tilt_deg(args.base_tilt_deg)
+        except ValueError as exc:
+            p.error(f"--base-tilt-deg: {exc}")
     out = args.out or Path(tempfile.mkdtemp(prefix="tdcr-robustness-"))
     out.mkdir(parents=True, exist_ok=True)
     tilt = ("" if args.base_tilt_deg is None else

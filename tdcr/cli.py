@@ -99,12 +99,6 @@ def _rig_argument(argv: list[str]) -> str | None:
     return None
 
 
-def _load_only(path: str) -> int:
-    """Load the rig file ``path`` (RigConfigError when it is bad); 0."""
-    load_rig(path)
-    return 0
-
-
 def _delegated(target: str) -> Callable[[list[str]], int]:
     """The ``main(argv)`` of a delegated command, imported only when it runs."""
     module, _, function = target.partition(":")
@@ -145,13 +139,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _bad_rig_file(exc: RigConfigError) -> int:
+    """Say which rig file is bad and why; the exit status of bad input (2)."""
+    print(f"tdcr: bad rig file: {exc}", file=sys.stderr)
+    return 2
+
+
 def _guarded(fn: Callable[[list[str]], int], argv: list[str]) -> int:
     """Run a sub-command; a bad input ends with its message and exit code 2."""
     try:
         return fn(argv)
     except RigConfigError as exc:
-        print(f"tdcr: bad rig file: {exc}", file=sys.stderr)
-        return 2
+        return _bad_rig_file(exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -161,15 +160,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         rest = argv[1:]
         rig = _rig_argument(rest)
         if argv[0] in RIG_CHECKED_FIRST and rig is not None and not {"-h", "--help"} & set(rest):
-            if _guarded(lambda _: _load_only(rig), rest):
-                return 2
+            try:
+                load_rig(rig)
+            except RigConfigError as exc:
+                return _bad_rig_file(exc)
         return _guarded(_delegated(_DELEGATED[argv[0]][1]), rest)
     args = _parser().parse_args(argv)
     try:
         return args.func(args)
     except RigConfigError as exc:
-        print(f"tdcr: bad rig file: {exc}", file=sys.stderr)
-        return 2
+        return _bad_rig_file(exc)
     except KeyboardInterrupt:
         print("tdcr: interrupted", file=sys.stderr)
         return 130

@@ -6,7 +6,6 @@ from __future__ import annotations
 import subprocess
 import sys
 from importlib.metadata import version
-from pathlib import Path
 
 import pytest
 
@@ -57,7 +56,7 @@ def test_a_bad_rig_file_is_refused_before_the_command_imports_torch(tmp_path):
     """``tdcr calibrate`` and ``tdcr sim`` check ``--rig`` before their modules (torch, scipy)
     are imported: a typo in the rig file is refused at once, with the same message; a good rig
     file goes on to the command (here its parser, which names the bogus option)."""
-    from _sim import bad_rig, tdcr_in_a_fresh_interpreter
+    from _sim import ROOT, bad_rig, tdcr_in_a_fresh_interpreter
 
     from controller.rig_config import default_rig_path
 
@@ -68,6 +67,5 @@ def test_a_bad_rig_file_is_refused_before_the_command_imports_torch(tmp_path):
     assert err.count("tdcr: bad rig file:") == 2 and "rate_hz" in err
     good = subprocess.run([sys.executable, "-m", "tdcr.cli", "sim", "--rig",
                            str(default_rig_path()), "--bogus"],
-                          cwd=Path(__file__).resolve().parents[1], capture_output=True,
-                          text=True, timeout=60)
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert good.returncode == 2 and "--bogus" in good.stderr, good.stderr[-2000:]
