@@ -25,7 +25,7 @@ __all__ = ["main"]
 def main(argv: list[str] | None = None) -> int:
     """Run the suite; print the goals beside the measurements; write JSON."""
     from tdcr.experiments.cli import run_and_report
-    from tdcr.experiments.protocol import TRAJECTORIES, SuiteOptions
+    from tdcr.experiments.protocol import CCMINN_MODELS, TRAJECTORIES, SuiteOptions
     from tdcr.experiments.report import goals
 
     p = parser(__doc__.splitlines()[0])
@@ -35,11 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--closed-loop-repeats", type=int, default=SuiteOptions.closed_loop_repeats)
     p.add_argument("--loop-period-s", type=float, default=SuiteOptions.loop_period_s)
     p.add_argument("--trajectories", default=",".join(TRAJECTORIES))
+    p.add_argument("--ccminn-model", default=SuiteOptions.ccminn_model, choices=CCMINN_MODELS,
+                   help="the de novo CCMINN (ccminn-pull: with the pull input)")
     args = p.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="tdcr-experiments-"))
     opts = SuiteOptions(repeats=args.repeats, jobs=args.jobs, loop_period_s=args.loop_period_s,
                         closed_loop_repeats=args.closed_loop_repeats,
-                        trajectories=tuple(args.trajectories.split(",")))
+                        trajectories=tuple(args.trajectories.split(",")),
+                        ccminn_model=args.ccminn_model)
     results = run_and_report(["all"], out, opts)
     checked = goals(results)
     print_rows("experiments: goals (issue 7) and what was measured (the true figure beside)",

@@ -1,7 +1,7 @@
 """Will it work on my robot? The whole learning session on a seeded family of plants.
 
     python -m benchmarks.robustness --json PATH [--plants 12] [--seed 0] [--jobs 2] [--out DIR]
-                                    [--base-tilt-deg DEG]
+                                    [--base-tilt-deg DEG] [--model ccminn|ccminn-pull]
 
 Each plant is a robot of another length, built with other errors, with another tracker and
 payload, drawn from :data:`RANGES` (seeded: plant i of seed S is the same whatever ``--plants``
@@ -397,12 +397,13 @@ def calibrate_plant(sample: PlantSample, plant_rig: Path, ctrl_rig: Path, folder
         "truth_errors": truth}
 
 
-def plant_session(sample: PlantSample) -> Any:
+def plant_session(sample: PlantSample, model: str = "ccminn") -> Any:
     """The plant's learning session: the suite's free-space CCMINN session on its circle,
-    its payload hung, on the rig's own controller settings."""
+    its payload hung, on the rig's own controller settings (``model``: the de novo network,
+    ``tdcr run --model``)."""
     from tdcr.experiments.sessions import Session
 
-    return Session(sample.key, "robustness", "circle", "ccminn", loops=SESSION_LOOPS,
+    return Session(sample.key, "robustness", "circle", model, loops=SESSION_LOOPS,
                    loop_period_s=LOOP_PERIOD_S,
                    sim_set=(f"plant.payload_g={sample.payload_g!r}",),
                    trajectory_size=(f"diameter_mm={sample.circle_diameter_mm!r}",),
@@ -410,7 +411,8 @@ def plant_session(sample: PlantSample) -> Any:
 
 
 def run_plant(sample: PlantSample, folder: Path, host: Any = None,
-              say: Callable[[str], None] = lambda text: None) -> dict[str, Any]:
+              say: Callable[[str], None] = lambda text: None, model: str = "ccminn"
+              ) -> dict[str, Any]:
     """Rig files, calibration and session of one plant into ``folder``; its record
     (:func:`plant_record`). Never raises for a failed step: the record says what failed."""
     from tdcr.experiments.sessions import run_session
@@ -427,7 +429,7 @@ def run_plant(sample: PlantSample, folder: Path, host: Any = None,
         walls["calibration"] = time.monotonic() - t0
         say(f"{sample.key} calibrated ({walls['calibration']:.0f} s): registration residual "
             f"{calib['registration_residual_rms_mm']:.3f} mm")
-        res = run_session(plant_session(sample), calibration, folder / "session",
+        res = run_session(plant_session(sample, model), calibration, folder / "session",
                           rig_path=str(ctrl_rig), host=host if host and host.running else None,
                           sim_rig_path=str(plant_rig))
         walls["session"] = res.wall_s
@@ -649,10 +651,10 @@ def print_goals(results: Mapping[str, Any]) -> None:
 
 
 def run(n: int, seed: int, jobs: int, out: Path,
-        say: Callable[[str], None] = print, base_tilt_deg: float | None = None
-        ) -> dict[str, Any]:
+        say: Callable[[str], None] = print, base_tilt_deg: float | None = None,
+        model: str = "ccminn") -> dict[str, Any]:
     """Sample ``n`` plants, run each (``jobs`` at a time) into ``out/<plant>``; the results.
-    ``base_tilt_deg``: see :func:`sample_plants`."""
+    ``base_tilt_deg``: see :func:`sample_plants`; ``model``: :func:`plant_session`."""
     from tdcr.experiments.controller_host import ControllerHost, session_env
 
     if jobs < 1:
@@ -673,7 +675,7 @@ def run(n: int, seed: int, jobs: int, out: Path,
             say(f"{time.monotonic() - t0:7.1f} s  {text}")
 
     def one(s: PlantSample) -> dict[str, Any]:
-        rec = run_plant(s, out / s.key, host, tell)
+        rec = run_plant(s, out / s.key, host, tell, model)
         with lock:
             done["n"] += 1
         status = "ok" if rec["completed"] else f"FAILED ({rec['reason'][:300]})"
@@ -695,7 +697,7 @@ def run(n: int, seed: int, jobs: int, out: Path,
     return summarize([records[s.index] for s in samples], time.monotonic() - t0, notes,
                      {"plants": n, "seed": seed, "jobs": jobs, "out": str(out),
                       "session_loops": SESSION_LOOPS, "loop_period_s": LOOP_PERIOD_S,
-                      "base_tilt_deg": base_tilt_deg})
+                      "base_tilt_deg": base_tilt_deg, "model": model})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -711,6 +713,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="every robot's base this far from level (deg, in the shipped rig's "
                         "direction), as a lab that levelled its base has it (default: the "
                         "shipped rig's 0.4, -0.3 deg)")
+    p.add_argument("--model", default="ccminn", choices=("ccminn", "ccminn-pull"),
+                   help="the de novo CCMINN of every session (default: the paper's; "
+                        "ccminn-pull: with the pull input, docs/models.md)")
     args = p.parse_args(argv)
     if args.plants < 1 or args.jobs < 1:
         p.error("--plants and --jobs must be >= 1")
@@ -723,9 +728,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     tilt = ("" if args.base_tilt_deg is None else
             f", every base {args.base_tilt_deg:g} deg from level")
-    print(f"benchmarks.robustness: {args.plants} plants (seed {args.seed}{tilt}), {args.jobs} "
-          f"at a time -> {out}")
-    results = run(args.plants, args.seed, args.jobs, out, base_tilt_deg=args.base_tilt_deg)
+    print(f"benchmarks.robustness: {args.plants} plants (seed {args.seed}{tilt}, {args.model}), "
+          f"{args.jobs} at a time -> {out}")
+    results = run(args.plants, args.seed, args.jobs, out, base_tilt_deg=args.base_tilt_deg,
+                  model=args.model)
     results["machine"] = machine_info()
     print_plants(results["plants"])
     print_goals(results)

@@ -331,7 +331,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", required=True, type=Path, help="dataset .npz (see datasets.py)")
     ap.add_argument("--rig", type=Path, default=None, help="rig file (default: shipped rig)")
-    ap.add_argument("--model", default="ccminn", choices=("ccminn", "fnn"))
+    ap.add_argument("--model", default="ccminn", choices=("ccminn", "ccminn-pull", "fnn"))
     ap.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     ap.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)

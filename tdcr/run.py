@@ -272,7 +272,7 @@ def _run(opts: RunOptions, requests: StopRequests) -> dict[str, Any]:
         if opts.learning:
             phase = "learner start"
             spec = TrainerSpec.from_rig(
-                rig, model_name=type(model).__name__.lower(),
+                rig, model_name=model.model_name,
                 # a closed path's pool is its whole loop: trained alone (learning.replay_pools)
                 replay_pools=0 if traj.closed else rig.learning.replay_pools,
                 path_xy=tuple((float(x), float(y)) for x, y in getattr(traj, "points", ())),

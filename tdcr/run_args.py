@@ -112,9 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-period-s", type=float, help="time per loop (default 20 s)")
     p.add_argument("--weights", type=Path, help="initial weights (safetensors); default: the "
                    "paper's de novo start (one epoch on 100 CC samples)")
-    p.add_argument("--model", default="ccminn", choices=("ccminn", "fnn"),
-                   help="the de novo model when no --weights are given (fnn: the paper's "
-                        "baseline)")
+    p.add_argument("--model", default="ccminn", choices=("ccminn", "ccminn-pull", "fnn"),
+                   help="the de novo model when no --weights are given (ccminn-pull: CCMINN "
+                        "with the pull input, docs/models.md; fnn: the paper's baseline)")
     p.add_argument("--no-learning", action="store_true", help="application mode only")
     p.add_argument("--bus", help="bus URL, overriding the rig file (e.g. from tdcr sim)")
     p.add_argument("--tracker-port", help="tracker serial port or tcp://HOST:PORT (a Vega), "

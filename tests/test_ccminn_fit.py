@@ -42,6 +42,12 @@ def pool(rig):
     return m, w, X, k, lengths.astype(np.float64)
 
 
+def tips_of(X: np.ndarray, s_mm: float, pull_input: bool) -> np.ndarray:
+    """The tips (n, 2) mm of CCMINN inputs X = v = [-x, -y, x, y] / s (with the pull input
+    X = v + max(v, 0): x / s = (X_3 - X_1) / 3)."""
+    return (X[:, 2:] - X[:, :2]) / 3.0 * s_mm if pull_input else X[:, 2:] * s_mm
+
+
 def _reference(m, w0, X, k, y, params: FtrlParams, steps: int, mu: float, avg_start: int):
     """The same update written with CCMINNGrad and FtrlProximal.step (numpy, float64)."""
     opt = FtrlProximal(w0, params)
@@ -169,7 +175,7 @@ def test_squared_error_gradient_matches_autograd(pool) -> None:
     md = md.double()  # parameters in float64 (the flat buffer stays behind, so use the names)
     g = np.empty_like(w)
     loss = ccminn_sq_grad(w, m.hidden, X, k, y, float(m.s_mm), g)
-    tips = torch.from_numpy(X[:, 2:] * float(m.s_mm))  # X = [-x, -y, x, y] / s
+    tips = torch.from_numpy(tips_of(X, float(m.s_mm), m.pull_input))
     ref = ((md(tips) - torch.from_numpy(y)) ** 2).mean()
     ref.backward()
     want = torch.cat([getattr(md, name).grad.reshape(-1) for name, _ in md.layout]).numpy()

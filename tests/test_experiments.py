@@ -162,6 +162,15 @@ def test_protocol_sessions(tmp_path):
     assert args[args.index("--trajectory-size") + 1] == "diameter_mm=90"
     with pytest.raises(ValueError, match="trajectories"):
         SuiteOptions(trajectories=("star",))
+    # the pull input's suite: its free-space CCMINN sessions start that network (the later
+    # experiments take their weights files, which name it)
+    pull = free_space_sessions(SuiteOptions(repeats=1, trajectories=("circle",),
+                                            ccminn_model="ccminn-pull"))
+    cc = next(s for s in pull if s.key == "circle-ccminn-r0")
+    args = cc.run_args(tmp_path / "c.json", tmp_path / "o", "remote://127.0.0.1:1", "/dev/x")
+    assert args[args.index("--model") + 1] == "ccminn-pull"
+    with pytest.raises(ValueError, match="ccminn_model"):
+        SuiteOptions(ccminn_model="fnn")
 
 
 def test_overrides_from_assignments():
@@ -215,7 +224,9 @@ def test_short_free_space_experiment_end_to_end(sim_bundle, fast_rig, tmp_path):
     out.mkdir()
     given = sim_bundle["root"] / "current" / "calibration.json"
     shutil.copyfile(given, out / "calibration.json")
-    opts = SuiteOptions(repeats=1, max_loops=2, fnn_loops=1, loop_period_s=3.0,
+    # three loops: from a loop this short and far off, the first update can leave the second
+    # loop no better than the first (RMVDPE 15.2 % -> 16.5 % -> 5.5 % with the pull input)
+    opts = SuiteOptions(repeats=1, max_loops=3, fnn_loops=1, loop_period_s=3.0,
                         trajectories=("circle",), jobs=2)
     results = run_and_report(["free-space"], out, opts, str(fast_rig))
     assert (out / "calibration.json").read_bytes() == given.read_bytes()  # used, not remade

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from controller.kinematics import tip_from_cable_lengths
 from controller.loop.feedback import FeedbackCorrector, FeedbackError
 from controller.rig_config import FeedbackConfig
 from tests.tick_alloc import TICK_ALLOC_SLACK_BYTES, tick_alloc_bytes
@@ -164,6 +165,45 @@ def test_release_decays_and_bad_jacobian_is_not_used():
     assert bad.counts["jacobian_failures"] == 1
 
 
+@pytest.mark.parametrize("u", [(0.0, 0.0), (14.0, -4.4), (-6.0, 9.0)])
+def test_the_fallback_jacobian_is_the_constant_curvature_one(u):
+    c = FeedbackCorrector(ConstantJacobian(), FeedbackConfig(), RATE_HZ, 60.0, 0.017, S, 8.0)
+
+    def tip(v):
+        lengths = np.array([S + v[0], S + v[1], S - v[0], S - v[1]])
+        return tip_from_cable_lengths(lengths[None], S, 8.0)[0][:2]
+
+    v, e = np.array(u), 1e-4
+    numeric = np.column_stack([(tip(v + d) - tip(v - d)) / (2 * e)
+                               for d in (np.array([e, 0.0]), np.array([0.0, e]))])
+    a, b, cc, d = c._cc_pair_jacobian(np.array([S + u[0], S + u[1], S - u[0], S - u[1]]))
+    np.testing.assert_allclose([[a, b], [cc, d]], numeric, rtol=1e-5, atol=1e-6)
+
+
+def test_a_jacobian_the_geometry_contradicts_is_replaced_by_the_drawings():
+    """A learned Jacobian with the wrong sign in one pair (where the forward model
+    extrapolates) would push the tip away; the corrector takes the CC one of s, D instead."""
+    wrong = J.copy()
+    wrong[0, 0], wrong[0, 2] = 0.2, -0.2  # d x / d u_1 = +0.4: pulling tendon 1 moves -x
+    lengths = np.full(4, S)
+
+    def close(c: FeedbackCorrector) -> float:
+        tip = np.array([-3.0, 0.0, 190.0])
+        for _ in range(1500):  # the plant is the true J: tip = tip0 + J dl
+            dl = c.step(np.zeros(2), tip, 0.02, lengths)
+            tip = np.array([-3.0, 0.0, 190.0]) + J @ dl
+        return float(np.hypot(*tip[:2]))
+
+    guarded = FeedbackCorrector(ConstantJacobian(wrong), FeedbackConfig(), RATE_HZ, 60.0, 0.017,
+                                S, 8.0)
+    assert close(guarded) < 0.05  # converged on the 3 mm error
+    assert guarded.counts["jacobian_fallbacks"] > 0 and guarded.counts["jacobian_failures"] == 0
+    # without the drawing the gain is never set: no correction rather than the wrong one
+    bare = FeedbackCorrector(ConstantJacobian(wrong), FeedbackConfig(), RATE_HZ, 60.0, 0.017)
+    assert close(bare) == pytest.approx(3.0)
+    assert bare.counts["jacobian_failures"] > 0 and bare.counts["jacobian_fallbacks"] == 0
+
+
 def test_no_allocation_per_tick():
     c, _ = _corrector(jacobian_every_n_ticks=10)
     lengths = np.full(4, S)
@@ -180,6 +220,10 @@ def test_bad_arguments_are_refused():
         FeedbackCorrector(ConstantJacobian(), FeedbackConfig(), RATE_HZ, math.nan)
     with pytest.raises(FeedbackError, match="no jacobian"):
         FeedbackCorrector(object(), FeedbackConfig(), RATE_HZ)  # type: ignore[arg-type]
+    with pytest.raises(FeedbackError, match="give both"):
+        FeedbackCorrector(ConstantJacobian(), FeedbackConfig(), RATE_HZ, 60.0, 0.0, S, None)
+    with pytest.raises(FeedbackError, match="give both"):
+        FeedbackCorrector(ConstantJacobian(), FeedbackConfig(), RATE_HZ, 60.0, 0.0, 8.0, S)
 
 
 def test_feedback_section_is_range_checked(rig):

@@ -38,8 +38,9 @@ def _run_folder(tmp_path, rig, offset_mm: float, cc_shift_mm: float = 0.0):
     at tips that far in x from the logged ones (a plant that moved: smooth, learnable)."""
     s, D = rig.robot.length_mm, rig.robot.tendon_radius_mm
     model = make_inverse_model("ccminn", s, D, seed=2)
-    if cc_shift_mm:
-        set_cc_identity(model)
+    # the CC form (eq. 7): each pair's cables on both sides of s, so that the shorter one is
+    # the pulled one after the mirror too (an untrained net can put both above s)
+    set_cc_identity(model)
     run = tmp_path / "run"
     run.mkdir()
     save_weights(run / "weights_final.safetensors", model)

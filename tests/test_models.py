@@ -105,9 +105,10 @@ def test_cc_inspiration_layer_is_eq7_on_cc_data():
 
 
 @pytest.mark.learned
-def test_ccminn_with_cc_identity_weights_reproduces_eq7():
+@pytest.mark.parametrize("name", ["ccminn", "ccminn-pull"])
+def test_ccminn_with_cc_identity_weights_reproduces_eq7(name):
     tip, lengths = _cc_data()
-    m = CCMINN(S, D)
+    m = make_inverse_model(name, S, D)
     set_cc_identity(m)
     with torch.no_grad():
         out = m(torch.tensor(tip[:, :2], dtype=torch.float32)).double().numpy()
@@ -116,11 +117,11 @@ def test_ccminn_with_cc_identity_weights_reproduces_eq7():
     assert np.max(np.abs(out - lengths)) < 0.25
 
 
-@pytest.mark.parametrize("name", ["ccminn", "fnn"])
+@pytest.mark.parametrize("name", ["ccminn", "ccminn-pull", "fnn"])
 def test_numpy_twin_matches_torch(name):
     m = make_inverse_model(name, S, D, seed=5)
     tips = _tips(32)
-    twin = (CCMINNNumpy(m.flat.numpy(), S, D) if name == "ccminn"
+    twin = (CCMINNNumpy(m.flat.numpy(), S, D, pull_input=m.pull_input) if name != "fnn"
             else FNNNumpy(m.flat.numpy(), S))
     with torch.no_grad():
         ref = m(tips).numpy()
@@ -143,7 +144,7 @@ def test_parameters_are_views_of_flat_buffer():
         m.double().check_aliasing()
 
 
-@pytest.mark.parametrize("name", ["ccminn", "fnn"])
+@pytest.mark.parametrize("name", ["ccminn", "ccminn-pull", "fnn"])
 def test_export_and_hot_copy(name):
     src = make_inverse_model(name, S, D, seed=7)
     other = make_inverse_model(name, S, D, seed=8)

@@ -63,7 +63,29 @@ def test_numpy_and_autograd_paths_give_the_same_update(spec: TrainerSpec, pretra
     a, b = fast.update(tips, lengths), slow.update(tips, lengths)
     assert a.accepted and b.accepted
     assert a.loss_after == pytest.approx(b.loss_after, rel=2e-3)
-    np.testing.assert_allclose(fast.weights, slow.weights, atol=2e-4)
+    # float64 against float32 over 500 sign-gradient (MAPE) steps: a weight moves ~0.1-0.5,
+    # the two paths part by up to ~3e-4 in a few of the 720
+    np.testing.assert_allclose(fast.weights, slow.weights, atol=1e-3)
+
+
+def test_the_pull_input_trains_on_the_compiled_path_as_with_autograd(rig) -> None:
+    """CCMINN with the pull input (ccminn-pull): the learner's compiled path computes its
+    inputs as the model does (no fallback), and agrees with the autograd path."""
+    from calibration.train import pretrain_cc
+
+    torch.manual_seed(0)
+    m = make_inverse_model("ccminn-pull", rig.robot.length_mm, rig.robot.tendon_radius_mm)
+    pretrain_cc(m, rig)
+    spec = TrainerSpec.from_rig(rig, model_name="ccminn-pull", refine_iterations=0,
+                                ftrl=FtrlParams.from_config(rig.learning, alpha=ALPHA))
+    tips, lengths = distorted_cc_pool(40)
+    fast, slow = Trainer(spec, m.get_flat()), Trainer(spec, m.get_flat())
+    assert fast.model.pull_input and fast._fast is not None and fast._fast.pull_input
+    slow._fast = None
+    a, b = fast.update(tips, lengths), slow.update(tips, lengths)
+    assert a.accepted and b.accepted and a.loss_after < a.loss_before
+    assert fast.fast_path_failures == 0
+    np.testing.assert_allclose(fast.weights, slow.weights, atol=1e-3)
 
 
 def test_validation_refuses_bad_candidates(spec: TrainerSpec) -> None:
@@ -92,13 +114,14 @@ def test_nan_candidate_is_refused_and_weights_kept(spec: TrainerSpec, pretrained
 
 
 def test_worse_candidate_is_rolled_back(rig, pretrained) -> None:
-    # far too large a step, and the last iterate as the candidate: the loss explodes
-    hot = TrainerSpec.from_rig(rig, ftrl=FtrlParams(alpha=1.0), average_share=0.0, momentum=0.0,
+    # far too large a step, and the last iterate as the candidate: the loss explodes (or the
+    # weights overflow on the way)
+    hot = TrainerSpec.from_rig(rig, ftrl=FtrlParams(alpha=10.0), average_share=0.0, momentum=0.0,
                                batch_size=10, epochs_per_update=50)
     tr = Trainer(hot, pretrained)
     res = tr.update(*distorted_cc_pool(100))
     assert not res.accepted
-    assert "pool loss rose" in res.reason or "tendon limits" in res.reason
+    assert any(r in res.reason for r in ("pool loss rose", "tendon limits", "non-finite"))
     np.testing.assert_array_equal(tr.weights, pretrained)
     assert tr.ftrl.step(np.zeros(tr.ftrl.n)) == pytest.approx(pretrained, abs=1e-6)
 

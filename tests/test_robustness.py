@@ -160,6 +160,10 @@ def test_the_session_is_the_suites_on_a_scaled_circle_without_controller_overrid
     assert args[args.index("--trajectory-size") + 1] == f"diameter_mm={s.circle_diameter_mm!r}"
     assert sess.sim_set == (f"plant.payload_g={s.payload_g!r}",)
     assert sess.learning and sess.loops == 10 and sess.stop_after_application == 1
+    assert args[args.index("--model") + 1] == "ccminn"  # the paper's network by default
+    pull = plant_session(s, "ccminn-pull").run_args(Path("c.json"), Path("o"),
+                                                     "remote://127.0.0.1:1", "/dev/x")
+    assert pull[pull.index("--model") + 1] == "ccminn-pull"
 
 
 # ------------------------------------------------------------------------- the assembly

@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.numpy import save_file
 
-from controller.models import CCMINN, FNN, script_and_warm
+from controller.models import CCMINN, FNN, CCMINNPull, script_and_warm
 from controller.models.weights import (
     FORMAT_VERSION,
     WeightsError,
@@ -62,6 +62,26 @@ def test_refuses_other_architecture(saved):
     with pytest.raises(WeightsError, match=r"architecture 'ccminn-v1'.*'fnn-v1'"):
         load_weights(path, fnn)
     np.testing.assert_array_equal(fnn.get_flat(), before)
+
+
+def test_pull_input_weights_load_as_the_pull_model_only(tmp_path):
+    """A file of CCMINN with the pull input (ccminn-v2) loads as that model, and is never read
+    into the paper's input layer (nor the paper's into it)."""
+    pull = CCMINNPull(S, D, seed=4)
+    path = tmp_path / "pull.safetensors"
+    save_weights(path, pull)
+    model, wf = model_from_file(path, S, D)
+    assert wf.architecture == "ccminn-v2" and isinstance(model, CCMINNPull)
+    assert model.model_name == "ccminn-pull" and model.pull_input
+    tips = torch.tensor([[20.0, -40.0], [-35.0, 10.0]])
+    with torch.no_grad():
+        torch.testing.assert_close(model(tips), pull(tips))
+        # the same weights behind the paper's input give other cable lengths
+        paper = CCMINN(S, D)
+        paper.set_flat(pull.get_flat())
+        assert not torch.allclose(paper(tips), pull(tips))
+    with pytest.raises(WeightsError, match=r"architecture 'ccminn-v2', the model is 'ccminn-v1'"):
+        load_weights(path, CCMINN(S, D))
 
 
 def test_refuses_other_geometry(saved):

@@ -105,7 +105,7 @@ def _loss_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarra
 @njit(cache=True)
 def ccminn_mape_grad(w: np.ndarray, H: int, X: np.ndarray, k: np.ndarray, y: np.ndarray,
                      s: float, grad: np.ndarray) -> float:
-    """MAPE (%) of CCMINN weights ``w`` (flat, float64) on inputs X (n, 4) = [-x, -y, x, y] / s,
+    """MAPE (%) of CCMINN weights ``w`` (flat, float64) on inputs X (n, 4) (``ccminn_inputs``),
     k (n, 1) = 2sD/L^2 and lengths y (n, 4) mm; its gradient is written into ``grad``.
 
     The layers of ``CCMINNGrad.loss_and_grad``, as whole-pool array expressions."""

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.kinematics import cc_factor
-from controller.models.ccminn import CCMINN, ccminn_layout
+from controller.models.ccminn import CCMINN, ccminn_inputs, ccminn_layout
 
 __all__ = ["CCMINNGrad"]
 
@@ -35,6 +35,7 @@ class CCMINNGrad:
             raise TypeError(f"CCMINNGrad needs a CCMINN, got {type(model).__name__}")
         self.s = float(model.s_mm)
         self.D = float(model.D_mm)
+        self.pull_input = bool(model.pull_input)
         self.hidden = int(model.hidden)
         layout = ccminn_layout(model.hidden)
         self.p: dict[str, np.ndarray] = {}
@@ -50,13 +51,14 @@ class CCMINNGrad:
         self.grad = np.zeros(off, dtype=np.float64)
 
     def inputs(self, tips_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(X = [-x, -y, x, y] / s (n, 4), k = 2sD/L^2 (n, 1)) for tips (n, 2); once per pool.
+        """(X (n, 4), the model's input (``ccminn_inputs``), k = 2sD/L^2 (n, 1)) for tips
+        (n, 2); once per pool.
 
         k is computed with the cubic z of eq. (6), as CCMINN's batch forward does.
         """
         x = tips_mm[:, 0].astype(np.float64)
         y = tips_mm[:, 1].astype(np.float64)
-        X = np.stack([-x, -y, x, y], axis=1) / self.s
+        X = ccminn_inputs(x, y, self.s, self.pull_input)
         k = cc_factor(x, y, self.s, self.D)[:, None]
         return X, k
 

@@ -10,6 +10,17 @@ mapped to cable lengths by the damped least-squares inverse of the x-y rows of t
 forward model's Jacobian J = d tip / d l (:meth:`MLPForward.jacobian`, at the actual cable
 lengths, recomputed every ``jacobian_every_n_ticks``).
 
+A Jacobian the robot's geometry contradicts is not used. Pulling a tendon in bends the tip
+towards it at any bend the workspace holds, so the pair Jacobian J_u below is negative
+definite in its symmetric part (for constant curvature J_u = -(g I + g' w w^T / theta) / D,
+w = -u / D, theta = |w|, g = s (1 - cos theta) / theta^2, g' = dg / dtheta, with g and
+g + theta g' > 0 up to theta ~ 2.3 rad). The learned model can break that where its data never
+went: under the pulley load at the rectangle's far side (x = -70 mm, 14 mm of cable pulled) one
+fit gave d x / d u_1 = +0.3 mm/mm where the drawing says -4.3, the feedback pushed the tip away
+and the loop ran 14 mm off its path. Then the constant-curvature J_u of the drawing at the same
+lengths is used instead (counted in ``jacobian_fallbacks``; without the drawing's s and D the
+last gain is kept, counted in ``jacobian_failures``).
+
 Antagonistic pairs: the correction lives in pair space, u = (u_1, u_2) with
 dl = (u_1, u_2, -u_1, -u_2): tendon i + 2 gets the mirror of tendon i's correction, the pair
 symmetry of eq. (1) the learning's released targets use too (``learning.released_target``), so
@@ -81,7 +92,8 @@ class FeedbackCorrector:
     """
 
     def __init__(self, fkm: MLPForward, cfg: FeedbackConfig, rate_hz: float,
-                 frame_rate_hz: float = 60.0, latency_s: float = 0.0) -> None:
+                 frame_rate_hz: float = 60.0, latency_s: float = 0.0,
+                 s_mm: float | None = None, D_mm: float | None = None) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise FeedbackError(f"rate_hz = {rate_hz!r}: must be a positive number")
         if not (math.isfinite(frame_rate_hz) and frame_rate_hz > 0):
@@ -90,6 +102,10 @@ class FeedbackCorrector:
             raise FeedbackError(f"the forward model {type(fkm).__name__} has no jacobian()")
         self.fkm = fkm
         self.cfg = cfg
+        if (s_mm is None) != (D_mm is None) or (s_mm is not None and not (
+                math.isfinite(s_mm) and math.isfinite(D_mm) and 0 < D_mm < s_mm)):
+            raise FeedbackError(f"s_mm = {s_mm!r}, D_mm = {D_mm!r}: give both, 0 < D < s")
+        self._cc = None if s_mm is None else (float(s_mm), float(D_mm))
         self.dt = 1.0 / float(rate_hz)
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise FeedbackError(f"latency_s = {latency_s!r}: must be a number >= 0")
@@ -101,7 +117,8 @@ class FeedbackCorrector:
         self._J = np.empty((3, 4))
         self.counts = dict.fromkeys(
             ("integrating", "frozen", "decaying", "saturated", "rate_limited", "undone",
-             "jacobian_updates", "jacobian_failures", "repeat_updates"), 0)
+             "jacobian_updates", "jacobian_failures", "jacobian_fallbacks", "repeat_updates"),
+            0)
         self.memory: RepeatMemory | None = None
         self._m = [0.0, 0.0]  # the memory's value played this tick, per pair (mm)
         self.reset()
@@ -124,7 +141,7 @@ class FeedbackCorrector:
     def from_rig(cls, rig: RigConfig, fkm: MLPForward) -> FeedbackCorrector:
         """A corrector with the rig's ``[feedback]`` section, loop rate and tracker rate."""
         return cls(fkm, rig.feedback, rig.loop.rate_hz, rig.tracker.frame_rate_hz,
-                   rig.tracker.latency_s)
+                   rig.tracker.latency_s, rig.robot.length_mm, rig.robot.tendon_radius_mm)
 
     def reset(self) -> None:
         """Zero correction, integral and Jacobian (e.g. at the start of a run)."""
@@ -264,6 +281,22 @@ class FeedbackCorrector:
         c[2], c[3] = -self._u[0], -self._u[1]
         return c
 
+    def _cc_pair_jacobian(self, lengths_mm: np.ndarray) -> tuple[float, float, float, float]:
+        """The constant-curvature pair Jacobian (a, b, c, d) = d (x, y) / d (u_1, u_2), mm/mm,
+        of the drawing's s and D at ``lengths_mm`` (module docstring)."""
+        s, D = self._cc  # type: ignore[misc]
+        w1 = -(lengths_mm.item(0) - lengths_mm.item(2)) / (2.0 * D)
+        w2 = -(lengths_mm.item(1) - lengths_mm.item(3)) / (2.0 * D)
+        th = math.hypot(w1, w2)
+        if th < 1e-6:
+            g, h = s / 2.0, 0.0
+        else:
+            g = s * (1.0 - math.cos(th)) / (th * th)
+            # g' w w^T / theta, with g' = s (theta sin theta - 2 (1 - cos theta)) / theta^3
+            h = s * (th * math.sin(th) - 2.0 * (1.0 - math.cos(th))) / (th ** 4)
+        return (-(g + h * w1 * w1) / D, -h * w1 * w2 / D, -h * w1 * w2 / D,
+                -(g + h * w2 * w2) / D)
+
     def _update_gain(self, lengths_mm: np.ndarray) -> None:
         """K = J_u^T (J_u J_u^T + lambda^2 I)^-1 at ``lengths_mm``; kept when J fails."""
         try:
@@ -276,6 +309,12 @@ class FeedbackCorrector:
         b = J.item(0, 1) - J.item(0, 3)
         c = J.item(1, 0) - J.item(1, 2)
         d = J.item(1, 1) - J.item(1, 3)
+        if not (a < 0.0 and d < 0.0 and 4.0 * a * d > (b + c) * (b + c)):
+            if self._cc is None:  # no drawing to fall back on: keep the last gain
+                self.counts["jacobian_failures"] += 1
+                return
+            a, b, c, d = self._cc_pair_jacobian(lengths_mm)
+            self.counts["jacobian_fallbacks"] += 1
         m00 = a * a + b * b + self.lam2
         m01 = a * c + b * d
         m11 = c * c + d * d + self.lam2

@@ -6,7 +6,7 @@ views of one flat float32 buffer, so the loop adopts new weights with one copy.
 
 from __future__ import annotations
 
-from controller.models.ccminn import CCMINN, CCMINNNumpy
+from controller.models.ccminn import CCMINN, CCMINNNumpy, CCMINNPull
 from controller.models.flat import FlatModule, FlatSwapper, copy_flat, script_and_warm
 from controller.models.fnn import FNN, FNNNumpy
 
@@ -15,6 +15,7 @@ __all__ = [
     "FNN",
     "INVERSE_MODELS",
     "CCMINNNumpy",
+    "CCMINNPull",
     "FNNNumpy",
     "FlatModule",
     "FlatSwapper",
@@ -23,11 +24,12 @@ __all__ = [
     "script_and_warm",
 ]
 
-INVERSE_MODELS = {"ccminn": CCMINN, "fnn": FNN}
+INVERSE_MODELS = {"ccminn": CCMINN, "ccminn-pull": CCMINNPull, "fnn": FNN}
 
 
 def make_inverse_model(name: str, s_mm: float, D_mm: float, seed: int = 0) -> FlatModule:
-    """An inverse model by name (``ccminn`` or ``fnn``) for geometry s, D in mm."""
+    """An inverse model by name (``ccminn``, ``ccminn-pull`` or ``fnn``) for geometry s, D
+    in mm."""
     key = name.strip().lower() if isinstance(name, str) else name
     if key not in INVERSE_MODELS:
         raise ValueError(f"unknown inverse model {name!r}; valid: {', '.join(INVERSE_MODELS)}")

@@ -5,7 +5,9 @@ shape (B, 4) (l_i = s + delta_i, tendon i at (i-1)*90 deg).
 
 Layers (all internal quantities are lengths divided by s, so that the net sees numbers of order 1):
 
-* input X = [-x, -y, x, y] / s
+* input X = v = [-x, -y, x, y] / s (the paper's; architecture ``ccminn-v1``), or with the pull
+  input X = v + max(v, 0) per component (:class:`CCMINNPull`, ``ccminn-v2``, model name
+  ``ccminn-pull``; :func:`ccminn_inputs`)
 * feature extraction: J = tanh(W_f2 tanh(W_f1 X + b_f1) + b_f2), two fully connected layers of 20
 * CC inspiration layers, eq. (8) with s -> 1 in these units, k = 2 s D / L^2 (dimensionless) from
   the input tip through the closed-form cubic eq. (6) (``controller.kinematics.cc_factor_t``):
@@ -20,6 +22,22 @@ tanh in the feature layers; Xavier-uniform weights and zero biases from a seeded
 input and output scaled by s. Specific to CCMINN: the two output layers start as the identity, so
 that the untrained net already has the form of eq. (7) (the CC inspiration); W1 and W2 have no
 bias, as in eq. (8).
+
+Why the pull input. Component v_i is, up to eq. (7)'s factor k, how much longer cable i is than
+s: negative where tendon i is the pulled one of its pair, positive where it is the released
+one. A built robot bends by another amount per mm of cable on each
+side of a pair (hole radii a few tenths of a mm apart, friction), so the inverse map has a kink
+where a pair's pulled tendon changes, on the lines x = 0 and y = 0, and the tendon a loop
+reverses turns there too. Smooth tanh features of v fit a kink only with many of them; with
+X_i = v_i + max(v_i, 0) the first layer has both the line (X_i - X_{i+2} = 3 v_i) and the kink
+(X_i + X_{i+2} = |v_i|) at its disposal, and every input still carries the tip everywhere (so
+the one-epoch CC pretraining starts as before; max(v, 0) alone left two inputs at zero and the
+first loop 12-22 mm further off). Measured on the robustness family (docs/robustness.md,
+"The pull input"): the true error after learning lower on 21 of 24 plants, the
+medians 0.568 -> 0.516 mm (seed 0) and 0.613 -> 0.559 mm (seed 1). Not the default yet: on a
+streamed target its first update's model left the travel at targets inside the pool's range
+(tests/test_igtl_run.py's Lissajous stopped on "model output out of range"), where the paper's
+input learns.
 """
 
 from __future__ import annotations
@@ -36,14 +54,17 @@ from controller.models.shared import x_map, xavier_init
 __all__ = [
     "CCMINN",
     "CCMINNNumpy",
+    "CCMINNPull",
     "cc_factor_py",
     "cc_factor_scalar",
     "cc_inspiration",
+    "ccminn_inputs",
     "ccminn_layout",
     "set_cc_identity",
 ]
 
-ARCHITECTURE = "ccminn-v1"
+ARCHITECTURE = "ccminn-v1"  # the paper's input X = [-x, -y, x, y] / s
+PULL_ARCHITECTURE = "ccminn-v2"  # the pull input X = v + max(v, 0)
 HIDDEN = 20  # feature-extraction width (paper: 20)
 OUT = 4
 
@@ -93,6 +114,14 @@ def cc_factor_py(x: float, y: float, s: float, D: float) -> float:
 cc_factor_scalar = torch.jit.script(cc_factor_py)  # the same, compiled into the loop's graph
 
 
+def ccminn_inputs(x: np.ndarray, y: np.ndarray, s_mm: float, pull_input: bool = False
+                  ) -> np.ndarray:
+    """CCMINN's input X (n, 4) for tips x, y (n,) mm in frame B: v = [-x, -y, x, y] / s, and
+    with ``pull_input`` v + max(v, 0) (module docstring)."""
+    v = np.stack([-x, -y, x, y], axis=1) / s_mm
+    return v + np.maximum(v, 0.0) if pull_input else v
+
+
 @torch.jit.script
 def cc_inspiration(J: torch.Tensor, k: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor
                    ) -> torch.Tensor:
@@ -110,8 +139,10 @@ class CCMINN(FlatModule):
     """CCMINN for a robot of backbone length ``s_mm`` and tendon radius ``D_mm``."""
 
     architecture = ARCHITECTURE
+    model_name = "ccminn"  # its name in make_inverse_model
+    pull_input = False  # the paper's X = v; CCMINNPull: X = v + max(v, 0)
     # geometry is fixed per model: constants fold into the scripted graph (the scalar cubic)
-    __constants__ = ["s_mm", "D_mm"]  # noqa: RUF012 - torch reads this name
+    __constants__ = ["s_mm", "D_mm", "pull_input"]  # noqa: RUF012 - torch reads this name
 
     def __init__(self, s_mm: float, D_mm: float, hidden: int = HIDDEN, seed: int = 0) -> None:
         if not (s_mm > 0 and D_mm > 0 and D_mm < s_mm):
@@ -121,6 +152,7 @@ class CCMINN(FlatModule):
         super().__init__(ccminn_layout(hidden))
         self.s_mm = float(s_mm)
         self.D_mm = float(D_mm)
+        self.pull_input = bool(type(self).pull_input)
         self.hidden = int(hidden)
         self.register_buffer("x_map", x_map(self.s_mm), persistent=False)
         # the batch-1 inference path: (out, in) views of the weights for addmv, and constants
@@ -148,8 +180,11 @@ class CCMINN(FlatModule):
             k = torch.full((1, 1), kv, dtype=tip.dtype)
         else:
             k = cc_factor_t(tip[:, 0], tip[:, 1], self.s_mm, self.D_mm).unsqueeze(1)
-        # X = [-x, -y, x, y] / s = tip @ x_map, folded into the first layer's weights
-        h = torch.tanh(torch.addmm(self.fe1_b, tip, torch.mm(self.x_map, self.fe1_w)))
+        if self.pull_input:  # X = v + max(v, 0), v = [-x, -y, x, y] / s = tip @ x_map
+            v = torch.mm(tip, self.x_map)
+            h = torch.tanh(torch.addmm(self.fe1_b, v + torch.relu(v), self.fe1_w))
+        else:  # X = v, folded into the first layer's weights
+            h = torch.tanh(torch.addmm(self.fe1_b, tip, torch.mm(self.x_map, self.fe1_w)))
         J = torch.tanh(torch.addmm(self.fe2_b, h, self.fe2_w))
         g = cc_inspiration(J, k, self.nlip_w, self.lip_w)
         o = torch.addmm(self.out1_b, g, self.out1_w)
@@ -178,7 +213,11 @@ class CCMINN(FlatModule):
         """
         xs = x / self.s_mm
         ys = y / self.s_mm
-        X = torch.tensor([-xs, -ys, xs, ys], dtype=torch.float32)
+        if self.pull_input:
+            X = torch.tensor([-xs + max(-xs, 0.0), -ys + max(-ys, 0.0), xs + max(xs, 0.0),
+                              ys + max(ys, 0.0)], dtype=torch.float32)
+        else:
+            X = torch.tensor([-xs, -ys, xs, ys], dtype=torch.float32)
         h = torch.addmv(self.fe1_b, self.fe1_w_t, X).tanh_()
         J = torch.addmv(self.fe2_b, self.fe2_w_t, h).tanh_()
         # eq. (8) in units of s: tanh(k W1 J) + tanh(W2 J) - W2 J + 1 (beta=0: no bias term)
@@ -192,14 +231,16 @@ class CCMINN(FlatModule):
 def set_cc_identity(model: CCMINN, alpha: float = 0.1) -> None:
     """Set weights so that CCMINN reproduces eq. (7) (k-hyperparameter 0, cubic z).
 
-    The first four features carry X scaled by alpha twice (tanh is linear to 1e-3 there), W1
-    undoes the scaling, W2 = 0 and the output layers are the identity. Used by tests to check the
-    CC layers against eq. (7), and as a safe starting point instead of random outputs.
+    The first four features carry v = [-x, -y, x, y] / s scaled by alpha twice (tanh is linear
+    to 1e-3 there; with the pull input v_i = (X_i - X_{i+2}) / 3), W1 undoes the scaling,
+    W2 = 0 and the output layers are the identity. Used by tests to check the CC layers against
+    eq. (7), and as a safe starting point instead of random outputs.
     """
     with torch.no_grad():
         model.flat.zero_()
         eye = torch.eye(4)
-        model.fe1_w[:4, :4] = alpha * eye
+        model.fe1_w[:4, :4] = (alpha * (eye - torch.roll(eye, 2, dims=0)) / 3.0
+                               if model.pull_input else alpha * eye)
         model.fe2_w[:4, :4] = alpha * eye
         model.nlip_w[:4, :] = eye / (alpha * alpha)
         model.out1_w.copy_(eye)
@@ -213,11 +254,13 @@ class CCMINNNumpy:
     reference: copying into it changes the outputs, as with the torch module.
     """
 
-    def __init__(self, flat: np.ndarray, s_mm: float, D_mm: float, hidden: int = HIDDEN) -> None:
+    def __init__(self, flat: np.ndarray, s_mm: float, D_mm: float, hidden: int = HIDDEN,
+                 pull_input: bool = False) -> None:
         layout = ccminn_layout(hidden)
         self.flat = flat
         self.s = float(s_mm)
         self.D = float(D_mm)
+        self.pull_input = bool(pull_input)
         self.p: dict[str, np.ndarray] = {}
         off = 0
         for name, shape in layout:
@@ -232,7 +275,7 @@ class CCMINNNumpy:
         p = self.p
         x = tip[:, 0]
         y = tip[:, 1]
-        X = np.stack([-x, -y, x, y], axis=1) / self.s
+        X = ccminn_inputs(x, y, self.s, self.pull_input)
         if tip.shape[0] == 1:  # as the torch module: scalar cubic for one tip
             k = np.array([[cc_factor_py(float(x[0]), float(y[0]), self.s, self.D)]])
         else:
@@ -244,3 +287,11 @@ class CCMINNNumpy:
         o = (g @ p["out1_w"] + p["out1_b"]) @ p["out2_w"] + p["out2_b"]
         return o * self.s
 
+
+class CCMINNPull(CCMINN):
+    """CCMINN with the pull input X = v + max(v, 0) (architecture ``ccminn-v2``, module
+    docstring): ``tdcr run --model ccminn-pull``."""
+
+    architecture = PULL_ARCHITECTURE
+    model_name = "ccminn-pull"
+    pull_input = True

@@ -36,6 +36,7 @@ class FNN(FlatModule):
     """Fully connected inverse model for a robot of length ``s_mm`` (``D_mm`` kept for checks)."""
 
     architecture = ARCHITECTURE
+    model_name = "fnn"  # its name in make_inverse_model
 
     def __init__(self, s_mm: float, D_mm: float, hidden: tuple[int, int, int] = HIDDEN,
                  seed: int = 0) -> None:

@@ -163,7 +163,8 @@ def _metadata(raw: bytes) -> dict[str, str]:
     return {str(k): str(v) for k, v in meta.items()}
 
 
-ARCHITECTURES = {"ccminn-v1": "ccminn", "fnn-v1": "fnn"}
+#: architecture -> model name (ccminn-v2: CCMINN with the pull input)
+ARCHITECTURES = {"ccminn-v1": "ccminn", "ccminn-v2": "ccminn-pull", "fnn-v1": "fnn"}
 
 
 def model_from_file(path: str | Path, s_mm: float, D_mm: float) -> tuple[FlatModule, WeightsFile]:

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tdcr.experiments.protocol import EXPERIMENTS, TRAJECTORIES, SuiteOptions
+from tdcr.experiments.protocol import CCMINN_MODELS, EXPERIMENTS, TRAJECTORIES, SuiteOptions
 
 __all__ = ["main", "run_and_report", "true_per_loop", "write_outputs"]
 
@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"learning loops at most (default {d.max_loops})")
     p.add_argument("--trajectories", default=",".join(d.trajectories),
                    help="comma-separated subset of circle,rectangle,triangle")
+    p.add_argument("--ccminn-model", default=d.ccminn_model, choices=CCMINN_MODELS,
+                   help="the de novo CCMINN (default: the paper's; ccminn-pull: with the pull "
+                        "input, docs/models.md)")
     args = p.parse_args(argv)
     from tdcr.experiments.protocol import resolve_names
 
@@ -68,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         opts = SuiteOptions(repeats=args.repeats, jobs=args.jobs,
                             loop_period_s=args.loop_period_s, max_loops=args.max_loops,
                             closed_loop_repeats=args.closed_loop_repeats,
-                            trajectories=tuple(t.strip() for t in args.trajectories.split(",")))
+                            trajectories=tuple(t.strip() for t in args.trajectories.split(",")),
+                            ccminn_model=args.ccminn_model)
     except ValueError as exc:
         print(f"tdcr experiment: {exc}", file=sys.stderr)
         return 2

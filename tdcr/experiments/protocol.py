@@ -57,6 +57,10 @@ DEPENDS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: the CCMINN networks a suite can run (docs/models.md: the paper's input, the pull input)
+CCMINN_MODELS = ("ccminn", "ccminn-pull")
+
+
 @dataclass(frozen=True)
 class SuiteOptions:
     """How the suite runs (defaults: the paper's protocol at 10 s per loop)."""
@@ -70,6 +74,7 @@ class SuiteOptions:
     closed_loop_repeats: int = 1  # beyond the paper: one run per trajectory and condition
     trajectories: tuple[str, ...] = TRAJECTORIES
     jobs: int = 2
+    ccminn_model: str = "ccminn"  # the free-space sessions' de novo CCMINN (or ccminn-pull)
 
     def __post_init__(self) -> None:
         for name in ("repeats", "max_loops", "fnn_loops", "closed_loop_loops",
@@ -78,6 +83,9 @@ class SuiteOptions:
                 raise ValueError(f"{name} = {getattr(self, name)}: must be >= 1")
         if not 1.0 <= self.loop_period_s <= 600.0:
             raise ValueError(f"loop_period_s = {self.loop_period_s}: must be in [1, 600] s")
+        if self.ccminn_model not in CCMINN_MODELS:
+            raise ValueError(f"ccminn_model = {self.ccminn_model!r}: choose from "
+                             f"{', '.join(CCMINN_MODELS)}")
         unknown = [t for t in self.trajectories if t not in TRAJECTORIES]
         if unknown or not self.trajectories:
             raise ValueError(f"trajectories {unknown or '()'}: choose from {TRAJECTORIES}")
@@ -113,7 +121,7 @@ def free_space_sessions(o: SuiteOptions) -> list[Session]:
     out = []
     for traj in o.trajectories:
         for r in range(o.repeats):
-            out.append(Session(f"{traj}-ccminn-r{r}", "free-space", traj, "ccminn",
+            out.append(Session(f"{traj}-ccminn-r{r}", "free-space", traj, o.ccminn_model,
                                repeat=r, loops=o.max_loops,
                                loop_period_s=o.loop_period_s, sim_set=_seed_set(r)))
             out.append(Session(f"{traj}-fnn-r{r}", "free-space", traj, "fnn", repeat=r,
