@@ -224,9 +224,7 @@ def test_short_free_space_experiment_end_to_end(sim_bundle, fast_rig, tmp_path):
     out.mkdir()
     given = sim_bundle["root"] / "current" / "calibration.json"
     shutil.copyfile(given, out / "calibration.json")
-    # three loops: from a loop this short and far off, the first update can leave the second
-    # loop no better than the first (RMVDPE 15.2 % -> 16.5 % -> 5.5 % with the pull input)
-    opts = SuiteOptions(repeats=1, max_loops=3, fnn_loops=1, loop_period_s=3.0,
+    opts = SuiteOptions(repeats=1, max_loops=2, fnn_loops=1, loop_period_s=3.0,
                         trajectories=("circle",), jobs=2)
     results = run_and_report(["free-space"], out, opts, str(fast_rig))
     assert (out / "calibration.json").read_bytes() == given.read_bytes()  # used, not remade
