@@ -703,6 +703,8 @@ def run(n: int, seed: int, jobs: int, out: Path,
 def main(argv: list[str] | None = None) -> int:
     """Run the family, print the tables beside the goals, write JSON; 0 (the goals are
     reported, not an exit status), 2 for bad arguments."""
+    from tdcr.experiments.protocol import CCMINN_MODELS
+
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--plants", type=int, default=12, help="plants to sample (default 12)")
     p.add_argument("--seed", type=int, default=0, help="the family's seed (default 0)")
@@ -713,7 +715,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="every robot's base this far from level (deg, in the shipped rig's "
                         "direction), as a lab that levelled its base has it (default: the "
                         "shipped rig's 0.4, -0.3 deg)")
-    p.add_argument("--model", default="ccminn", choices=("ccminn", "ccminn-pull"),
+    p.add_argument("--model", default="ccminn", choices=CCMINN_MODELS,
                    help="the de novo CCMINN of every session (default: the paper's; "
                         "ccminn-pull: with the pull input, docs/models.md)")
     args = p.parse_args(argv)

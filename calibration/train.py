@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from controller.kinematics import cable_lengths_from_angles, forward_tip
-from controller.models import make_inverse_model
+from controller.models import INVERSE_MODELS, make_inverse_model
 from controller.models.flat import FlatModule
 from controller.models.weights import save_weights
 from controller.records.dataset import Dataset, DatasetError
@@ -331,7 +331,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", required=True, type=Path, help="dataset .npz (see datasets.py)")
     ap.add_argument("--rig", type=Path, default=None, help="rig file (default: shipped rig)")
-    ap.add_argument("--model", default="ccminn", choices=("ccminn", "ccminn-pull", "fnn"))
+    ap.add_argument("--model", default="ccminn", choices=tuple(INVERSE_MODELS))
     ap.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     ap.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)
