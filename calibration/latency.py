@@ -30,7 +30,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation
 
 from calibration.registration import PoseObservation, Registration, mean_pose
@@ -180,6 +179,8 @@ def estimate_latency(motions: Sequence[SweepMotion], holds: Sequence[PoseObserva
         raise LatencyError(f"fewer than {MIN_FRAMES} frames while the sweep moved at speed")
     j = int(np.argmin(costs))
     lo, hi = grid[max(0, j - 1)], grid[min(len(grid) - 1, j + 1)]
+    from scipy.optimize import minimize_scalar  # here: see calibration.registration
+
     best = float(minimize_scalar(cost, bounds=(lo, hi), method="bounded",
                                  options={"xatol": 1e-5}).x) if hi > lo else float(grid[j])
     if not SEARCH_S[0] + GRID_S < best < SEARCH_S[1] - GRID_S:

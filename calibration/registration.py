@@ -66,7 +66,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 __all__ = [
@@ -526,6 +525,9 @@ def fit_registration(observations: Sequence[PoseObservation], length_mm: float,
         tilt = [math.acos(float(np.clip((R_init.T @ m.rotation @ Rtm_init.T)[2, 2], -1, 1)))
                 for _, m in items]
         x0[j + 2] = float(np.mean(tilt))
+    # imported here: a run that only loads a calibration needs no solver (0.7 s of start-up)
+    from scipy.optimize import least_squares
+
     x = x0
     while True:
         sol = least_squares(lambda v, ks=active: stacked(v, ks), x, method="lm",

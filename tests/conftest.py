@@ -38,6 +38,12 @@ LONG_FIRST = ("test_run_bundle.py", "test_realtime_e2e.py", "test_cpu_paths.py",
               "test_ndi_reference.py", "test_doctor_vega.py", "test_ndi_tcp.py")
 
 
+#: the pytest-xdist group of every test marked ``realtime``: they run one after another on one
+#: worker. Their processes run SCHED_FIFO (a real-time ``tdcr sim`` at 40, ``tdcr run``'s loop at
+#: 50, a computation beside the ticks at 20); two such tests at once on 2 CPUs starved each
+#: other's drive heartbeats and TPDOs (CI and clean clones: 1-2 such failures in 4 runs).
+REALTIME_GROUP = "realtime"
+
 #: the allocation-free-tick tests (tracemalloc): their names say "allocat"
 ALLOCATION_TESTS = "allocat"
 #: set in tests/test_allocations.py's process of its own
@@ -47,9 +53,13 @@ ALLOCATION_RUN = "TDCR_ALLOCATION_RUN"
 def pytest_collection_modifyitems(session, config, items) -> None:
     """Put the LONG_FIRST modules' tests first (in that order), the rest as collected. In a
     pytest-xdist worker the allocation tests are left to tests/test_allocations.py: tracemalloc
-    counts every thread, and the worker's own threads allocated into their measurements."""
+    counts every thread, and the worker's own threads allocated into their measurements. The
+    ``realtime`` tests go into one xdist group (:data:`REALTIME_GROUP`)."""
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FIRST)))  # stable
+    for item in items:
+        if item.get_closest_marker("realtime") is not None:
+            item.add_marker(pytest.mark.xdist_group(REALTIME_GROUP))
     if os.environ.get("PYTEST_XDIST_WORKER") and not os.environ.get(ALLOCATION_RUN):
         skip = pytest.mark.skip(reason="an allocation measurement: tests/test_allocations.py "
                                        "runs it in a process without pytest-xdist's threads")

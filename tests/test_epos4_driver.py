@@ -16,6 +16,11 @@ from firmware_bridge.epos4 import Epos4Drives, Epos4Error, SdoConfigError
 from simulator.epos4_emulator import Epos4EmulatorGroup, follower
 
 _names = itertools.count()
+#: SDO timeout of the in-process drives (s). The emulator answers from a thread of this
+#: process at normal priority; while the other pytest-xdist worker runs a real-time test, whose
+#: processes are SCHED_FIFO, that thread waited longer than the hardware's 0.5 s (CI: "SDO write
+#: 0x1600:00 failed: no response (timeout)"). The timeout itself: test_a_silent_drive_times_out.
+IN_PROCESS_SDO_TIMEOUT_S = 5.0
 
 
 def run_cycles(drv: Epos4Drives, n: int, targets=None, until=None) -> int:
@@ -39,7 +44,7 @@ def setup(rig):
     group = Epos4EmulatorGroup(emu_bus, rig.drives.node_ids)
     group.on_sync = follower(group, 2000)  # ~0.11 mm per cycle
     group.start()
-    drv = Epos4Drives(drv_bus, rig)
+    drv = Epos4Drives(drv_bus, rig, sdo_timeout=IN_PROCESS_SDO_TIMEOUT_S)
     yield group, drv
     group.stop()
     emu_bus.shutdown()
@@ -118,7 +123,7 @@ def test_lockstep_with_simulated_clock_has_no_false_losses(rig):
     group.on_sync = follower(group, 2000)
     group.start()
     try:
-        drv = Epos4Drives(drv_bus, rig)
+        drv = Epos4Drives(drv_bus, rig, sdo_timeout=IN_PROCESS_SDO_TIMEOUT_S)
         drv.bring_up()
         for _ in range(3 * drv.heartbeat_limit):
             drv.tick([0.2, 0, 0, 0])
@@ -199,6 +204,27 @@ def test_sdo_abort_is_reported_with_object_and_code(setup):
     text = str(info.value)
     assert "node 2" in text and "0x2345:00" in text and "0x06020000" in text
     assert "does not exist" in text
+
+
+def test_a_silent_drive_times_out_with_the_object_named(rig):
+    """A drive that stops answering SDOs: the rig's short timeout, then the node and object."""
+    ch = f"silent{next(_names)}"
+    emu_bus, drv_bus = (can.Bus(interface="virtual", channel=ch) for _ in range(2))
+    group = Epos4EmulatorGroup(emu_bus, rig.drives.node_ids)
+    group.start()
+    try:
+        drv = Epos4Drives(drv_bus, rig, sdo_timeout=0.2)
+        assert drv.read_object(2, 0x1000, 0) > 0  # device type: answered
+        group.stop()
+        t0 = time.monotonic()
+        with pytest.raises(SdoConfigError, match=r"node 2: SDO read 0x6041:00 failed: "
+                                                 r"no response \(timeout\)"):
+            drv.read_object(2, 0x6041, 0)
+        assert time.monotonic() - t0 >= 0.2
+    finally:
+        group.stop()
+        emu_bus.shutdown()
+        drv_bus.shutdown()
 
 
 def test_missing_drive_is_named(rig):
