@@ -49,6 +49,19 @@ def test_cable_lengths_from_encoders_time_aligned(rig):
     assert pool.times()[0] == t
 
 
+def test_the_target_in_force_is_kept_beside_each_pair(rig):
+    """What a stream's learner checks candidates on (``online_training.tip_region``): the
+    target sent when the pair was recorded; without one, the tip's own x, y."""
+    pool = CachePool(10, rig.robot.length_mm)
+    filled_ring(pool, 0.5)
+    assert pool.record(0.40, np.array([1.0, 2.0, 199.0]), Mode.LEARNING, 30.0, -20.0)
+    assert pool.record(0.41, np.array([3.0, 4.0, 199.0]), Mode.LEARNING)
+    assert pool.record(0.42, np.array([5.0, 6.0, 199.0]), Mode.LEARNING, math.nan, 1.0)
+    np.testing.assert_array_equal(pool.sent_xy(), [[30.0, -20.0], [3.0, 4.0], [5.0, 6.0]])
+    pool.clear()
+    assert pool.sent_xy().shape == (0, 2)
+
+
 def test_interpolation_of_curved_motion():
     ring = PositionRing(64)
 
@@ -154,7 +167,7 @@ def test_tick_allocates_nothing(rig):
     def tick() -> None:
         t = next(times)
         pool.push_positions(t, p)
-        pool.record(t - 0.0171, tip, Mode.LEARNING)
+        pool.record(t - 0.0171, tip, Mode.LEARNING, 10.0, -5.0)
 
     growth, peak = tick_alloc_bytes(tick)
     assert pool.recorded > 4000

@@ -20,7 +20,7 @@ from controller.learning.ccminn_fit import (
 )
 from controller.learning.ccminn_grad import CCMINNGrad
 from controller.learning.ftrl import FtrlParams, FtrlProximal
-from controller.learning.online_training import Trainer, TrainerSpec
+from controller.learning.online_training import Trainer, TrainerSpec, tip_region
 from controller.models import make_inverse_model
 
 pytestmark = pytest.mark.learned  # rerun on another CPU's code paths: tests/test_cpu_paths.py
@@ -115,6 +115,10 @@ def test_momentum_and_the_iterate_average(pool) -> None:
     np.testing.assert_allclose(wk, ref.arrays()[0], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(avg, ref_avg, rtol=1e-9, atol=1e-12)
     assert not np.allclose(avg, wk)  # the average is not the last iterate
+
+
+#: a travel of +-10 mm from the zero, for the tests of the travel check
+TIGHT = {"tendon_min_mm": -10.0, "tendon_max_mm": 10.0}
 
 
 def _full_batch_spec(rig, **kw) -> TrainerSpec:
@@ -231,23 +235,63 @@ def test_a_refinement_out_of_travel_on_the_path_is_not_taken(rig, pretrained,
                                                             monkeypatch) -> None:
     """A refined candidate whose outputs on the desired path leave the modules' travel is
     replaced by FTRL's candidate (``TrainerSpec.path_xy``): a close fit of a far pool can
-    extrapolate out of range on the path it will be applied on."""
+    extrapolate out of range on the path it will be applied on. When FTRL's leaves it too,
+    the update is refused and the weights kept."""
     tips, lengths = distorted_cc_pool(100)
     near = tuple((float(x), float(y)) for x, y in tips[:10, :2])
     # far outside the workspace the outputs are beyond the travel
     far = ((190.0, 0.0), (0.0, 190.0), (-190.0, 0.0), (0.0, -190.0))
-    assert Trainer(_full_batch_spec(rig, path_xy=near), pretrained)._within_travel_on_path()
-    assert not Trainer(_full_batch_spec(rig, path_xy=far), pretrained)._within_travel_on_path()
+    assert Trainer(_full_batch_spec(rig, path_xy=near), pretrained)._travel_where_driven(
+        None) == ""
+    assert "on the desired path" in Trainer(_full_batch_spec(rig, path_xy=far),
+                                            pretrained)._travel_where_driven(None)
     kept = Trainer(_full_batch_spec(rig, refine_iterations=50, path_xy=near), pretrained)
     res_kept = kept.update(tips, lengths)
     assert res_kept.refined == 50 and not res_kept.refine_refused
     plain_tr = Trainer(_full_batch_spec(rig), pretrained)
     plain = plain_tr.update(tips, lengths)
     out = Trainer(_full_batch_spec(rig, refine_iterations=50, path_xy=far), pretrained)
-    monkeypatch.setattr(out, "_within_travel_on_path", lambda: False)  # the check's verdict
-    res = out.update(tips, lengths)
+    verdicts = iter(["outputs outside the tendon limits (the check's verdict)", ""])
+    monkeypatch.setattr(out, "_travel_where_driven", lambda region: next(verdicts))
+    res = out.update(tips, lengths)  # the refined candidate out, FTRL's in
     assert res.refine_refused and res.refined == 0 and res.accepted == plain.accepted
     np.testing.assert_array_equal(out.weights, plain_tr.weights)  # FTRL's candidate
+    # the real check: travel +-10 mm, which both candidates keep on the pool (up to 7 mm) and
+    # leave on the far path (19-25 mm)
+    both = Trainer(_full_batch_spec(rig, refine_iterations=50, path_xy=far, **TIGHT), pretrained)
+    res = both.update(tips, lengths)
+    assert res.refine_refused and not res.accepted
+    assert "outside the tendon limits" in res.reason and "on the desired path" in res.reason
+    np.testing.assert_array_equal(both.weights, pretrained)
+
+
+def test_a_streams_candidate_is_checked_where_its_targets_were(rig, pretrained) -> None:
+    """Without a path (a stream) the candidate must keep the travel over the pool's tips and
+    the targets sent meanwhile (``tip_region``): early on the tip misses them by centimetres,
+    and the next targets lie where the tip has not been."""
+    tips, lengths = distorted_cc_pool(100)  # within 60 mm of the axis: up to 5 mm of travel
+    assert Trainer(_full_batch_spec(rig, **TIGHT), pretrained).update(tips, lengths).accepted
+    sent = np.array(tips[:, :2], dtype=np.float64)
+    sent[:4] = ((190.0, 0.0), (0.0, 190.0), (-190.0, 0.0), (0.0, -190.0))  # 19 mm there
+    tr = Trainer(_full_batch_spec(rig, **TIGHT), pretrained)
+    res = tr.update(tips, lengths, sent)
+    assert not res.accepted
+    assert "outside the tendon limits" in res.reason and "stream's tips and targets" in res.reason
+    np.testing.assert_array_equal(tr.weights, pretrained)
+    with pytest.raises(ValueError, match="sent targets"):
+        tr.update(tips, lengths, sent[:5])
+
+
+def test_the_region_of_a_stream_is_the_hull_of_its_points() -> None:
+    pts = np.array([[-40.0, -30.0], [40.0, -30.0], [0.0, 30.0]])  # a triangle
+    region = tip_region(pts, n=11)
+    assert len(region) > 3 * 11  # the points and a grid inside
+    inside = region[3:]
+    # every grid point lies in the triangle: below both slanted sides, above the base
+    assert np.all(inside[:, 1] >= -30.0 - 1e-9)
+    assert np.all(inside[:, 1] <= 30.0 - 1.5 * np.abs(inside[:, 0]) + 1e-6)
+    assert len(tip_region(np.array([[0.0, 0.0], [10.0, 10.0], [20.0, 20.0]]))) == 3  # a line
+    assert len(tip_region(np.array([[1.0, 2.0]]))) == 1
 
 
 def test_bad_update_settings_are_named(rig) -> None:

@@ -92,6 +92,34 @@ def test_nan_candidate_is_refused_in_the_process(setup) -> None:
     assert not handle.wait_finished(handle.finished() + 1, 0.05)
 
 
+def test_a_pools_sent_targets_reach_the_learners_travel_check(rig) -> None:
+    """A stream's pool (no path): the targets sent beside the pairs go to the learner, which
+    refuses a candidate that would leave the travel there (here +-10 mm, where the pool's own
+    tips need up to 5 mm and targets 190 mm off the axis about 19 mm)."""
+    import dataclasses
+
+    w0 = pretrained_weights(rig)
+    spec = dataclasses.replace(
+        TrainerSpec.from_rig(rig, ftrl=FtrlParams.from_config(rig.learning, alpha=ALPHA)),
+        tendon_min_mm=-10.0, tendon_max_mm=10.0)
+    handle = LearnerHandle(spec, w0, LearnerOptions(pool_capacity=100))
+    handle.start()
+    try:
+        live = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm)
+        live.set_flat(w0)
+        tips, lengths = distorted_cc_pool(100)
+        sent = np.array(tips[:, :2])
+        sent[:4] = ((190.0, 0.0), (0.0, 190.0), (-190.0, 0.0), (0.0, -190.0))
+        assert submit_and_adopt(handle, live, tips, lengths, sent) is None
+        st = handle.stats()
+        assert st["rejected_limits"] == 1 and st["published"] == 0
+        assert submit_and_adopt(handle, live, tips, lengths) is not None  # its tips alone: in
+        with pytest.raises(ValueError, match="and targets"):
+            handle.submit(tips, lengths, sent[:, :1])
+    finally:
+        handle.close()
+
+
 def test_killed_learner_is_detected_and_restarted_from_last_good(setup) -> None:
     handle, live = setup
     last_version = handle.version

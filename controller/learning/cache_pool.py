@@ -122,7 +122,9 @@ class PositionRing:
 
 
 class CachePool:
-    """Fixed-capacity pool of time-aligned (tip (3,), cable lengths (4,)) pairs, mm.
+    """Fixed-capacity pool of time-aligned (tip (3,), cable lengths (4,)) pairs, mm, each with
+    the target (x, y) in force when it was recorded (where the robot was sent: a stream's
+    learner checks candidates there, ``online_training.tip_region``).
 
     ``length_mm``: robot length s; ``zero_mm`` (4,): module positions at the straight pose
     (the homing result; zero by default).
@@ -144,6 +146,7 @@ class CachePool:
         self.positions = PositionRing(ring_size)
         self._tips = np.zeros((capacity, 3))
         self._lengths = np.zeros((capacity, 4))
+        self._targets = np.zeros((capacity, 2))
         self._times = np.zeros(capacity)
         self._pos = np.empty(4)
         self._n = 0
@@ -173,9 +176,11 @@ class CachePool:
         (``learning.pair_lengths``); every tick."""
         return self.positions.push(t_s, p_mm)
 
-    def record(self, t_s: float, tip_B: np.ndarray, mode: Mode) -> bool:
+    def record(self, t_s: float, tip_B: np.ndarray, mode: Mode, target_x_mm: float = math.nan,
+               target_y_mm: float = math.nan) -> bool:
         """Record the tip (3,) mm in B that refers to time ``t_s`` with the cable lengths at
-        that time. Only in LEARNING mode and while not full; returns True when recorded."""
+        that time, and the target x, y (mm in B) in force (not finite: the tip's x, y). Only in
+        LEARNING mode and while not full; returns True when recorded."""
         if mode is not Mode.LEARNING:
             self.skipped_mode += 1
             return False
@@ -193,6 +198,9 @@ class CachePool:
         n = self._n
         tips, lengths = self._tips, self._lengths
         tips[n, 0], tips[n, 1], tips[n, 2] = x, y, z
+        finite = math.isfinite(target_x_mm) and math.isfinite(target_y_mm)
+        self._targets[n, 0] = target_x_mm if finite else x
+        self._targets[n, 1] = target_y_mm if finite else y
         s, zero = self.length_mm, self.zero_mm
         lengths[n, 0] = s - (pos.item(0) - zero.item(0))
         lengths[n, 1] = s - (pos.item(1) - zero.item(1))
@@ -217,6 +225,10 @@ class CachePool:
         np.copyto(tips[:n], self._tips[:n])
         np.copyto(lengths[:n], self._lengths[:n])
         return n
+
+    def sent_xy(self) -> np.ndarray:
+        """Copy of the targets (n, 2) x, y mm in B in force when the pairs were recorded."""
+        return self._targets[:self._n].copy()
 
     def times(self) -> np.ndarray:
         """Copy of the times (s) the recorded pairs refer to."""

@@ -4,7 +4,8 @@ Processes and channels (all shared memory, created and owned by the handle):
 
 * **inbox** (controller -> learner): a
   :class:`~controller.learning.weight_share.SharedVector` holding the latest data cache pool,
-  rows ``[x, y, l1, l2, l3, l4]`` (tip in frame B and cable lengths, mm) as float32. ``submit``
+  rows ``[x, y, l1, l2, l3, l4, xt, yt]`` (tip in frame B, cable lengths, the target in force,
+  mm) as float32. ``submit``
   copies the pool into a preallocated staging array and publishes it with the seqlock: a few
   microseconds, no lock, no pickling, no thread, so the loop may call it between two ticks.
   Latest wins: a pool the learner had not picked up yet when the next one came is dropped
@@ -57,7 +58,7 @@ __all__ = [
 ]
 
 PROCESS_NAME = "tdcr-learner"  # the learner process's name in ps / top / pgrep
-POOL_COLUMNS = 6  # x, y, l1..l4
+POOL_COLUMNS = 8  # x, y, l1..l4, the target's x, y
 STATUS_FIELDS = (
     "heartbeat", "ready", "pid", "pools_received", "pools_superseded", "bad_pools", "updates",
     "published", "rejected", "rejected_nonfinite", "rejected_limits", "rejected_loss",
@@ -179,7 +180,7 @@ def _learner_main(spec: TrainerSpec, weights: np.ndarray, weights_name: str, inb
                 continue
             rows = pool.reshape(-1, POOL_COLUMNS)
             try:
-                res = trainer.update(rows[:, :2], rows[:, 2:])
+                res = trainer.update(rows[:, :2], rows[:, 2:6], rows[:, 6:8])
             except Exception:  # a bad pool must not crash-loop the learner
                 status[_S["errors"]] += 1
                 continue
@@ -361,27 +362,32 @@ class LearnerHandle:
         self.close()
 
     # ------------------------------------------------------------------ the loop's calls
-    def submit(self, tips_mm: np.ndarray, lengths_mm: np.ndarray | None = None) -> int:
+    def submit(self, tips_mm: np.ndarray, lengths_mm: np.ndarray | None = None,
+               sent_xy_mm: np.ndarray | None = None) -> int:
         """Hand a pool to the learner without blocking; returns the pool's inbox version.
 
-        Either ``submit(tips, lengths)``: tips (n, >=2) x, y mm in frame B, cable lengths (n, 4)
-        mm; or ``submit(pool)`` with rows [x, y, l1, l2, l3, l4] (n, 6). 1 <= n <= capacity.
+        Either ``submit(tips, lengths[, sent_xy])``: tips (n, >=2) x, y mm in frame B, cable
+        lengths (n, 4) mm, the targets in force (n, 2) x, y mm in B (default: the tips); or
+        ``submit(pool)`` with rows [x, y, l1, l2, l3, l4] (n, 6). 1 <= n <= capacity.
         """
         if lengths_mm is None:
             pool = tips_mm
-            if pool.ndim != 2 or pool.shape[1] != POOL_COLUMNS:
+            if pool.ndim != 2 or pool.shape[1] != 6:
                 raise ValueError(f"pool needs rows [x, y, l1, l2, l3, l4] (n, 6), got "
                                  f"{pool.shape}")
             tips_mm, lengths_mm = pool[:, :2], pool[:, 2:]
         n = tips_mm.shape[0]
+        if sent_xy_mm is None:
+            sent_xy_mm = tips_mm[:, :2]
         if n == 0 or n > self.options.pool_capacity or lengths_mm.shape != (n, 4) \
-                or tips_mm.ndim != 2 or tips_mm.shape[1] < 2:
-            raise ValueError(f"pool needs tips (n, 2) and lengths (n, 4) with 1 <= n <= "
-                             f"{self.options.pool_capacity}, got {tips_mm.shape} and "
-                             f"{lengths_mm.shape}")
+                or tips_mm.ndim != 2 or tips_mm.shape[1] < 2 or sent_xy_mm.shape != (n, 2):
+            raise ValueError(f"pool needs tips (n, 2), lengths (n, 4) and targets (n, 2) with "
+                             f"1 <= n <= {self.options.pool_capacity}, got {tips_mm.shape}, "
+                             f"{lengths_mm.shape} and {sent_xy_mm.shape}")
         stage = self._stage
         np.copyto(stage[:n, :2], tips_mm[:, :2], casting="same_kind")
-        np.copyto(stage[:n, 2:], lengths_mm, casting="same_kind")
+        np.copyto(stage[:n, 2:6], lengths_mm, casting="same_kind")
+        np.copyto(stage[:n, 6:8], sent_xy_mm, casting="same_kind")
         self.submitted_version = self._inbox.publish(self._stage_flat[:n * POOL_COLUMNS])
         self._submits += 1
         return self.submitted_version

@@ -41,6 +41,7 @@ __all__ = [
     "DEFAULT_FRESH_ACCUMULATOR",
     "DEFAULT_LIMIT_MARGIN_MM",
     "DEFAULT_MOMENTUM",
+    "REGION_GRID",
     "RELEASED_TARGETS",
     "Trainer",
     "TrainerSpec",
@@ -48,6 +49,7 @@ __all__ = [
     "antagonist_targets",
     "mape",
     "pulled_errors_mm",
+    "tip_region",
     "travel_violation",
     "validate_candidate",
 ]
@@ -151,7 +153,8 @@ class TrainerSpec:
     refine_iterations: int = 0
     refine_below_mm: float = math.inf
     #: the desired path (m, 2) x, y mm the model is applied on (the run's trajectory points);
-    #: a refined candidate whose outputs there leave the modules' travel is not taken
+    #: a candidate whose outputs there leave the modules' travel is not taken. Without a path
+    #: (a stream) the region of an update's tips stands for it (:func:`tip_region`)
     path_xy: tuple[tuple[float, float], ...] = ()
     #: earlier pools trained again with each new one (0: the new pool alone, the paper's
     #: update); a full-batch update (batch_size >= a pool) then takes them all at once. Not
@@ -232,7 +235,8 @@ class UpdateResult:
     refined: int = 0
     #: the pool's error before the update: mean |error| of the pulled tendons x s / 2D (mm)
     pool_tip_error_mm: float = math.nan
-    #: the refinement's result left the travel on the desired path: FTRL's candidate was taken
+    #: the refinement's result left the travel where the robot is driven (the desired path, or
+    #: a stream's tip region): FTRL's candidate was taken
     refine_refused: bool = False
 
 
@@ -247,6 +251,36 @@ def travel_violation(pred_mm: np.ndarray, spec: TrainerSpec) -> str:
         return (f"outputs outside the tendon limits: module positions [{lo:.2f}, {hi:.2f}] mm, "
                 f"limits [{spec.tendon_min_mm:g}, {spec.tendon_max_mm:g}] mm")
     return ""
+
+
+#: grid points per axis over the bounding box of a stream's tips (:func:`tip_region`)
+REGION_GRID = 12
+
+
+def tip_region(points_mm: np.ndarray, n: int = REGION_GRID) -> np.ndarray:
+    """Where a stream drives the robot, as far as its pools tell (m, 2) x, y mm: the points
+    (the pools' tips and the targets sent meanwhile) and an n x n grid over their bounding
+    box, kept inside their convex hull.
+
+    Why the targets: early on the tip misses them by centimetres, and a candidate fitted on
+    the tips alone asked for more than the travel at the targets that came next (a 3:2
+    Lissajous stream: tips in y <= 1 mm of a figure over y +-30 mm; tests/test_igtl_run.py).
+    Why the hull: a pool covers part of a figure, and the targets still to come lie between
+    the places it visited. Collinear or fewer than 3 points: the points alone."""
+    pts = np.asarray(points_mm, dtype=np.float64)[:, :2]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if len(pts) < 3 or np.any(hi - lo < 1e-6):
+        return pts
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        eq = ConvexHull(pts).equations  # rows (a, b, c): a x + b y + c <= 0 inside
+    except QhullError:  # collinear
+        return pts
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    inside = np.all(grid @ eq[:, :2].T + eq[:, 2] <= 1e-9 * float(np.max(hi - lo)), axis=1)
+    return np.vstack([pts, grid[inside]])
 
 
 def validate_candidate(weights: np.ndarray, pred_mm: np.ndarray, loss_before: float,
@@ -288,9 +322,9 @@ class Trainer:
         self._avg = np.zeros(self._flat.shape[0], dtype=np.float64)  # iterate mean of an update
         self._mom = np.zeros(self._flat.shape[0], dtype=np.float64)  # smoothed gradient
         self._unrefined = np.zeros(self._flat.shape[0], dtype=np.float64)  # FTRL's candidate
-        self._path = None  # the desired path's prepared inputs, for the refinement's check
-        # the last replay_pools pools (tips, lengths), trained again with each new one
-        self._replay: collections.deque[tuple[np.ndarray, np.ndarray]] = \
+        self._path = None  # the desired path's prepared inputs, for the travel check
+        # the last replay_pools pools (tips, lengths, sent targets), trained again with each
+        self._replay: collections.deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = \
             collections.deque(maxlen=spec.replay_pools)
         self._pools_in_update = 1  # pools the current update trains on
         if self._fast is not None:
@@ -401,13 +435,23 @@ class Trainer:
             self._flat[:] = avg / (steps - first_avg)
         return steps, 0
 
-    def _within_travel_on_path(self) -> bool:
-        """The current flat weights' outputs on ``spec.path_xy`` lie within the modules'
-        travel (+ ``limit_margin_mm``); True without a path."""
-        if self._path is None or self._fast is None:
-            return True
-        pred = self._fast.forward(*self._path)
-        return bool(np.all(np.isfinite(pred))) and not travel_violation(pred, self.spec)
+    def _travel_where_driven(self, region_xy: np.ndarray | None) -> str:
+        """Why the current flat weights' outputs leave the modules' travel (+
+        ``limit_margin_mm``) where the robot is driven ("" if they do not): on
+        ``spec.path_xy``, else on ``region_xy`` (a stream's :func:`tip_region`, x, y mm)."""
+        if self._path is not None and self._fast is not None:
+            pred = self._fast.forward(*self._path)
+            where = "on the desired path"
+        elif self._path is None and not self.spec.path_xy and region_xy is not None:
+            with torch.no_grad():
+                pred = self.model(torch.as_tensor(region_xy, dtype=torch.float32)).numpy()
+            where = "over the stream's tips and targets"
+        else:
+            return ""
+        if not np.all(np.isfinite(pred)):
+            return f"non-finite outputs {where}"
+        travel = travel_violation(pred, self.spec)
+        return f"{travel} {where}" if travel else ""
 
     def pool_tip_error_mm(self, pred_mm: np.ndarray, targets_mm: np.ndarray) -> float:
         """How far the current weights are from a pool, as a tip distance (mm): the mean
@@ -422,23 +466,32 @@ class Trainer:
             return antagonist_targets(lengths_mm, self.spec.s_mm)
         return np.asarray(lengths_mm)
 
-    def update(self, tips_mm: np.ndarray, lengths_mm: np.ndarray) -> UpdateResult:
+    def update(self, tips_mm: np.ndarray, lengths_mm: np.ndarray,
+               sent_xy_mm: np.ndarray | None = None) -> UpdateResult:
         """Train on one pool: tips (n, 2) x, y mm in frame B, cable lengths (n, 4) mm from the
         encoders (released tendons' targets per ``spec.released_target``); losses in the result
-        are on those targets."""
+        are on those targets. ``sent_xy_mm`` (n, 2): the targets in force, x, y mm in B (default:
+        the tips); without ``spec.path_xy`` the candidate must keep the travel over them and
+        the tips (:func:`tip_region`)."""
         t0 = time.perf_counter()
-        if np.shape(tips_mm)[0] != np.shape(lengths_mm)[0] or np.shape(lengths_mm)[1:] != (4,) \
-                or np.shape(tips_mm)[0] == 0:
-            raise ValueError(f"pool needs tips (n, 2) and lengths (n, 4), got "
-                             f"{np.shape(tips_mm)} and {np.shape(lengths_mm)}")
+        n_pool = np.shape(tips_mm)[0]
+        if sent_xy_mm is None:
+            sent_xy_mm = np.asarray(tips_mm)[:, :2]
+        if n_pool != np.shape(lengths_mm)[0] or np.shape(lengths_mm)[1:] != (4,) \
+                or n_pool == 0 or np.shape(sent_xy_mm) != (n_pool, 2):
+            raise ValueError(f"pool needs tips (n, 2), lengths (n, 4) and sent targets (n, 2), "
+                             f"got {np.shape(tips_mm)}, {np.shape(lengths_mm)} and "
+                             f"{np.shape(sent_xy_mm)}")
         if self.spec.replay_pools:  # the earlier pools again, then this one kept for later
             past = list(self._replay)
             self._replay.append((np.array(tips_mm[:, :2], dtype=np.float64),
-                                 np.array(lengths_mm, dtype=np.float64)))
+                                 np.array(lengths_mm, dtype=np.float64),
+                                 np.array(sent_xy_mm, dtype=np.float64)))
             self._pools_in_update = len(past) + 1
             if past:
                 tips_mm = np.vstack([p[0] for p in past] + [tips_mm[:, :2]])
                 lengths_mm = np.vstack([p[1] for p in past] + [lengths_mm])
+                sent_xy_mm = np.vstack([p[2] for p in past] + [sent_xy_mm])
         x = torch.as_tensor(np.ascontiguousarray(tips_mm[:, :2], dtype=np.float32))
         y = torch.as_tensor(np.ascontiguousarray(self.targets(lengths_mm), dtype=np.float32))
         loss0, pred0 = self.loss(x, y)
@@ -455,13 +508,16 @@ class Trainer:
             tip_err = self.pool_tip_error_mm(pred0, y.numpy())
             refine = self.spec.refine_iterations if tip_err < self.spec.refine_below_mm else 0
             steps, refined = self._train(x, y, X, k, refine)
-            refused = bool(refined) and not self._within_travel_on_path()
+            region = None if self.spec.path_xy else tip_region(
+                np.vstack([np.asarray(tips_mm)[:, :2], sent_xy_mm]))
+            refused = bool(refined) and bool(self._travel_where_driven(region))
             if refused:  # a close fit of a far pool can extrapolate out of the travel
                 self._flat[:] = self._unrefined
                 refined = 0
-        cand = self._flat.copy()
-        loss1, pred = self.loss(x, y)
-        reason = validate_candidate(cand, pred, loss0, loss1, self.spec)
+            cand = self._flat.copy()
+            loss1, pred = self.loss(x, y)
+            reason = (validate_candidate(cand, pred, loss0, loss1, self.spec)
+                      or self._travel_where_driven(region))
         if not reason and self.spec.average_share > 0:
             # FTRL's own iterate is the last one: z is re-derived so that it returns the
             # candidate, and the next update starts there

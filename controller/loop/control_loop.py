@@ -733,10 +733,11 @@ class ControlLoop:
                 self.excitation.record_miss(float(fp[0]), float(fp[1]), float(self._xy[0]),
                                             float(self._xy[1]), px, py)
         if self.mode is Mode.LEARNING and self._tracker_lost_since is None:
-            self.pool.record(self.filter.fused_time_s, self.filter.fused_position, self.mode)
+            self.pool.record(self.filter.fused_time_s, self.filter.fused_position, self.mode,
+                             px, py)
             if self.pool.full:
                 tips, lengths = self.pool.snapshot()
-                self.learner.submit(tips, lengths)
+                self.learner.submit(tips, lengths, self.pool.sent_xy())
                 self._submitted_goal = self.learner.finished() + 1
                 self.pool.clear()
                 if self.lockstep:
