@@ -16,6 +16,14 @@ from tdcr.sim_check import TIP_CHECK_BEND_RAD
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: SDO timeout (s) of a test's canopen client whose emulated drives answer from a thread or a
+#: process at normal priority (not a real-time ``tdcr sim``). While the other pytest-xdist worker
+#: runs a real-time test, whose processes are SCHED_FIFO, that thread waited longer than the
+#: hardware's 0.5 s and canopen's 0.3 s (CI: "SDO write 0x1600:00 failed: no response
+#: (timeout)", a clean clone: "No SDO response received"). The timeout itself is tested with
+#: a short one (test_epos4_driver's silent drive).
+SDO_TIMEOUT_BESIDE_REALTIME_S = 5.0
+
 
 def child_env(**extra: str) -> dict[str, str]:
     """Environment for a child ``python -m ...`` of this project."""

@@ -7,6 +7,7 @@ import time
 
 import can
 import pytest
+from _sim import SDO_TIMEOUT_BESIDE_REALTIME_S
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -16,11 +17,6 @@ from firmware_bridge.epos4 import Epos4Drives, Epos4Error, SdoConfigError
 from simulator.epos4_emulator import Epos4EmulatorGroup, follower
 
 _names = itertools.count()
-#: SDO timeout of the in-process drives (s). The emulator answers from a thread of this
-#: process at normal priority; while the other pytest-xdist worker runs a real-time test, whose
-#: processes are SCHED_FIFO, that thread waited longer than the hardware's 0.5 s (CI: "SDO write
-#: 0x1600:00 failed: no response (timeout)"). The timeout itself: test_a_silent_drive_times_out.
-IN_PROCESS_SDO_TIMEOUT_S = 5.0
 
 
 def run_cycles(drv: Epos4Drives, n: int, targets=None, until=None) -> int:
@@ -44,7 +40,7 @@ def setup(rig):
     group = Epos4EmulatorGroup(emu_bus, rig.drives.node_ids)
     group.on_sync = follower(group, 2000)  # ~0.11 mm per cycle
     group.start()
-    drv = Epos4Drives(drv_bus, rig, sdo_timeout=IN_PROCESS_SDO_TIMEOUT_S)
+    drv = Epos4Drives(drv_bus, rig, sdo_timeout=SDO_TIMEOUT_BESIDE_REALTIME_S)
     yield group, drv
     group.stop()
     emu_bus.shutdown()
@@ -123,7 +119,7 @@ def test_lockstep_with_simulated_clock_has_no_false_losses(rig):
     group.on_sync = follower(group, 2000)
     group.start()
     try:
-        drv = Epos4Drives(drv_bus, rig, sdo_timeout=IN_PROCESS_SDO_TIMEOUT_S)
+        drv = Epos4Drives(drv_bus, rig, sdo_timeout=SDO_TIMEOUT_BESIDE_REALTIME_S)
         drv.bring_up()
         for _ in range(3 * drv.heartbeat_limit):
             drv.tick([0.2, 0, 0, 0])

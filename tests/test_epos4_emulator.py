@@ -9,6 +9,7 @@ import time
 import can
 import canopen
 import pytest
+from _sim import SDO_TIMEOUT_BESIDE_REALTIME_S
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -34,6 +35,8 @@ class Rig:
         self.net = canopen.Network(self.cli_bus)
         self.net.notifier = can.Notifier(self.cli_bus, self.net.listeners, 0.02)
         self.nodes = {n: self.net.add_node(n, str(eod.EDS_PATH)) for n in (1, 2)}
+        for node in self.nodes.values():
+            node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_BESIDE_REALTIME_S
         self.group.start()
 
     def _on_sync(self) -> None:

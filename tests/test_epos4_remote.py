@@ -16,6 +16,7 @@ import time
 import can
 import canopen
 import pytest
+from _sim import SDO_TIMEOUT_BESIDE_REALTIME_S
 
 from firmware_bridge import transport as tr
 from firmware_bridge.cia402 import State
@@ -72,11 +73,18 @@ def drv(bus_url, rig):
     # as lost (TPDO-loss detection itself is tested in-process with the rig's 5 cycles).
     rig = rig.replace(drives=dataclasses.replace(rig.drives, tpdo_timeout_cycles=25))
     bus = tr.open_bus_from_url(bus_url)
-    d = Epos4Drives(bus, rig)
+    d = Epos4Drives(bus, rig, sdo_timeout=SDO_TIMEOUT_BESIDE_REALTIME_S)
     d.bring_up(timeout=5.0)
     yield d
     d.shutdown()
     bus.shutdown()
+
+
+def add_node(net: canopen.Network, node_id: int, *eds: str) -> canopen.RemoteNode:
+    """``net.add_node`` with the SDO timeout of a client beside the real-time tests."""
+    node = net.add_node(node_id, *eds)
+    node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_BESIDE_REALTIME_S
+    return node
 
 
 @pytest.fixture
@@ -109,7 +117,7 @@ def test_four_drives_enabled_and_following_targets(drv, side_channel, rig):
     targets = [0.4, -0.4, 0.2, 0.0]
     cycles(drv, 60, targets)
     assert drv.position_mm == pytest.approx(targets, abs=1e-4)
-    node = side_channel.add_node(3, str(EDS_PATH))
+    node = add_node(side_channel, 3, str(EDS_PATH))
     assert node.sdo[0x607A].raw == round(0.2 * rig.drives.counts_per_mm)
     assert node.sdo[0x6061].raw == 8
     assert not drv.safe_state
@@ -117,7 +125,7 @@ def test_four_drives_enabled_and_following_targets(drv, side_channel, rig):
 
 def test_injected_fault_is_named_and_reset(drv, side_channel):
     cycles(drv, 3, [0, 0, 0, 0])
-    side_channel.add_node(2).sdo.download(0x5FFE, 0, struct.pack("<H", 0x2310))
+    add_node(side_channel, 2).sdo.download(0x5FFE, 0, struct.pack("<H", 0x2310))
     cycles(drv, 100, [0, 0, 0, 0], until=lambda: drv.safe_state)
     assert drv.safe_state
     assert drv.fault[1] is not None and drv.fault[1].code == 0x2310
@@ -138,7 +146,7 @@ def test_following_error_raises_emcy_by_name(drv):
 
 def test_stopped_heartbeat_is_detected(drv, side_channel):
     cycles(drv, 3, [0, 0, 0, 0])
-    node = side_channel.add_node(1)
+    node = add_node(side_channel, 1)
     node.sdo.download(0x5FFF, 0, b"\x01")  # the emulator's heartbeat mute object
     n = cycles(drv, drv.heartbeat_limit + 60, [0, 0, 0, 0], until=lambda: drv.lost[0])
     assert drv.lost[0].startswith("no heartbeat")
