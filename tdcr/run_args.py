@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from controller.loop.safety import StopReason
+from controller.model_names import INVERSE_MODEL_NAMES
 from controller.path_file import is_path_file
 from controller.rig_config import RigConfigError, load_rig, overrides_from_assignments
 from controller.trajectories import DEFAULT_LOOPS
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-period-s", type=float, help="time per loop (default 20 s)")
     p.add_argument("--weights", type=Path, help="initial weights (safetensors); default: the "
                    "paper's de novo start (one epoch on 100 CC samples)")
-    p.add_argument("--model", default="ccminn", choices=("ccminn", "ccminn-pull", "fnn"),
+    p.add_argument("--model", default="ccminn", choices=INVERSE_MODEL_NAMES,
                    help="the de novo model when no --weights are given (ccminn-pull: CCMINN "
                         "with the pull input, docs/models.md; fnn: the paper's baseline)")
     p.add_argument("--no-learning", action="store_true", help="application mode only")

@@ -6,6 +6,7 @@ views of one flat float32 buffer, so the loop adopts new weights with one copy.
 
 from __future__ import annotations
 
+from controller.model_names import INVERSE_MODEL_NAMES
 from controller.models.ccminn import CCMINN, CCMINNNumpy, CCMINNPull
 from controller.models.flat import FlatModule, FlatSwapper, copy_flat, script_and_warm
 from controller.models.fnn import FNN, FNNNumpy
@@ -24,7 +25,7 @@ __all__ = [
     "script_and_warm",
 ]
 
-INVERSE_MODELS = {"ccminn": CCMINN, "ccminn-pull": CCMINNPull, "fnn": FNN}
+INVERSE_MODELS = dict(zip(INVERSE_MODEL_NAMES, (CCMINN, CCMINNPull, FNN), strict=True))
 
 
 def make_inverse_model(name: str, s_mm: float, D_mm: float, seed: int = 0) -> FlatModule:
