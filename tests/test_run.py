@@ -240,6 +240,31 @@ def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_a
     assert s["records"] == {"run_log_dropped": 0, "drives_tx_dropped": 0, "drives_rx_bad": 0}
 
 
+def test_a_marker_hidden_past_the_hold_limit_stops_the_run(calibration_file, fast_rig,
+                                                           tmp_path):
+    """``safety.tracker_lost_stop_s``: held that long without a tracker frame, the run ramps to
+    straight and stops (TRACKER_GONE, a safety stop): the marker stays hidden here."""
+    out = tmp_path / "run"
+    with _sim(fast_rig) as sp:
+        proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning",
+                          "--set", "safety.tracker_lost_stop_s=1.5")
+        _wait_run_time(out, proc, 2.0)
+        assert sp.command("hide 60").startswith("OK")
+        code, _out, err = _finish(proc)
+    s = _assert_safety_stop(out, code, err, "TRACKER_GONE", "tracker lost too long")
+    assert s["stop"]["action"] == "RAMP" and "no tracker frame for 1.5 s" in s["stop"]["text"]
+    assert "tracker lost: holding the pose" in err and "tracker back" not in err
+    assert s["safety"]["HELD_TRACKER_LOST"] > 1.0 * load_rig(fast_rig).loop.rate_hz
+    data = _log_intact(out)
+    ramp = np.isnan(data["traj_t_s"])
+    rig = load_rig(fast_rig)
+    assert ramp.sum() >= rig.safety.stop_ramp_s * rig.loop.rate_hz, ramp.sum()
+    # held, not driven, from the hide to the ramp: the commands did not change
+    held = ~ramp & (data["t_s"] > data["t_s"][~ramp][-1] - 1.0)
+    cmd = np.column_stack([data[f"cmd_p{i}_mm"] for i in range(1, 5)])
+    assert np.ptp(cmd[held], axis=0).max() < 1e-3, np.ptp(cmd[held], axis=0)
+
+
 def test_sigterm_ramps_to_straight_and_disables(calibration_file, fast_rig, tmp_path):
     out = tmp_path / "run"
     with _sim(fast_rig) as sp:

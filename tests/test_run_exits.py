@@ -54,11 +54,16 @@ def test_a_pulled_tracker_cable_is_reopened_and_an_exception_stops_safely(calibr
         # lockstep runs several times faster than real time: the planted bug comes late
         # enough in the run that the re-opening (about a second of wall time) is done. At the
         # shipped 250 Hz, not the lockstep tests' 100 Hz: there the run's 10 s of tracker_lost_s
-        # passed in ~2 s of wall time on a loaded machine, before the re-opening
+        # passed in ~2 s of wall time on a loaded machine, before the re-opening. The re-opening
+        # runs on the wall clock, the hold's stop on the run's: on a quiet machine 10 s of
+        # lockstep time passed in 1.26 s, and the port came back 0.03 s after the stop. The
+        # hold may last 60 s here (7 s of wall time at that pace); the stop itself: test_run's
+        # test_a_marker_hidden_past_the_hold_limit_stops_the_run
         cmd = [sys.executable, "-m", "benchmarks.fault_hooks", "raise-in-cycle", "22.0", "--",
                "--calibration", str(calibration_file), "--loop-period-s", str(LOOP_S),
                "--loops", "7", "--no-learning", "--bus", sp.bus, "--tracker-port", str(link),
-               "--lockstep", "--quiet", "--out", str(out)]
+               "--set", "safety.tracker_lost_stop_s=60", "--lockstep", "--quiet",
+               "--out", str(out)]
         proc = subprocess.Popen(cmd, cwd=ROOT, env=child_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         _wait_run_time(out, proc, 2.0)
