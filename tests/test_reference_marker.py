@@ -56,8 +56,8 @@ def _run_with_move(sp: SimProcess, out, args: list[str], cwd, at_s: float,
 
 
 def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_path):
-    """4 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
-    moves in loop 2, the reference is hidden for 1 s in loop 4. Loop 3 against loop 1: the
+    """5 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
+    moves in loop 2, the reference is hidden for 1 s in loop 4 or 5. Loop 3 against loop 1: the
     tip error per loop (measured and true) and the mean shift of the tip at the points differ
     by far less than 0.5 mm; no jump; the hidden reference held the robot like a hidden tip
     marker and the run completed."""
@@ -65,10 +65,14 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
     truth = tmp_path / "truth.csv"
     rig_path = lockstep_rig(tmp_path / "rig.toml", ref_bundle["rig_path"])
     with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth)) as sp:
+        # the commands go when the run log (flushed every 0.5 s of wall time) shows the run's
+        # clock past the time: a quick lockstep run is then up to a loop further on. A fifth
+        # loop keeps a hide sent at 3.25 loops inside the run (with 4, a clean clone's hide
+        # came so late that the run ended before it counted as lost)
         code, _, err, t_move = _run_with_move(
             sp, out, ["--rig", str(rig_path), "--bundle", str(ref_bundle["root"]),
-                      "--no-learning", "--loops", "4", "--loop-period-s", str(LOOP_S)],
-            ref_bundle["cwd"], 1.5 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
+                      "--no-learning", "--loops", "5", "--loop-period-s", str(LOOP_S)],
+            ref_bundle["cwd"], 1.25 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
     assert code == EXIT_OK, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE" and s["tracker_frame"] == "reference"
@@ -94,8 +98,8 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
                             - _points(data, pts, tips[:, :2], 0), axis=0)
     assert np.linalg.norm(shift) < 0.2, shift
     assert np.linalg.norm(true_shift) < 0.2, true_shift
-    # the move fell in loop 2, between the loops compared (injected at 1.5 loops by the run
-    # log, which a loaded machine reads late: 6.41 s was seen)
+    # the move fell in loop 2, between the loops compared (injected at 1.25 loops by the run
+    # log, which a loaded machine reads late: 6.41 s was seen at 1.5)
     assert LOOP_S < t_move < 2.0 * LOOP_S
     # the frames themselves did not move: in the 0.5 s after the move the measured tip is
     # where it was at the same trajectory time a loop earlier (the same commands); the median
