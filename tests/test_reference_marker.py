@@ -72,7 +72,7 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
         code, _, err, t_move = _run_with_move(
             sp, out, ["--rig", str(rig_path), "--bundle", str(ref_bundle["root"]),
                       "--no-learning", "--loops", "5", "--loop-period-s", str(LOOP_S)],
-            ref_bundle["cwd"], 1.25 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
+            ref_bundle["cwd"], 1.5 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
     assert code == EXIT_OK, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE" and s["tracker_frame"] == "reference"
@@ -98,8 +98,10 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
                             - _points(data, pts, tips[:, :2], 0), axis=0)
     assert np.linalg.norm(shift) < 0.2, shift
     assert np.linalg.norm(true_shift) < 0.2, true_shift
-    # the move fell in loop 2, between the loops compared (injected at 1.25 loops by the run
-    # log, which a loaded machine reads late: 6.41 s was seen at 1.5)
+    # the move fell in loop 2, between the loops compared (injected at 1.5 loops by the run
+    # log, which a loaded machine reads late: 6.41 s was seen). Not earlier: the frames after
+    # it are compared with loop 1's a loop before, and 0.25 loops into the run the tip still
+    # settles (0.55 mm apart at 1.25 loops in a clean clone's run)
     assert LOOP_S < t_move < 2.0 * LOOP_S
     # the frames themselves did not move: in the 0.5 s after the move the measured tip is
     # where it was at the same trajectory time a loop earlier (the same commands); the median
