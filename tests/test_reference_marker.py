@@ -56,8 +56,9 @@ def _run_with_move(sp: SimProcess, out, args: list[str], cwd, at_s: float,
 
 
 def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_path):
-    """5 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
-    moves in loop 2, the reference is hidden for 1 s in loop 4 or 5. Loop 3 against loop 1: the
+    """6 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
+    moves in loop 2 or 3, the reference is hidden for 1 s in loop 5 or 6. Loop 4 against loop 1:
+    the
     tip error per loop (measured and true) and the mean shift of the tip at the points differ
     by far less than 0.5 mm; no jump; the hidden reference held the robot like a hidden tip
     marker and the run completed."""
@@ -66,13 +67,13 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
     rig_path = lockstep_rig(tmp_path / "rig.toml", ref_bundle["rig_path"])
     with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth)) as sp:
         # the commands go when the run log (flushed every 0.5 s of wall time) shows the run's
-        # clock past the time: a quick lockstep run is then up to a loop further on. A fifth
-        # loop keeps a hide sent at 3.25 loops inside the run (with 4, a clean clone's hide
-        # came so late that the run ended before it counted as lost)
+        # clock past the time: a quick lockstep run is then up to half a loop further on (clean
+        # clones: the move seen at 8.08 s for 6 s, a hide at 3.25 of 4 loops after the run's
+        # end). Loop 4 is compared, and the hide goes in a sixth loop's run at 4.25
         code, _, err, t_move = _run_with_move(
             sp, out, ["--rig", str(rig_path), "--bundle", str(ref_bundle["root"]),
-                      "--no-learning", "--loops", "5", "--loop-period-s", str(LOOP_S)],
-            ref_bundle["cwd"], 1.5 * LOOP_S, then=(3.25 * LOOP_S, "hide-ref 1"))
+                      "--no-learning", "--loops", "6", "--loop-period-s", str(LOOP_S)],
+            ref_bundle["cwd"], 1.5 * LOOP_S, then=(4.25 * LOOP_S, "hide-ref 1"))
     assert code == EXIT_OK, err[-3000:]
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE" and s["tracker_frame"] == "reference"
@@ -84,7 +85,7 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
     assert s["tracker"]["reference_missing"] >= 50, s["tracker"]  # 1 s of 60 Hz frames
     assert "tracker lost" in err and "tracker back" in err
     loops = truth_figures(out, truth, rig)["loops"]
-    before, after = loops[0], loops[2]
+    before, after = loops[0], loops[3]
     assert abs(after["mvdpe_mm"] - before["mvdpe_mm"]) < 0.2, loops
     assert abs(after["true_mvdpe_mm"] - before["true_mvdpe_mm"]) < 0.2, loops
     data = read_run_log(out / "run_log.csv")
@@ -93,16 +94,16 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
     pts = summary_trajectory(s).points
     est = np.column_stack([data["filtered_x_mm"], data["filtered_y_mm"]])
     tips = true_tips_for_run_log(data, read_truth_log(truth), rig.drives.counts_per_mm)
-    shift = np.mean(_points(data, pts, est, 2) - _points(data, pts, est, 0), axis=0)
-    true_shift = np.nanmean(_points(data, pts, tips[:, :2], 2)
+    shift = np.mean(_points(data, pts, est, 3) - _points(data, pts, est, 0), axis=0)
+    true_shift = np.nanmean(_points(data, pts, tips[:, :2], 3)
                             - _points(data, pts, tips[:, :2], 0), axis=0)
     assert np.linalg.norm(shift) < 0.2, shift
     assert np.linalg.norm(true_shift) < 0.2, true_shift
-    # the move fell in loop 2, between the loops compared (injected at 1.5 loops by the run
-    # log, which a loaded machine reads late: 6.41 s was seen). Not earlier: the frames after
-    # it are compared with loop 1's a loop before, and 0.25 loops into the run the tip still
+    # the move fell between the loops compared (injected at 1.5 loops by the run log, which a
+    # loaded machine reads late: 6.41 and 8.08 s were seen). Not earlier: the frames after it
+    # are compared with the same time a loop before, and 0.25 loops into the run the tip still
     # settles (0.55 mm apart at 1.25 loops in a clean clone's run)
-    assert LOOP_S < t_move < 2.0 * LOOP_S
+    assert LOOP_S < t_move < 3.0 * LOOP_S
     # the frames themselves did not move: in the 0.5 s after the move the measured tip is
     # where it was at the same trajectory time a loop earlier (the same commands); the median
     # of the frames, since a tracker outlier among the ~30 moved their mean by 0.53 mm once
