@@ -442,7 +442,7 @@ class Trainer:
         if self._path is not None and self._fast is not None:
             pred = self._fast.forward(*self._path)
             where = "on the desired path"
-        elif self._path is None and not self.spec.path_xy and region_xy is not None:
+        elif region_xy is not None:  # given by update only without a path
             with torch.no_grad():
                 pred = self.model(torch.as_tensor(region_xy, dtype=torch.float32)).numpy()
             where = "over the stream's tips and targets"
@@ -510,14 +510,15 @@ class Trainer:
             steps, refined = self._train(x, y, X, k, refine)
             region = None if self.spec.path_xy else tip_region(
                 np.vstack([np.asarray(tips_mm)[:, :2], sent_xy_mm]))
-            refused = bool(refined) and bool(self._travel_where_driven(region))
+            travel = self._travel_where_driven(region)
+            refused = bool(refined) and bool(travel)
             if refused:  # a close fit of a far pool can extrapolate out of the travel
                 self._flat[:] = self._unrefined
                 refined = 0
+                travel = self._travel_where_driven(region)  # now FTRL's candidate's
             cand = self._flat.copy()
             loss1, pred = self.loss(x, y)
-            reason = (validate_candidate(cand, pred, loss0, loss1, self.spec)
-                      or self._travel_where_driven(region))
+            reason = validate_candidate(cand, pred, loss0, loss1, self.spec) or travel
         if not reason and self.spec.average_share > 0:
             # FTRL's own iterate is the last one: z is re-derived so that it returns the
             # candidate, and the next update starts there

@@ -35,9 +35,10 @@ the one-epoch CC pretraining starts as before; max(v, 0) alone left two inputs a
 first loop 12-22 mm further off). Measured on the robustness family (docs/robustness.md,
 "The pull input"): the true error after learning lower on 21 of 24 plants, the
 medians 0.568 -> 0.516 mm (seed 0) and 0.613 -> 0.559 mm (seed 1). Not the default yet: on a
-streamed target its first update's model left the travel at targets inside the pool's range
-(tests/test_igtl_run.py's Lissajous stopped on "model output out of range"), where the paper's
-input learns.
+streamed target its first update's model once left the travel at targets inside the pool's
+range (tests/test_igtl_run.py's Lissajous stopped on "model output out of range"); the
+learner's travel check over a stream's tips and targets now refuses such a candidate, and the
+default figures the docs give are still the paper's input's (docs/models.md).
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from controller.model_names import INVERSE_MODEL_NAMES
 from tdcr.experiments.sessions import Session, SessionResult
 
 __all__ = [
@@ -58,7 +59,7 @@ DEPENDS: dict[str, tuple[str, ...]] = {
 
 
 #: the CCMINN networks a suite can run (docs/models.md: the paper's input, the pull input)
-CCMINN_MODELS = ("ccminn", "ccminn-pull")
+CCMINN_MODELS = tuple(n for n in INVERSE_MODEL_NAMES if n.startswith("ccminn"))
 
 
 @dataclass(frozen=True)
