@@ -62,12 +62,14 @@ def pretrained_weights(rig: Any = None, seed: int = 0) -> np.ndarray:
     import torch
 
     from calibration.train import pretrain_cc
+    from controller.model_names import DEFAULT_INVERSE_MODEL
     from controller.models import make_inverse_model
     from controller.rig_config import load_rig
 
     rig = rig or load_rig()
     torch.manual_seed(seed)
-    m = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm, seed=seed)
+    m = make_inverse_model(DEFAULT_INVERSE_MODEL, rig.robot.length_mm,
+                           rig.robot.tendon_radius_mm, seed=seed)
     pretrain_cc(m, rig)
     return m.get_flat()
 
@@ -125,13 +127,14 @@ def swap_cost_us(reads: int = 20000) -> dict[str, float]:
     from controller.learning.learner import LearnerHandle
     from controller.learning.online_training import TrainerSpec
     from controller.learning.weight_share import SharedVector
+    from controller.model_names import DEFAULT_INVERSE_MODEL
     from controller.models import make_inverse_model, script_and_warm
     from controller.rig_config import load_rig
 
     rig = load_rig()
     spec = TrainerSpec.from_rig(rig)
     w0 = pretrained_weights(rig)
-    live = make_inverse_model("ccminn", spec.s_mm, spec.D_mm)
+    live = make_inverse_model(DEFAULT_INVERSE_MODEL, spec.s_mm, spec.D_mm)
     live.set_flat(w0)
     scripted = script_and_warm(live, torch.tensor([[40.0, -10.0]]))
     into = scripted.flat.numpy()  # the live buffer the loop's model reads
@@ -181,13 +184,14 @@ def loop_benchmark_hooks(rig: Any = None) -> tuple[Any, Any, Any]:
     from controller.learning.learner import LearnerHandle
     from controller.learning.online_training import Trainer, TrainerSpec
     from controller.learning.weight_share import SharedVector
+    from controller.model_names import DEFAULT_INVERSE_MODEL
     from controller.models import make_inverse_model, script_and_warm
     from controller.rig_config import load_rig
 
     rig = rig or load_rig()
     spec = TrainerSpec.from_rig(rig)
     w0 = pretrained_weights(rig)
-    live = make_inverse_model("ccminn", spec.s_mm, spec.D_mm)
+    live = make_inverse_model(DEFAULT_INVERSE_MODEL, spec.s_mm, spec.D_mm)
     live.set_flat(w0)
     scripted = script_and_warm(live, torch.tensor([[40.0, -10.0]]))
     into = scripted.flat.numpy()

@@ -71,6 +71,7 @@ from benchmarks.report import atomic_write_json, machine_info, parser, print_row
 from controller.loop.clock import RealClock
 from controller.loop.latency_histogram import LatencyHistogram
 from controller.loop.timing import CyclicTimer, GcPause, RealtimeReport, realtime_setup
+from controller.model_names import DEFAULT_INVERSE_MODEL
 
 Tick = Callable[[int, float], object]
 TickFactory = Callable[[], Tick]
@@ -157,7 +158,8 @@ def ccminn_tick() -> Tick:
 
     torch.set_num_threads(1)
     rig = load_rig()
-    model = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm, 0)
+    model = make_inverse_model(DEFAULT_INVERSE_MODEL, rig.robot.length_mm,
+                               rig.robot.tendon_radius_mm, 0)
     scripted = script_and_warm(model, torch.tensor([[42.0, -17.0]]), warmup=30)
     return _model_tick(scripted)
 

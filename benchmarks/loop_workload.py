@@ -27,6 +27,7 @@ import numpy as np
 
 from controller.loop.control_loop import positions_from_lengths
 from controller.loop.latency_histogram import LatencyHistogram
+from controller.model_names import DEFAULT_INVERSE_MODEL
 
 __all__ = ["PARTS", "LoopWorkload"]
 
@@ -54,7 +55,7 @@ class LoopWorkload:
         self.rate_hz = float(rate_hz)
         s, D = rig.robot.length_mm, rig.robot.tendon_radius_mm
         self.s = s
-        model = make_inverse_model("ccminn", s, D, seed=0)
+        model = make_inverse_model(DEFAULT_INVERSE_MODEL, s, D, seed=0)
         self.model = script_and_warm(model, torch.tensor([[42.0, -17.0]]), warmup=30)
         self._infer = self.model.infer_one  # as ControlLoop calls it
         self.zero = np.full(4, 5.0)

@@ -51,6 +51,7 @@ from benchmarks.report import write_json
 from calibration.result import CalibrationResult
 from calibration.train import TrainConfig, pretrain_cc
 from controller.learning.online_training import Trainer, TrainerSpec
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models import make_inverse_model
 from controller.rig_config import RigConfig, load_rig
 from controller.trajectories import make_trajectory
@@ -147,7 +148,7 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
     s = rig.robot.length_mm
     if start_weights is None:
         torch.manual_seed(seed)
-        model = make_inverse_model("ccminn", s, rig.robot.tendon_radius_mm, seed=seed)
+        model = make_inverse_model(DEFAULT_INVERSE_MODEL, s, rig.robot.tendon_radius_mm, seed=seed)
         pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
         start_weights = model.get_flat()
     over = dict(spec_overrides)

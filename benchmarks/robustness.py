@@ -97,6 +97,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from benchmarks.report import atomic_write_json, machine_info, parser, print_rows, write_json
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.rig_config import PlantParams, default_rig_path, load_rig
 
 __all__ = ["GOALS", "RANGES", "PlantSample", "Range", "calibrate_plant", "main",
@@ -397,7 +398,7 @@ def calibrate_plant(sample: PlantSample, plant_rig: Path, ctrl_rig: Path, folder
         "truth_errors": truth}
 
 
-def plant_session(sample: PlantSample, model: str = "ccminn") -> Any:
+def plant_session(sample: PlantSample, model: str = DEFAULT_INVERSE_MODEL) -> Any:
     """The plant's learning session: the suite's free-space CCMINN session on its circle,
     its payload hung, on the rig's own controller settings (``model``: the de novo network,
     ``tdcr run --model``)."""
@@ -411,7 +412,7 @@ def plant_session(sample: PlantSample, model: str = "ccminn") -> Any:
 
 
 def run_plant(sample: PlantSample, folder: Path, host: Any = None,
-              say: Callable[[str], None] = lambda text: None, model: str = "ccminn"
+              say: Callable[[str], None] = lambda text: None, model: str = DEFAULT_INVERSE_MODEL
               ) -> dict[str, Any]:
     """Rig files, calibration and session of one plant into ``folder``; its record
     (:func:`plant_record`). Never raises for a failed step: the record says what failed."""
@@ -652,7 +653,7 @@ def print_goals(results: Mapping[str, Any]) -> None:
 
 def run(n: int, seed: int, jobs: int, out: Path,
         say: Callable[[str], None] = print, base_tilt_deg: float | None = None,
-        model: str = "ccminn") -> dict[str, Any]:
+        model: str = DEFAULT_INVERSE_MODEL) -> dict[str, Any]:
     """Sample ``n`` plants, run each (``jobs`` at a time) into ``out/<plant>``; the results.
     ``base_tilt_deg``: see :func:`sample_plants`; ``model``: :func:`plant_session`."""
     from tdcr.experiments.controller_host import ControllerHost, session_env
@@ -715,9 +716,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="every robot's base this far from level (deg, in the shipped rig's "
                         "direction), as a lab that levelled its base has it (default: the "
                         "shipped rig's 0.4, -0.3 deg)")
-    p.add_argument("--model", default="ccminn", choices=CCMINN_MODELS,
-                   help="the de novo CCMINN of every session (default: the paper's; "
-                        "ccminn-pull: with the pull input, docs/models.md)")
+    p.add_argument("--model", default=DEFAULT_INVERSE_MODEL, choices=CCMINN_MODELS,
+                   help=f"the de novo CCMINN of every session (default {DEFAULT_INVERSE_MODEL}"
+                        ": with the pull input, docs/models.md; ccminn: the paper's input)")
     args = p.parse_args(argv)
     if args.plants < 1 or args.jobs < 1:
         p.error("--plants and --jobs must be >= 1")

@@ -153,7 +153,7 @@ def _full_training(model: Any, ds: Dataset, epochs: int, seed: int, progress: bo
 
     tr, te = ds.split()
     hist = train(model, tr, te, TrainConfig(epochs=epochs, seed=seed), progress=progress,
-                 label="ccminn")
+                 label=model.model_name)
     return {"train_loss": list(hist.train_loss), "test_loss": list(hist.test_loss),
             "epochs": epochs}
 
@@ -296,7 +296,7 @@ def calibrate(opts: CalibrateOptions, stop: threading.Event | None = None) -> di
     training: dict[str, Any] | None = None
     forward = None
     if model is not None:
-        training = {"mode": opts.train, "model": "ccminn", "pretrain_mape_pct": pre_loss}
+        training = {"mode": opts.train, "model": model.model_name, "pretrain_mape_pct": pre_loss}
         if opts.train == "full" and ds is not None:
             training.update(_full_training(model, ds, opts.epochs, opts.seed, opts.progress))
             forward = _forward_models(rig, ds, opts.seed)

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from controller.kinematics import cable_lengths_from_angles, forward_tip
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models import INVERSE_MODELS, make_inverse_model
 from controller.models.flat import FlatModule
 from controller.models.weights import save_weights
@@ -307,7 +308,7 @@ def pretrain_cc(model: FlatModule, rig: RigConfig, config: TrainConfig = TrainCo
     return evaluate(model, (x, y))
 
 
-def pretrain_de_novo(rig: RigConfig, seed: int = 0, model_name: str = "ccminn"
+def pretrain_de_novo(rig: RigConfig, seed: int = 0, model_name: str = DEFAULT_INVERSE_MODEL
                      ) -> tuple[FlatModule, float]:
     """The paper's de novo start (sec. 3.1.1): a new CCMINN (or, for the baseline, the FNN)
     trained one epoch on 100 CC samples.
@@ -331,7 +332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", required=True, type=Path, help="dataset .npz (see datasets.py)")
     ap.add_argument("--rig", type=Path, default=None, help="rig file (default: shipped rig)")
-    ap.add_argument("--model", default="ccminn", choices=tuple(INVERSE_MODELS))
+    ap.add_argument("--model", default=DEFAULT_INVERSE_MODEL, choices=tuple(INVERSE_MODELS))
     ap.add_argument("--epochs", type=int, default=TrainConfig.epochs)
     ap.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     ap.add_argument("--lr", type=float, default=TrainConfig.lr)

@@ -61,6 +61,7 @@ from controller.loop.target_stream import TargetStream
 from controller.loop.timing import GcPause, realtime_setup
 from controller.loop.tip_filter import Registration
 from controller.loop.tracker_link import TrackerLink
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models import script_and_warm
 from controller.models.fkm_file import load_fkm
 from controller.models.weights import WeightsError, model_from_file, save_weights
@@ -120,7 +121,7 @@ class RunOptions:
     quiet: bool = False
     seed: int = 0
     stop_after_application_loops: int = 0
-    model: str = "ccminn"
+    model: str = DEFAULT_INVERSE_MODEL
     rig_overrides: dict[str, Any] | None = None  # --set values over the rig file (recorded)
     closed_loop: bool = False  # tracker feedback through the forward model (loop.feedback)
     fkm: Path | None = None  # the forward model for closed_loop (controller.models.fkm_file)
@@ -130,7 +131,7 @@ class RunOptions:
 
 
 def prepare_model(rig: RigConfig, weights: Path | None, seed: int = 0,
-                  model_name: str = "ccminn"):
+                  model_name: str = DEFAULT_INVERSE_MODEL):
     """The live inverse model: (eager module, scripted module, numpy view of its weights, text).
 
     From ``weights`` (safetensors, checked against the rig), else the paper's de novo start:

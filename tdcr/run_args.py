@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from controller.loop.safety import StopReason
-from controller.model_names import INVERSE_MODEL_NAMES
+from controller.model_names import DEFAULT_INVERSE_MODEL, INVERSE_MODEL_NAMES
 from controller.path_file import is_path_file
 from controller.rig_config import RigConfigError, load_rig, overrides_from_assignments
 from controller.trajectories import DEFAULT_LOOPS
@@ -113,9 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-period-s", type=float, help="time per loop (default 20 s)")
     p.add_argument("--weights", type=Path, help="initial weights (safetensors); default: the "
                    "paper's de novo start (one epoch on 100 CC samples)")
-    p.add_argument("--model", default="ccminn", choices=INVERSE_MODEL_NAMES,
-                   help="the de novo model when no --weights are given (ccminn-pull: CCMINN "
-                        "with the pull input, docs/models.md; fnn: the paper's baseline)")
+    p.add_argument("--model", default=DEFAULT_INVERSE_MODEL, choices=INVERSE_MODEL_NAMES,
+                   help="the de novo model when no --weights are given (default "
+                        f"{DEFAULT_INVERSE_MODEL}: CCMINN with the pull input, docs/models.md; "
+                        "ccminn: the paper's input; fnn: the paper's baseline)")
     p.add_argument("--no-learning", action="store_true", help="application mode only")
     p.add_argument("--bus", help="bus URL, overriding the rig file (e.g. from tdcr sim)")
     p.add_argument("--tracker-port", help="tracker serial port or tcp://HOST:PORT (a Vega), "

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from controller.loop.safety import SafetyFilter, Verdict
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.rig_config import RigConfigError, load_rig, overrides_from_assignments
 from tdcr.experiments.protocol import (
     SuiteOptions,
@@ -141,7 +142,7 @@ def test_experiment_names_pull_in_what_they_need():
 def test_protocol_sessions(tmp_path):
     o = SuiteOptions(repeats=2, trajectories=("circle", "triangle"))
     fs = free_space_sessions(o)
-    assert len(fs) == 8 and {s.model for s in fs} == {"ccminn", "fnn"}
+    assert len(fs) == 8 and {s.model for s in fs} == {DEFAULT_INVERSE_MODEL, "fnn"}
     assert all(f"plant.tracker.seed={s.repeat}" in s.sim_set for s in fs)
     # transfer needs the trained weights: only what exists is scheduled
     out = tmp_path / "s"
@@ -224,7 +225,7 @@ def test_short_free_space_experiment_end_to_end(sim_bundle, fast_rig, tmp_path):
     out.mkdir()
     given = sim_bundle["root"] / "current" / "calibration.json"
     shutil.copyfile(given, out / "calibration.json")
-    opts = SuiteOptions(repeats=1, max_loops=2, fnn_loops=1, loop_period_s=3.0,
+    opts = SuiteOptions(repeats=1, max_loops=3, fnn_loops=1, loop_period_s=3.0,
                         trajectories=("circle",), jobs=2)
     results = run_and_report(["free-space"], out, opts, str(fast_rig))
     assert (out / "calibration.json").read_bytes() == given.read_bytes()  # used, not remade

@@ -15,6 +15,7 @@ from benchmarks.learner import ALPHA, distorted_cc_pool, pretrained_weights
 from controller.learning.ftrl import FtrlParams
 from controller.learning.learner import LearnerHandle, LearnerOptions
 from controller.learning.online_training import TrainerSpec, antagonist_targets, mape
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models import make_inverse_model
 
 
@@ -29,7 +30,8 @@ def wait_for(cond: Callable[[], bool], timeout_s: float = 30.0, what: str = "con
 @pytest.fixture(scope="module")
 def setup(rig):
     w0 = pretrained_weights(rig)
-    live = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm, seed=1)
+    live = make_inverse_model(DEFAULT_INVERSE_MODEL, rig.robot.length_mm,
+                              rig.robot.tendon_radius_mm, seed=1)
     live.set_flat(w0)
     spec = TrainerSpec.from_rig(rig, ftrl=FtrlParams.from_config(rig.learning, alpha=ALPHA))
     handle = LearnerHandle(spec, w0, LearnerOptions(pool_capacity=100))
@@ -105,7 +107,8 @@ def test_a_pools_sent_targets_reach_the_learners_travel_check(rig) -> None:
     handle = LearnerHandle(spec, w0, LearnerOptions(pool_capacity=100))
     handle.start()
     try:
-        live = make_inverse_model("ccminn", rig.robot.length_mm, rig.robot.tendon_radius_mm)
+        live = make_inverse_model(DEFAULT_INVERSE_MODEL, rig.robot.length_mm,
+                                  rig.robot.tendon_radius_mm)
         live.set_flat(w0)
         tips, lengths = distorted_cc_pool(100)
         sent = np.array(tips[:, :2])

@@ -12,6 +12,7 @@ from benchmarks.online_replica import loops_to, run_replica
 from calibration.train import TrainConfig, pretrain_cc
 from controller.kinematics import cable_lengths_from_tip
 from controller.learning.online_training import Trainer, TrainerSpec, antagonist_targets, mape
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models import make_inverse_model
 from controller.rig_config import RigConfigError, load_rig
 
@@ -72,7 +73,7 @@ def _slack_pool(rig, n: int = 100) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("target", ["antagonist", "encoder"])
 def test_update_trains_towards_the_chosen_targets(rig, target) -> None:
-    model = make_inverse_model("ccminn", S, rig.robot.tendon_radius_mm, seed=0)
+    model = make_inverse_model(DEFAULT_INVERSE_MODEL, S, rig.robot.tendon_radius_mm, seed=0)
     pretrain_cc(model, rig, TrainConfig(seed=0, batch_size=1, lr=1e-3))
     tips, lengths = _slack_pool(rig)
     trainer = Trainer(TrainerSpec.from_rig(rig, released_target=target),

@@ -29,6 +29,7 @@ from benchmarks.robustness import (
     summarize,
     write_rigs,
 )
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.rig_config import PlantParams, load_rig
 from simulator.plant import Plant
 from tdcr.experiments.sessions import SessionResult
@@ -160,10 +161,10 @@ def test_the_session_is_the_suites_on_a_scaled_circle_without_controller_overrid
     assert args[args.index("--trajectory-size") + 1] == f"diameter_mm={s.circle_diameter_mm!r}"
     assert sess.sim_set == (f"plant.payload_g={s.payload_g!r}",)
     assert sess.learning and sess.loops == 10 and sess.stop_after_application == 1
-    assert args[args.index("--model") + 1] == "ccminn"  # the paper's network by default
-    pull = plant_session(s, "ccminn-pull").run_args(Path("c.json"), Path("o"),
-                                                     "remote://127.0.0.1:1", "/dev/x")
-    assert pull[pull.index("--model") + 1] == "ccminn-pull"
+    assert args[args.index("--model") + 1] == DEFAULT_INVERSE_MODEL == "ccminn-pull"
+    paper = plant_session(s, "ccminn").run_args(Path("c.json"), Path("o"),
+                                                "remote://127.0.0.1:1", "/dev/x")
+    assert paper[paper.index("--model") + 1] == "ccminn"
 
 
 # ------------------------------------------------------------------------- the assembly

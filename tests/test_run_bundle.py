@@ -18,6 +18,7 @@ import pytest
 from _sim import child_env, start_run
 
 from calibration.bundle import load_bundle
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models.weights import model_from_file
 from controller.records.run_log import read_run_log
 from controller.rig_config import load_rig
@@ -72,7 +73,7 @@ def test_run_folder_layout(bundle_run):
     assert np.all(np.diff(data["t_s"]) > 0)
     model, _ = model_from_file(run / "weights_final.safetensors", rig.robot.length_mm,
                                rig.robot.tendon_radius_mm)
-    assert type(model).__name__ == "CCMINN"
+    assert model.model_name == DEFAULT_INVERSE_MODEL  # the de novo network the bundle trained
     assert f"run folder: runs/{run.name}" in bundle_run["stdout"]
 
 

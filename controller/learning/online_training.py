@@ -34,6 +34,7 @@ import torch
 from controller.learning.ccminn_fit import fit_full_batch, refine_lbfgs, warm_up
 from controller.learning.ccminn_grad import CCMINNGrad
 from controller.learning.ftrl import FtrlParams, FtrlProximal
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from controller.models import CCMINN, make_inverse_model
 
 __all__ = [
@@ -192,7 +193,7 @@ class TrainerSpec:
                              f"{', '.join(RELEASED_TARGETS)}")
 
     @classmethod
-    def from_rig(cls, rig: object, model_name: str = "ccminn", **overrides: object
+    def from_rig(cls, rig: object, model_name: str = DEFAULT_INVERSE_MODEL, **overrides: object
                  ) -> TrainerSpec:
         """From a ``RigConfig``: geometry, safety limits, the learning section."""
         lc = rig.learning  # type: ignore[attr-defined]

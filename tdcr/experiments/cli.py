@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trajectories", default=",".join(d.trajectories),
                    help="comma-separated subset of circle,rectangle,triangle")
     p.add_argument("--ccminn-model", default=d.ccminn_model, choices=CCMINN_MODELS,
-                   help="the de novo CCMINN (default: the paper's; ccminn-pull: with the pull "
-                        "input, docs/models.md)")
+                   help=f"the de novo CCMINN (default {d.ccminn_model}: with the pull input, "
+                        "docs/models.md; ccminn: the paper's input)")
     args = p.parse_args(argv)
     from tdcr.experiments.protocol import resolve_names
 

@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from controller.model_names import INVERSE_MODEL_NAMES
+from controller.model_names import DEFAULT_INVERSE_MODEL, INVERSE_MODEL_NAMES
 from tdcr.experiments.sessions import Session, SessionResult
 
 __all__ = [
@@ -75,7 +75,7 @@ class SuiteOptions:
     closed_loop_repeats: int = 1  # beyond the paper: one run per trajectory and condition
     trajectories: tuple[str, ...] = TRAJECTORIES
     jobs: int = 2
-    ccminn_model: str = "ccminn"  # the free-space sessions' de novo CCMINN (or ccminn-pull)
+    ccminn_model: str = DEFAULT_INVERSE_MODEL  # the free-space sessions' de novo CCMINN
 
     def __post_init__(self) -> None:
         for name in ("repeats", "max_loops", "fnn_loops", "closed_loop_loops",
@@ -148,8 +148,8 @@ def transfer_sessions(o: SuiteOptions, fs: Mapping[str, SessionResult]) -> list[
                 w = _trained(fs, src, r)
                 if w is None:
                     continue
-                out.append(Session(f"{src}-to-{dst}-r{r}", "transfer", dst, "ccminn", repeat=r,
-                                   loops=1, loop_period_s=o.loop_period_s, learning=False,
+                out.append(Session(f"{src}-to-{dst}-r{r}", "transfer", dst, o.ccminn_model,
+                                   repeat=r, loops=1, loop_period_s=o.loop_period_s, learning=False,
                                    weights=w, sim_set=_seed_set(r)))
     return out
 
@@ -164,7 +164,7 @@ def load_sessions(o: SuiteOptions, fs: Mapping[str, SessionResult], condition: s
             w = _trained(fs, traj, r)
             if w is None:
                 continue
-            out.append(Session(f"{traj}-ccminn-r{r}", exp, traj, "ccminn", condition, r,
+            out.append(Session(f"{traj}-ccminn-r{r}", exp, traj, o.ccminn_model, condition, r,
                                loops=o.max_loops, loop_period_s=o.loop_period_s,
                                weights=w, sim_set=CONDITIONS[condition] + _seed_set(r)))
     return out
@@ -184,7 +184,7 @@ def closed_loop_sessions(o: SuiteOptions, learned: Mapping[str, Mapping[str, Ses
                 res = sessions.get(f"{traj}-ccminn-r{r}")
                 if res is None or not res.ok or r not in fkm or not res.weights_final.exists():
                     continue
-                out.append(Session(f"{condition}-{traj}-r{r}", "closed-loop", traj, "ccminn",
+                out.append(Session(f"{condition}-{traj}-r{r}", "closed-loop", traj, o.ccminn_model,
                                    condition, r, loops=o.closed_loop_loops,
                                    loop_period_s=o.loop_period_s, learning=False,
                                    weights=res.weights_final, stop_after_application=0,

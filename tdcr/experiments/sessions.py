@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from controller.model_names import DEFAULT_INVERSE_MODEL
 from simulator.sim_process import SimProcess
 from tdcr.experiments.controller_host import ControllerHost, run_cli, session_env
 
@@ -59,7 +60,7 @@ class Session:
     key: str
     experiment: str
     trajectory: str
-    model: str = "ccminn"
+    model: str = DEFAULT_INVERSE_MODEL
     condition: str = "free_space"
     repeat: int = 0
     loops: int = 10
