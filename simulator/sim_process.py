@@ -31,13 +31,14 @@ import argparse
 import contextlib
 import dataclasses
 import gc
+import heapq
 import math
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -113,8 +114,19 @@ class FaultInjector:
     ``camera DX DY DZ RZ_DEG`` (the camera moves by DX, DY, DZ mm along its own axes and turns
     by RZ_DEG degrees about its viewing axis: every tool's pose in the tracker frame changes,
     the robot does not move; ``TrackerModel.move_camera``).
-    Each is acknowledged with ``OK <line>`` or ``ERR <why>`` on stdout.
+
+    ``at T_S COMMAND`` runs COMMAND (one of :data:`SCHEDULABLE`) at the first rig step whose
+    simulated time (the truth log's ``t_s``) reaches T_S: in lockstep at that SYNC, whatever the
+    wall clock does, so a fault lands at the same point of every run. It is checked when it is
+    scheduled, acknowledged at once, and reported on stderr when it runs
+    (``tdcr sim: at t=T: OK COMMAND``). The commands that close lines or block (``unplug``,
+    ``replug``, ``kill-bus``, ``stall``) and ``status`` are sent when they are meant.
+    Each line is acknowledged with ``OK <line>`` or ``ERR <why>`` on stdout.
     """
+
+    #: the commands ``at`` may schedule: they only set the rig's state (run under its lock)
+    SCHEDULABLE = ("hide", "corrupt", "fault", "mute", "reboot", "jam", "outliers", "hide-ref",
+                   "camera")
 
     def __init__(self, sim: SimulatedRig, group: Epos4EmulatorGroup, frames: _LockedFrames,
                  ndi: NdiEmulator, bridge: SimBridge | None = None, server: object = None,
@@ -127,75 +139,131 @@ class FaultInjector:
         self.server = server
         self.pty_link = pty_link
         self._corrupt_left = 0
+        self._due: list[tuple[float, int, str, Callable[[], str | None]]] = []  # a heap
+        self._seq = 0
+        if bridge is not None:
+            bridge.on_step = self.run_due
 
     def handle(self, line: str) -> str:
+        """One command line: its answer (``OK ...`` or ``ERR ...``)."""
         words = line.split()
         try:
-            cmd = words[0]
-            if cmd == "hide":
-                self.frames.hide_until_s = self.sim.t_s + float(words[1])
-            elif cmd == "corrupt":
-                n = int(words[1])
-                if n < 1:
-                    raise ValueError("N must be >= 1")
-                start = self.ndi.counters["tracking_replies"]
-                self.ndi.corrupt_every = 1
-                self._corrupt_left = start + n
-            elif cmd == "fault":
-                self.group[int(words[1])].inject_fault(int(words[2], 16))
-            elif cmd == "mute":
-                self.group[int(words[1])].heartbeat_muted = True
-            elif cmd == "unplug":
-                self.ndi.close()
-            elif cmd == "replug":
-                try:
-                    pty = self.ndi.start()
-                except OSError as exc:  # the TCP port was taken meanwhile
-                    return f"ERR replug: {exc}"
-                if self.pty_link:
-                    _link(pty, self.pty_link)
-                tcp = f" tcp={self.ndi.tcp_url}" if self.ndi.tcp_url else ""
-                return f"OK replug pty={pty}{tcp}"
-            elif cmd == "kill-bus":
-                self._kill_bus()
-            elif cmd == "reboot":
-                with self.group.lock:
-                    self.group[int(words[1])].boot()
-            elif cmd == "jam":
-                node = self.group[int(words[1])]
-                if self.bridge is None:
-                    raise ValueError("no rig bridge to jam")
-                self.bridge.jammed.add(self.group.nodes.index(node))
-            elif cmd == "stall":
-                ms = float(words[1])
-                if not 0 < ms <= 60_000:
-                    raise ValueError("MS must be in (0, 60000]")
-                with self.group.lock:  # the drives, the plant and the tracker's frames
-                    time.sleep(ms / 1000.0)
-            elif cmd == "status":
-                return "OK status " + " ".join(
-                    f"{n.id}:{n.state.name}/{n.nmt_state:#04x}" for n in self.group.nodes)
-            elif cmd == "outliers":
-                seconds, mm = float(words[1]), float(words[2])
-                if not (seconds > 0 and mm > 0):
-                    raise ValueError("SECONDS and MM must be > 0")
-                self.frames.outlier_mm = mm
-                self.frames.outliers_until_s = self.sim.t_s + seconds
-            elif cmd == "hide-ref":
-                self.frames.hide_ref_until_s = self.sim.t_s + float(words[1])
-            elif cmd == "camera":
-                if len(words) != 5:
-                    raise ValueError("camera DX DY DZ RZ_DEG: three mm and one degree")
-                move = [float(w) for w in words[1:]]
-                if not all(math.isfinite(v) for v in move):
-                    raise ValueError("the move must be finite")
-                with self.group.lock:  # between two plant steps, as the frames are sampled
-                    self.sim.tracker.move_camera(move[:3], move[3])
-            else:
-                raise ValueError(f"unknown command {cmd!r}")
+            if words and words[0] == "at":
+                return self._schedule(line, words[1:])
+            reply = self._action(words)()
         except (IndexError, ValueError, KeyError) as exc:
             return f"ERR {line.strip()}: {exc}"
+        return reply or f"OK {line.strip()}"
+
+    def _schedule(self, line: str, words: list[str]) -> str:
+        t_s = float(words[0])
+        if not (math.isfinite(t_s) and t_s >= 0.0):
+            raise ValueError("T_S must be a finite simulated time >= 0 (s)")
+        if len(words) < 2 or words[1] not in self.SCHEDULABLE:
+            what = repr(words[1]) if len(words) > 1 else "no command"
+            raise ValueError(f"{what} cannot be scheduled; at T_S takes one of "
+                             f"{', '.join(self.SCHEDULABLE)}")
+        action = self._action(words[1:])  # checked now, not when it is due
+        with self.group.lock:
+            heapq.heappush(self._due, (t_s, self._seq, " ".join(words[1:]), action))
+            self._seq += 1
         return f"OK {line.strip()}"
+
+    def run_due(self) -> None:
+        """Run the scheduled commands whose time has come (called after every rig step, with
+        the rig's lock held; cheap when none is due)."""
+        while self._due and self._due[0][0] <= self.sim.t_s:
+            _, _, text, action = heapq.heappop(self._due)
+            try:
+                reply = action() or f"OK {text}"
+            except (IndexError, ValueError, KeyError) as exc:
+                reply = f"ERR {text}: {exc}"
+            print(f"tdcr sim: at t={self.sim.t_s:.3f}: {reply}", file=sys.stderr, flush=True)
+
+    def _action(self, words: list[str]) -> Callable[[], str | None]:
+        """The command ``words`` checked and bound: a call carries it out (None: ``OK``)."""
+        cmd = words[0]
+        if cmd in ("hide", "hide-ref"):
+            seconds = float(words[1])
+            attr = "hide_until_s" if cmd == "hide" else "hide_ref_until_s"
+            return lambda: setattr(self.frames, attr, self.sim.t_s + seconds)
+        if cmd == "corrupt":
+            n = int(words[1])
+            if n < 1:
+                raise ValueError("N must be >= 1")
+            return lambda: self._corrupt(n)
+        if cmd == "fault":
+            node, code = self.group[int(words[1])], int(words[2], 16)
+            return lambda: node.inject_fault(code)
+        if cmd == "mute":
+            node = self.group[int(words[1])]
+            return lambda: setattr(node, "heartbeat_muted", True)
+        if cmd == "unplug":
+            return self.ndi.close
+        if cmd == "replug":
+            return self._replug
+        if cmd == "kill-bus":
+            return self._kill_bus
+        if cmd == "reboot":
+            node = self.group[int(words[1])]
+
+            def reboot() -> None:
+                with self.group.lock:
+                    node.boot()
+            return reboot
+        if cmd == "jam":
+            node = self.group[int(words[1])]
+            if self.bridge is None:
+                raise ValueError("no rig bridge to jam")
+            index = self.group.nodes.index(node)
+            return lambda: self.bridge.jammed.add(index)  # type: ignore[union-attr]
+        if cmd == "stall":
+            ms = float(words[1])
+            if not 0 < ms <= 60_000:
+                raise ValueError("MS must be in (0, 60000]")
+
+            def stall() -> None:
+                with self.group.lock:  # the drives, the plant and the tracker's frames
+                    time.sleep(ms / 1000.0)
+            return stall
+        if cmd == "status":
+            return lambda: "OK status " + " ".join(
+                f"{n.id}:{n.state.name}/{n.nmt_state:#04x}" for n in self.group.nodes)
+        if cmd == "outliers":
+            seconds, mm = float(words[1]), float(words[2])
+            if not (seconds > 0 and mm > 0):
+                raise ValueError("SECONDS and MM must be > 0")
+            return lambda: self._outliers(seconds, mm)
+        if cmd == "camera":
+            if len(words) != 5:
+                raise ValueError("camera DX DY DZ RZ_DEG: three mm and one degree")
+            move = [float(w) for w in words[1:]]
+            if not all(math.isfinite(v) for v in move):
+                raise ValueError("the move must be finite")
+
+            def camera() -> None:
+                with self.group.lock:  # between two plant steps, as the frames are sampled
+                    self.sim.tracker.move_camera(move[:3], move[3])
+            return camera
+        raise ValueError(f"unknown command {cmd!r}")
+
+    def _corrupt(self, n: int) -> None:
+        self.ndi.corrupt_every = 1
+        self._corrupt_left = self.ndi.counters["tracking_replies"] + n
+
+    def _outliers(self, seconds: float, mm: float) -> None:
+        self.frames.outlier_mm = mm
+        self.frames.outliers_until_s = self.sim.t_s + seconds
+
+    def _replug(self) -> str:
+        try:
+            pty = self.ndi.start()
+        except OSError as exc:  # the TCP port was taken meanwhile
+            return f"ERR replug: {exc}"
+        if self.pty_link:
+            _link(pty, self.pty_link)
+        tcp = f" tcp={self.ndi.tcp_url}" if self.ndi.tcp_url else ""
+        return f"OK replug pty={pty}{tcp}"
 
     def _kill_bus(self) -> None:
         server = self.server
@@ -237,6 +305,8 @@ class SimBridge:
         self._targets = np.zeros(4)
         self.jammed: set[int] = set()  # modules (0-3) whose spindle no longer turns
         self.syncs = 0
+        #: called after every rig step with the lock held (``FaultInjector.run_due``)
+        self.on_step: Callable[[], None] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.publish()
@@ -246,6 +316,8 @@ class SimBridge:
         self.take_targets()
         if self.lockstep:
             self.sim.advance(self.cycle_s)
+            if self.on_step is not None:
+                self.on_step()
         self.publish()
         self.syncs += 1
         if self.truth is not None:
@@ -292,6 +364,8 @@ class SimBridge:
                 time.sleep(delay)
             with self.group.lock:
                 self.sim.step()
+                if self.on_step is not None:
+                    self.on_step()
                 self.publish()
 
     def stop(self) -> None:

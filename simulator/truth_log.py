@@ -33,7 +33,7 @@ from controller.trajectories import summary_trajectory
 from firmware_bridge.file_writer import CsvRingWriter
 
 __all__ = ["COLUMNS", "TruthLog", "TruthLogError", "loop_errors_xy", "read_truth_log",
-           "true_tips_for_run_log", "truth_figures"]
+           "true_tips_for_run_log", "truth_figures", "truth_rows_for_run_log"]
 
 COLUMNS: tuple[str, ...] = (
     "t_s", "sync",
@@ -89,9 +89,9 @@ def read_truth_log(path: str | Path) -> dict[str, np.ndarray]:
     return {name: data[:, c] for c, name in enumerate(COLUMNS)}
 
 
-def true_tips_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
-                          counts_per_mm: float) -> np.ndarray:
-    """The true tip in B (N, 3) mm for each of a run log's N rows, NaN where no truth row fits.
+def truth_rows_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
+                           counts_per_mm: float) -> np.ndarray:
+    """For each of a run log's N rows the index of its truth row (SYNC), -1 where none fits.
 
     Rows are matched by the encoder counts both logs hold (the run log's ``act_p*_mm`` times
     ``counts_per_mm``, rounded), in order: a run-log row takes the truth row after the last
@@ -101,11 +101,10 @@ def true_tips_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.nd
     act = np.column_stack([run_log[f"act_p{i}_mm"] for i in range(1, 5)])
     keys_rl = np.rint(act * counts_per_mm).tolist()
     enc = np.column_stack([truth[f"enc_p{i}"] for i in range(1, 5)]).tolist()
-    tips = np.column_stack([truth["tip_x_mm"], truth["tip_y_mm"], truth["tip_z_mm"]])
     where: dict[tuple[float, ...], list[int]] = {}
     for j, row in enumerate(enc):
         where.setdefault(tuple(row), []).append(j)
-    out = np.full((len(keys_rl), 3), math.nan)
+    out = np.full(len(keys_rl), -1, dtype=np.int64)
     last = -1
     for i, key in enumerate(keys_rl):
         if last + 1 < len(enc) and enc[last + 1] == key:
@@ -116,7 +115,18 @@ def true_tips_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.nd
             if k == len(rows):
                 continue  # none (or NaN counts: NaN equals nothing)
             last = rows[k]
-        out[i] = tips[last]
+        out[i] = last
+    return out
+
+
+def true_tips_for_run_log(run_log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
+                          counts_per_mm: float) -> np.ndarray:
+    """The true tip in B (N, 3) mm for each of a run log's N rows, NaN where no truth row fits
+    (:func:`truth_rows_for_run_log`)."""
+    rows = truth_rows_for_run_log(run_log, truth, counts_per_mm)
+    tips = np.column_stack([truth["tip_x_mm"], truth["tip_y_mm"], truth["tip_z_mm"]])
+    out = np.full((len(rows), 3), math.nan)
+    out[rows >= 0] = tips[rows[rows >= 0]]
     return out
 
 

@@ -24,7 +24,12 @@ from benchmarks.faults import _wait_traj
 from controller.records.run_log import read_run_log
 from controller.rig_config import default_rig_path, load_rig
 from simulator.sim_process import SimProcess
-from simulator.truth_log import read_truth_log, true_tips_for_run_log, truth_figures
+from simulator.truth_log import (
+    read_truth_log,
+    true_tips_for_run_log,
+    truth_figures,
+    truth_rows_for_run_log,
+)
 from tdcr.exit_status import EXIT_BAD_INPUT, EXIT_OK, EXIT_SAFETY_STOP
 
 pytestmark = pytest.mark.slow
@@ -42,39 +47,37 @@ def _points(data: dict, points: np.ndarray, xy: np.ndarray, loop: int) -> np.nda
     return xy[rows]
 
 
-def _run_with_move(sp: SimProcess, out, args: list[str], cwd, at_s: float,
-                   then: tuple[float, str] | None = None) -> tuple[int, str, str, float]:
-    proc = start_run(sp, out, *args, cwd=cwd)
-    t = _wait_traj(out, proc, at_s)
-    assert math.isfinite(t), proc.communicate()[1][-3000:]
-    assert sp.command(MOVE) == f"OK {MOVE}"
-    if then is not None:
-        assert math.isfinite(_wait_traj(out, proc, then[0]))
-        assert sp.command(then[1]) == f"OK {then[1]}"
-    code, so, se = _finish(proc)
-    return code, so, se, t
+def _traj_time_of(data: dict, truth: dict, rig, sim_t_s: float) -> float:
+    """The run's trajectory clock at the first of its rows whose SYNC is at or past the
+    simulator's time ``sim_t_s`` (rows matched to the truth log by their encoder counts)."""
+    rows = truth_rows_for_run_log(data, truth, rig.drives.counts_per_mm)
+    ok = (rows >= 0) & np.isfinite(data["traj_t_s"])
+    at = np.flatnonzero(ok & (truth["t_s"][np.maximum(rows, 0)] >= sim_t_s - 1e-9))
+    return float(data["traj_t_s"][at[0]]) if len(at) else math.nan
 
 
 def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_path):
-    """6 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
-    moves in loop 2 or 3, the reference is hidden for 1 s in loop 5 or 6. Loop 4 against loop 1:
-    the
-    tip error per loop (measured and true) and the mean shift of the tip at the points differ
-    by far less than 0.5 mm; no jump; the hidden reference held the robot like a hidden tip
-    marker and the run completed."""
+    """4 loops of 4 s, feed-forward (no learning: every loop commands the same): the camera
+    moves in loop 2, the reference is hidden for 1 s in loop 4, both scheduled in the
+    simulator's time (``at T_S``), so they land at the same point of the run however fast
+    the machine runs it. Loop 3 against loop 1: the tip error per loop (measured and true) and
+    the mean shift of the tip at the points differ by far less than 0.5 mm; no jump; the
+    hidden reference held the robot like a hidden tip marker and the run completed."""
     out = tmp_path / "run"
-    truth = tmp_path / "truth.csv"
+    truth_path = tmp_path / "truth.csv"
     rig_path = lockstep_rig(tmp_path / "rig.toml", ref_bundle["rig_path"])
-    with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth)) as sp:
-        # the commands go when the run log (flushed every 0.5 s of wall time) shows the run's
-        # clock past the time: a quick lockstep run is then up to half a loop further on (clean
-        # clones: the move seen at 8.08 s for 6 s, a hide at 3.25 of 4 loops after the run's
-        # end). Loop 4 is compared, and the hide goes in a sixth loop's run at 4.25
-        code, _, err, t_move = _run_with_move(
-            sp, out, ["--rig", str(rig_path), "--bundle", str(ref_bundle["root"]),
-                      "--no-learning", "--loops", "6", "--loop-period-s", str(LOOP_S)],
-            ref_bundle["cwd"], 1.5 * LOOP_S, then=(4.25 * LOOP_S, "hide-ref 1"))
+    # the run's trajectory starts 0.4-1 s of simulated time after the simulator's (bring-up,
+    # the ramp to the first point): 1.5 and 3.25 loops of the trajectory, give or take that
+    t_move_sim, t_hide_sim = 1.5 * LOOP_S + 0.5, 3.25 * LOOP_S + 0.5
+    with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth_path)) as sp:
+        for line in (f"at {t_move_sim} {MOVE}", f"at {t_hide_sim} hide-ref 1"):
+            assert sp.command(line) == f"OK {line}"
+        proc = start_run(sp, out, "--rig", str(rig_path), "--bundle", str(ref_bundle["root"]),
+                         "--no-learning", "--loops", "4", "--loop-period-s", str(LOOP_S),
+                         cwd=ref_bundle["cwd"])
+        code, _, err = _finish(proc)
     assert code == EXIT_OK, err[-3000:]
+    assert f"OK {MOVE}" in sp.stderr_text and "OK hide-ref 1" in sp.stderr_text
     s = _summary(out)
     assert s["stop"]["reason"] == "RUN_COMPLETE" and s["tracker_frame"] == "reference"
     rig = load_rig(rig_path)
@@ -84,26 +87,28 @@ def test_with_a_reference_a_moved_camera_leaves_the_tip_error(ref_bundle, tmp_pa
     assert s["filter"]["max_jump_mm"] < rig.safety.frame_jump_stop_mm, s["filter"]
     assert s["tracker"]["reference_missing"] >= 50, s["tracker"]  # 1 s of 60 Hz frames
     assert "tracker lost" in err and "tracker back" in err
-    loops = truth_figures(out, truth, rig)["loops"]
-    before, after = loops[0], loops[3]
+    loops = truth_figures(out, truth_path, rig)["loops"]
+    before, after = loops[0], loops[2]
     assert abs(after["mvdpe_mm"] - before["mvdpe_mm"]) < 0.2, loops
     assert abs(after["true_mvdpe_mm"] - before["true_mvdpe_mm"]) < 0.2, loops
     data = read_run_log(out / "run_log.csv")
+    truth = read_truth_log(truth_path)
     from controller.trajectories import summary_trajectory
 
     pts = summary_trajectory(s).points
     est = np.column_stack([data["filtered_x_mm"], data["filtered_y_mm"]])
-    tips = true_tips_for_run_log(data, read_truth_log(truth), rig.drives.counts_per_mm)
-    shift = np.mean(_points(data, pts, est, 3) - _points(data, pts, est, 0), axis=0)
-    true_shift = np.nanmean(_points(data, pts, tips[:, :2], 3)
+    tips = true_tips_for_run_log(data, truth, rig.drives.counts_per_mm)
+    shift = np.mean(_points(data, pts, est, 2) - _points(data, pts, est, 0), axis=0)
+    true_shift = np.nanmean(_points(data, pts, tips[:, :2], 2)
                             - _points(data, pts, tips[:, :2], 0), axis=0)
     assert np.linalg.norm(shift) < 0.2, shift
     assert np.linalg.norm(true_shift) < 0.2, true_shift
-    # the move fell between the loops compared (injected at 1.5 loops by the run log, which a
-    # loaded machine reads late: 6.41 and 8.08 s were seen). Not earlier: the frames after it
-    # are compared with the same time a loop before, and 0.25 loops into the run the tip still
-    # settles (0.55 mm apart at 1.25 loops in a clean clone's run)
-    assert LOOP_S < t_move < 3.0 * LOOP_S
+    # the move fell in loop 2, between the loops compared, and past loop 1's first half a
+    # loop earlier (the frames after it are compared with the same time a loop before, and
+    # in its first quarter the tip still settles); the hide in loop 4
+    t_move = _traj_time_of(data, truth, rig, t_move_sim)
+    assert 1.25 * LOOP_S < t_move < 2.0 * LOOP_S, t_move
+    assert 3.0 * LOOP_S < _traj_time_of(data, truth, rig, t_hide_sim) < 3.75 * LOOP_S
     # the frames themselves did not move: in the 0.5 s after the move the measured tip is
     # where it was at the same trajectory time a loop earlier (the same commands); the median
     # of the frames, since a tracker outlier among the ~30 moved their mean by 0.53 mm once
@@ -122,11 +127,14 @@ def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
     straight, disable, exit 3), saying the robot must be re-registered."""
     out = tmp_path / "run"
     rig_path = lockstep_rig(tmp_path / "rig.toml", sim_bundle["rig_path"])
-    with SimProcess("--lockstep", "--rig", str(rig_path)) as sp:
-        code, _, err, t_move = _run_with_move(
-            sp, out, ["--rig", str(rig_path), "--bundle", str(sim_bundle["root"]),
-                      "--no-learning", "--loops", "2", "--loop-period-s", str(LOOP_S)],
-            sim_bundle["cwd"], 0.5 * LOOP_S)
+    truth_path = tmp_path / "truth.csv"
+    t_move_sim = 0.5 * LOOP_S + 0.5  # half a loop into the run (simulated time, as above)
+    with SimProcess("--lockstep", "--rig", str(rig_path), "--truth-log", str(truth_path)) as sp:
+        assert sp.command(f"at {t_move_sim} {MOVE}") == f"OK at {t_move_sim} {MOVE}"
+        proc = start_run(sp, out, "--rig", str(rig_path), "--bundle", str(sim_bundle["root"]),
+                         "--no-learning", "--loops", "2", "--loop-period-s", str(LOOP_S),
+                         cwd=sim_bundle["cwd"])
+        code, _, err = _finish(proc)
         status = sp.command("status")
     assert code == EXIT_SAFETY_STOP, err[-3000:]
     s = _summary(out)
@@ -147,7 +155,8 @@ def test_without_a_reference_a_moved_camera_stops_the_run(sim_bundle, tmp_path):
     last = np.flatnonzero(np.isfinite(clock))[-1]
     assert clock[last] - clock[moved[0]] < 0.1, (clock[moved[0]], clock[last])
     assert np.all(np.linalg.norm(np.diff(est[:last + 1], axis=0), axis=1) < 10.0)
-    assert t_move < clock[moved[0]]
+    t_move = _traj_time_of(data, read_truth_log(truth_path), load_rig(rig_path), t_move_sim)
+    assert 0.25 * LOOP_S < t_move <= clock[moved[0]] < 0.75 * LOOP_S, (t_move, clock[moved[0]])
     assert "tdcr run: safety stop: tracker frame moved" in err
 
 

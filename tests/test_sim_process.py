@@ -59,6 +59,36 @@ def test_lockstep_sim_follows_targets_and_tracks_the_tip(rig):
     assert "STOPPED" in sp.stderr_text
 
 
+def test_faults_scheduled_at_a_simulated_time_land_there_whatever_the_wall_clock(rig):
+    """``at T_S COMMAND``: checked when sent, run at the lockstep SYNC whose simulated time
+    reaches T_S (however long the client takes between SYNCs), reported on stderr."""
+    import re
+
+    with SimProcess("--lockstep") as sp:
+        for bad, why in (("at -1 hide 1", "T_S must be"), ("at 1 unplug", "cannot be scheduled"),
+                         ("at 1 fault 9 2310", "9"), ("at 1 hide", "index"),
+                         ("at nan hide 1", "T_S must be")):
+            answer = sp.command(bad)
+            assert answer.startswith(f"ERR {bad}") and why in answer, answer
+        assert sp.command("at 0.4 hide 0.2") == "OK at 0.4 hide 0.2"
+        assert sp.command("at 0.8 fault 3 2310") == "OK at 0.8 fault 3 2310"
+        with rig_on_sim(sp, rig) as (drives, client, _):
+            f = _run(drives, client, np.zeros(4), 95)  # to 0.38 s
+            assert f is not None and not f.missing
+            time.sleep(0.5)  # the wall clock moves on; the simulated one does not
+            f = _run(drives, client, np.zeros(4), 10)  # to 0.42 s: hidden since 0.40
+            assert f is not None and f.missing
+            f = _run(drives, client, np.zeros(4), 60)  # to 0.66 s: in view again
+            assert f is not None and not f.missing
+            assert not drives.safe_state, drives.safe_reason
+            _run(drives, client, np.zeros(4), 40)  # to 0.82 s: drive 3 faulted at 0.80
+            assert drives.safe_state and "3" in drives.safe_reason, drives.safe_reason
+    ran = re.findall(r"tdcr sim: at t=([0-9.]+): (OK .*)", sp.stderr_text)
+    assert [text for _, text in ran] == ["OK hide 0.2", "OK fault 3 2310"], sp.stderr_text
+    assert 0.4 - 1e-9 <= float(ran[0][0]) < 0.4 + 0.0041  # the first SYNC at or past 0.4 s
+    assert 0.8 - 1e-9 <= float(ran[1][0]) < 0.8 + 0.0041
+
+
 def test_a_rebooted_drive_then_a_lost_bus_are_named_and_end_disabled(rig):
     """``reboot 2``: the drive's boot-up message puts the driver in its safe state, named a
     reboot, the drive counted as disabled (a reset drive is) and not waited for. ``kill-bus``:
