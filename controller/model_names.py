@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-__all__ = ["DEFAULT_INVERSE_MODEL", "INVERSE_MODEL_NAMES", "PAPER_INVERSE_MODEL"]
+__all__ = ["DEFAULT_INVERSE_MODEL", "INVERSE_MODEL_NAMES"]
 
-#: CCMINN (the paper's input), CCMINN with the pull input (docs/models.md), the FNN baseline
+#: CCMINN as Duan et al. (2025) give it (input X = v), CCMINN with the pull input
+#: (docs/models.md), the FNN baseline
 INVERSE_MODEL_NAMES = ("ccminn", "ccminn-pull", "fnn")
-#: CCMINN exactly as Duan et al. (2025) give it (its input X = v)
-PAPER_INVERSE_MODEL = "ccminn"
 #: the network a run, a calibration and the experiments start de novo when none is named:
 #: CCMINN with the pull input (docs/robustness.md: lower true error on 21 of 24 plants)
 DEFAULT_INVERSE_MODEL = "ccminn-pull"
