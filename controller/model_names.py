@@ -9,5 +9,5 @@ __all__ = ["DEFAULT_INVERSE_MODEL", "INVERSE_MODEL_NAMES"]
 #: (docs/models.md), the FNN baseline
 INVERSE_MODEL_NAMES = ("ccminn", "ccminn-pull", "fnn")
 #: the network a run, a calibration and the experiments start de novo when none is named:
-#: CCMINN with the pull input (docs/robustness.md: lower true error on 21 of 24 plants)
+#: CCMINN with the pull input (docs/robustness.md: a lower true error on 20 of 24 plants)
 DEFAULT_INVERSE_MODEL = "ccminn-pull"

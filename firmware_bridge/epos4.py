@@ -46,6 +46,7 @@ inside this module (``DriveUnits`` from the rig's ``DrivesConfig``).
 from __future__ import annotations
 
 import collections
+import enum
 import logging
 import math
 import os
@@ -75,6 +76,7 @@ __all__ = [
     "DriveStatus",
     "Epos4Drives",
     "Epos4Error",
+    "SafeCause",
     "SdoConfigError",
 ]
 
@@ -91,6 +93,21 @@ LOCKSTEP_TPDO_WAIT_S = 2.0  #: lockstep: longest wall wait for a SYNC's TPDOs in
 LOCKSTEP_SDO_TIMEOUT_S = 5.0  #: lockstep: an SDO's wall-clock timeout (the hardware's: 0.5 s)
 LOCKSTEP_BOOTUP_TIMEOUT_S = 15.0  #: lockstep: boot-up wait after NMT reset (hardware: 3 s)
 NMT_NAMES = {0x00: "boot-up", 0x04: "stopped", 0x05: "operational", 0x7F: "pre-operational"}
+
+
+class SafeCause(enum.Enum):
+    """Why the drives latched their safe state (``Epos4Drives.safe_cause``); the text beside
+    it, ``safe_reason``, names the drive and the figures."""
+
+    NONE = "none"  # not in the safe state
+    EMCY = "emcy"  # a drive sent an EMCY (``fault`` holds it)
+    FAULT = "fault"  # a drive's statusword says FAULT, no EMCY seen
+    BUS = "bus"  # the CAN transport itself failed (``bus_failed``)
+    TPDO_LOST = "tpdo_lost"  # a drive's TPDO1 overdue
+    HEARTBEAT_LOST = "heartbeat_lost"  # a drive's heartbeat overdue
+    REBOOTED = "rebooted"  # a drive's boot-up message: it was reset
+    LEFT_OPERATIONAL = "left_operational"  # a drive left NMT operational (stopped, pre-op)
+    BAD_TARGET = "bad_target"  # the caller's target is no finite int32 position
 
 
 class Epos4Error(RuntimeError):
@@ -191,6 +208,7 @@ class Epos4Drives:
         self.goal = State.SWITCH_ON_DISABLED
         self.safe_state = False
         self.safe_reason = ""
+        self.safe_cause = SafeCause.NONE
         self.bus_failed = ""  # why the transport itself failed ("" while it works)
         self.cycle = 0
         self.tx_dropped = 0
@@ -427,6 +445,7 @@ class Epos4Drives:
         """Clear the latched safe state and faults; following ticks reset and re-enable."""
         self.safe_state = False
         self.safe_reason = ""
+        self.safe_cause = SafeCause.NONE
         self.fault = [None] * len(self.node_ids)
         self.lost = [""] * len(self.node_ids)
         self.goal = State.OPERATION_ENABLED
@@ -460,15 +479,17 @@ class Epos4Drives:
             text += f" [{self.lost[i]}]"
         return text
 
-    def _enter_safe_state(self, reason: str) -> None:
+    def _enter_safe_state(self, cause: SafeCause, reason: str) -> None:
         """Latch the safe state (quick stop all) once the drives were enabled; before that a
-        fault only shows in ``fault`` / ``lost`` and the enable sequence keeps resetting."""
+        fault only shows in ``fault`` / ``lost`` and the enable sequence keeps resetting. The
+        first cause is kept."""
         if not self._armed:
             return
         if not self.safe_state:
             log.warning("EPOS4 safe state: %s", reason)
             self.safe_state = True
             self.safe_reason = reason
+            self.safe_cause = cause
         self.goal = State.QUICK_STOP_ACTIVE
 
     # ================================================================== cyclic phase
@@ -497,8 +518,9 @@ class Epos4Drives:
                     target = round(counts)
                 else:
                     target = self._target_counts[i]
-                    self._enter_safe_state(f"tendon {i + 1} target {targets_mm[i]!r} mm is not "
-                                           "a finite int32 position; holding")
+                    self._enter_safe_state(
+                        SafeCause.BAD_TARGET, f"tendon {i + 1} target {targets_mm[i]!r} mm is "
+                        "not a finite int32 position; holding")
             cw = cia402.controlword_towards(st, self.goal, self.controlword[i])
             self.controlword[i] = cw
             self._target_counts[i] = target
@@ -541,7 +563,7 @@ class Epos4Drives:
                 self.bus_failed = f"CAN bus receive failed: {exc!r}"
                 for i in range(len(self.node_ids)):
                     self.lost[i] = self.bus_failed
-                self._enter_safe_state(self.bus_failed)
+                self._enter_safe_state(SafeCause.BUS, self.bus_failed)
                 if not self._armed:  # bring-up or a set-up step: it cannot go on
                     raise Epos4Error(self.bus_failed) from exc
                 # in operation the safe state says it: the caller stops on it
@@ -624,7 +646,7 @@ class Epos4Drives:
             self.tpdo_age[i] = 0
             self._hold_counts[i] = pos
             if st == State.FAULT and self._armed:
-                self._enter_safe_state(f"node {self.node_ids[i]} reports FAULT")
+                self._enter_safe_state(SafeCause.FAULT, f"node {self.node_ids[i]} reports FAULT")
         elif kind == pf.KIND_TPDO2:
             self.current_ma[i] = pf.parse_tpdo2(data)
             self.current_age[i] = 0
@@ -635,7 +657,7 @@ class Epos4Drives:
             if msg.is_reset:
                 return
             self.fault[i] = msg
-            self._enter_safe_state(str(msg))
+            self._enter_safe_state(SafeCause.EMCY, str(msg))
         elif kind == pf.KIND_HEARTBEAT:
             if len(data) != 1:
                 raise pf.PdoFrameError(f"heartbeat has {len(data)} bytes, expected 1")
@@ -647,7 +669,8 @@ class Epos4Drives:
                 self.state[i] = State.SWITCH_ON_DISABLED
             if self._cyclic and state != 0x05 and prev == 0x05:
                 self.lost[i] = f"NMT state {NMT_NAMES.get(state, hex(state))}"
-                self._enter_safe_state(f"node {self.node_ids[i]} left operational "
+                cause = SafeCause.REBOOTED if state == 0x00 else SafeCause.LEFT_OPERATIONAL
+                self._enter_safe_state(cause, f"node {self.node_ids[i]} left operational "
                                        f"({self.lost[i]})")
 
     def _check_links(self) -> None:
@@ -658,13 +681,15 @@ class Epos4Drives:
                 continue
             if self.hb_age[i] > self.heartbeat_limit:
                 self.lost[i] = f"no heartbeat for {self.hb_age[i]} cycles"
+                cause = SafeCause.HEARTBEAT_LOST
             elif self.tpdo_age[i] > self.tpdo_limit:
                 self.lost[i] = f"no TPDO for {self.tpdo_age[i]} cycles"
+                cause = SafeCause.TPDO_LOST
             else:
                 if not self._armed:
                     self.lost[i] = ""
                 continue
-            self._enter_safe_state(f"node {self.node_ids[i]} lost: {self.lost[i]}")
+            self._enter_safe_state(cause, f"node {self.node_ids[i]} lost: {self.lost[i]}")
 
     # ================================================================== status / shutdown
     def status(self, i: int) -> DriveStatus:

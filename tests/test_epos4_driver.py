@@ -11,9 +11,11 @@ from _sim import SDO_TIMEOUT_BESIDE_REALTIME_S
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from controller.loop.control_loop import drive_stop
+from controller.loop.safety import StopReason
 from firmware_bridge import pdo_frames as pf
 from firmware_bridge.cia402 import State
-from firmware_bridge.epos4 import Epos4Drives, Epos4Error, SdoConfigError
+from firmware_bridge.epos4 import Epos4Drives, Epos4Error, SafeCause, SdoConfigError
 from simulator.epos4_emulator import Epos4EmulatorGroup, follower
 
 _names = itertools.count()
@@ -150,6 +152,8 @@ def test_following_error_is_named_safe_state_then_reset(setup):
     assert drv.safe_state
     assert drv.fault[0] is not None and drv.fault[0].name == "following error"
     assert "following error" in drv.safe_reason and "node 1" in drv.safe_reason
+    stop = drive_stop(drv)
+    assert stop.reason is StopReason.FOLLOWING_ERROR and stop.node_id == 1
     run_cycles(drv, 5, [10.0, 0, 0, 0])
     assert group.nodes[0].state == State.FAULT
     assert all(not n.enabled for n in group.nodes)  # the others quick-stopped
@@ -158,6 +162,7 @@ def test_following_error_is_named_safe_state_then_reset(setup):
     assert [n.target_counts for n in group.nodes] == held  # safe state ignores targets
     drv.enable()
     assert drv.all_enabled and drv.fault == [None] * 4
+    assert drv.safe_cause is SafeCause.NONE and not drv.safe_reason
     assert any(e.is_reset for e in drv.emcy_log)
 
 
@@ -169,6 +174,8 @@ def test_bad_targets(setup):
     run_cycles(drv, 3, [0.1, 0, 0, 0])
     run_cycles(drv, 3, [float("nan"), 0, 0, 0])
     assert drv.safe_state and "tendon 1 target nan" in drv.safe_reason
+    assert drv.safe_cause is SafeCause.BAD_TARGET
+    assert drive_stop(drv).reason is StopReason.DRIVE_FAULT
     assert group.nodes[0].target_counts == round(0.1 * drv.units.counts_per_mm)
 
 
@@ -181,6 +188,8 @@ def test_heartbeat_loss_detected_within_configured_cycles(setup):
     assert drv.lost[2].startswith("no heartbeat")
     assert n <= drv.heartbeat_limit + 1
     assert drv.safe_state and "node 3 lost" in drv.safe_reason
+    assert drv.safe_cause is SafeCause.HEARTBEAT_LOST
+    assert drive_stop(drv).reason is StopReason.HEARTBEAT_LOST
     assert drv.lost[0] == drv.lost[1] == drv.lost[3] == ""
 
 

@@ -128,6 +128,31 @@ def test_stop_reasons_named():
     assert str(Stop.of(StopReason.TPDO_LOST, node_id=1)).startswith("TPDO lost on node 1")
 
 
+def test_a_drive_stop_is_named_by_the_safe_states_cause_not_its_text():
+    """``drive_stop`` maps ``Epos4Drives.safe_cause``; the text beside it only describes (a
+    reason that mentions a heartbeat but was a lost TPDO is a TPDO_LOST stop)."""
+    from types import SimpleNamespace
+
+    from controller.loop.control_loop import drive_stop
+    from firmware_bridge.epos4 import SafeCause
+
+    def drives(cause, text="node 1 lost: heartbeat consumer saw no TPDO", **kw):
+        return SimpleNamespace(safe_reason=text, safe_cause=cause, fault=[None] * 4,
+                               node_ids=[1, 2, 3, 4], bus_failed="", **kw)
+
+    want = {SafeCause.TPDO_LOST: StopReason.TPDO_LOST,
+            SafeCause.HEARTBEAT_LOST: StopReason.HEARTBEAT_LOST,
+            SafeCause.REBOOTED: StopReason.DRIVE_REBOOTED,
+            SafeCause.BUS: StopReason.BUS_ERROR,
+            SafeCause.LEFT_OPERATIONAL: StopReason.DRIVE_FAULT,
+            SafeCause.BAD_TARGET: StopReason.DRIVE_FAULT,
+            SafeCause.FAULT: StopReason.DRIVE_FAULT}
+    for cause, reason in want.items():
+        stop = drive_stop(drives(cause))
+        assert stop.reason is reason and stop.detail == drives(cause).safe_reason, cause
+    assert set(want) | {SafeCause.NONE, SafeCause.EMCY} == set(SafeCause)
+
+
 def test_ramp_reaches_straight_within_rate_limit(rig):
     rate = 250.0
     start = np.array([10.0, -10.0, 5.0, -5.0])

@@ -99,6 +99,7 @@ def test_a_rebooted_drive_then_a_lost_bus_are_named_and_end_disabled(rig):
     from controller.loop.control_loop import drive_stop
     from controller.loop.safety import StopReason
     from firmware_bridge.cia402 import State
+    from firmware_bridge.epos4 import SafeCause
 
     with SimProcess("--lockstep") as sp:
         with rig_on_sim(sp, rig) as (drives, client, _):
@@ -107,6 +108,7 @@ def test_a_rebooted_drive_then_a_lost_bus_are_named_and_end_disabled(rig):
             drives.tick(None)
             drives.wait_for_tpdos(2.0)
             assert drives.safe_state and "boot-up" in drives.safe_reason
+            assert drives.safe_cause is SafeCause.REBOOTED
             assert drive_stop(drives).reason is StopReason.DRIVE_REBOOTED
             assert drives.state[1] is State.SWITCH_ON_DISABLED
             assert drives.wait_for_tpdos(2.0)  # the rebooted drive sends none: not waited for

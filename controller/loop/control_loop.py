@@ -53,6 +53,7 @@ from controller.modes import Mode
 from controller.records.run_log import RunLog, TickRecord
 from controller.rig_config import RigConfig
 from controller.trajectories import Trajectory
+from firmware_bridge.epos4 import SafeCause
 from firmware_bridge.ndi.tools import ToolHandles
 
 if TYPE_CHECKING:  # the corrector pulls in the forward models; the loop only calls it
@@ -986,23 +987,24 @@ def _desired_z(traj: Trajectory, s: float) -> np.ndarray:
     return z_exact(traj.points[:, 0], traj.points[:, 1], s)
 
 
+#: the stop each cause of the drives' safe state stands for (``Epos4Drives.safe_cause``); an
+#: EMCY is named by its code (``Stop.emcy``), every other cause is a drive fault
+_SAFE_CAUSE_STOPS = {SafeCause.BUS: StopReason.BUS_ERROR,
+                     SafeCause.REBOOTED: StopReason.DRIVE_REBOOTED,
+                     SafeCause.HEARTBEAT_LOST: StopReason.HEARTBEAT_LOST,
+                     SafeCause.TPDO_LOST: StopReason.TPDO_LOST}
+
+
 def drive_stop(drives) -> Stop:
     """The stop a drive's safe state stands for, named (``drives``: an ``Epos4Drives`` in
-    its safe state)."""
+    its safe state): a drive's EMCY by its code, else by the state's ``safe_cause``."""
     reason_text = drives.safe_reason or "drive safe state"
     for i, fault in enumerate(drives.fault):
         if fault is not None:
             return Stop.emcy(drives.node_ids[i], fault.code)
     if getattr(drives, "bus_failed", ""):
         return Stop.of(StopReason.BUS_ERROR, drives.bus_failed)
-    text = reason_text.lower()
-    if "boot-up" in text:
-        return Stop.of(StopReason.DRIVE_REBOOTED, reason_text)
-    if "heartbeat" in text:
-        return Stop.of(StopReason.HEARTBEAT_LOST, reason_text)
-    if "tpdo" in text:
-        return Stop.of(StopReason.TPDO_LOST, reason_text)
-    if "following" in text:
-        return Stop.of(StopReason.FOLLOWING_ERROR, reason_text)
-    return Stop.of(StopReason.DRIVE_FAULT, reason_text)
+    reason = _SAFE_CAUSE_STOPS.get(getattr(drives, "safe_cause", SafeCause.NONE),
+                                   StopReason.DRIVE_FAULT)
+    return Stop.of(reason, reason_text)
 
