@@ -24,6 +24,10 @@ from simulator.sim_process import SimProcess, rig_on_sim
 
 ROOT = Path(__file__).resolve().parents[1]
 LOOP_S = 4.0  # short loops: the tests are about the framework, not accuracy
+#: the simulator's time when the run's clock starts (bring-up and the ramp to the first point:
+#: 1.0 s for these runs, the same in every lockstep run); a fault ``at`` a simulator time lands
+#: this much earlier on the run's clock
+SIM_LEAD_S = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +41,15 @@ def calibration_file(sim_bundle) -> Path:
 def _sim(rig_path: Path, *args: str) -> SimProcess:
     """``tdcr sim --lockstep`` on the rig file ``rig_path`` (the fast_rig fixture's)."""
     return SimProcess("--lockstep", "--rig", str(rig_path), *args)
+
+
+def _schedule(sp: SimProcess, *faults: tuple[float, str]) -> None:
+    """Faults at times of the run's clock (s; the simulator's time less the run's start, about
+    half a second of bring-up and ramp: ``SIM_LEAD_S``), sent before the run starts so that
+    they land at the same point of every run (``tdcr sim``'s ``at T_S``)."""
+    for t_s, command in faults:
+        line = f"at {t_s + SIM_LEAD_S:g} {command}"
+        assert sp.command(line) == f"OK {line}"
 
 
 def _start_run(sp: SimProcess, calibration: Path, out: Path, *extra: str) -> subprocess.Popen:
@@ -184,9 +197,8 @@ def test_drive_faults_stop_with_their_reason(calibration_file, fast_rig, tmp_pat
                                             text):
     out = tmp_path / "run"
     with _sim(fast_rig) as sp:
+        _schedule(sp, (2.0, command))
         proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning")
-        _wait_run_time(out, proc, 2.0)
-        assert sp.command(command).startswith("OK")
         code, _, err = _finish(proc)
     _assert_safety_stop(out, code, err, reason, text)
 
@@ -213,13 +225,8 @@ def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_a
     on through both tracker faults to it (the EMCY, not a tracker fault, is what stopped it)."""
     out = tmp_path / "run"
     with _sim(fast_rig) as sp:
+        _schedule(sp, (2.0, "hide 2"), (7.0, "corrupt 30"), (10.0, "fault 2 2310"))
         proc = _start_run(sp, calibration_file, out, "--loops", "5")
-        _wait_run_time(out, proc, 2.0)
-        assert sp.command("hide 2").startswith("OK")
-        _wait_run_time(out, proc, 7.0)
-        assert sp.command("corrupt 30").startswith("OK")
-        _wait_run_time(out, proc, 9.5)
-        assert sp.command("fault 2 2310").startswith("OK")
         code, _out, err = _finish(proc)
     s = _assert_safety_stop(out, code, err, "EMCY", "overcurrent")
     assert "tracker lost: holding the pose, learning paused" in err
@@ -231,6 +238,9 @@ def test_hidden_marker_holds_then_resumes_and_corrupt_replies_are_counted_then_a
     # the measured columns say the tool is missing (NaN), not the last frame over again
     hidden = np.isnan(data["measured_x_mm"]) & (data["t_s"] > 1.0) & (data["t_s"] < 9.5)
     assert hidden.sum() > 0.8 * 2.0 * load_rig(fast_rig).loop.rate_hz, hidden.sum()
+    # where it was scheduled: the first frame missing at 2.0 s of the run's clock, give or take
+    # the lead's ~0.1 s (a tracker frame's latency and period)
+    assert 1.8 < data["t_s"][np.flatnonzero(hidden)[0]] < 2.3
     assert np.all(np.isfinite(data["filtered_x_mm"][hidden]))  # the filter predicts on
     # the damaged replies: counted, and a person is told, while it happens and at the end
     assert s["tracker"]["crc_errors"] + s["tracker"]["framing_errors"] >= 20
@@ -246,10 +256,9 @@ def test_a_marker_hidden_past_the_hold_limit_stops_the_run(calibration_file, fas
     straight and stops (TRACKER_GONE, a safety stop): the marker stays hidden here."""
     out = tmp_path / "run"
     with _sim(fast_rig) as sp:
+        _schedule(sp, (2.0, "hide 60"))
         proc = _start_run(sp, calibration_file, out, "--loops", "5", "--no-learning",
                           "--set", "safety.tracker_lost_stop_s=1.5")
-        _wait_run_time(out, proc, 2.0)
-        assert sp.command("hide 60").startswith("OK")
         code, _out, err = _finish(proc)
     s = _assert_safety_stop(out, code, err, "TRACKER_GONE", "tracker lost too long")
     assert s["stop"]["action"] == "RAMP" and "no tracker frame for 1.5 s" in s["stop"]["text"]
