@@ -1,7 +1,7 @@
 """Online learning on the plant without processes: RMVDPE per loop, per released-tendon target.
 
 A replica of the learning in ``tdcr run`` (Duan et al. 2025, sec. 2.3 / 3.1.1), in one process:
-the one-epoch CC-pretrained CCMINN (``calibration.train.pretrain_cc``); per trajectory loop the
+the one-epoch CC-pretrained default CCMINN (``calibration.train.pretrain_de_novo``); per loop the
 model's cable lengths for the loop's points -> module positions (clamped to the safety limits)
 -> ``Plant.move_to`` point after point -> measured tip (tracker noise) and encoder lengths ->
 one ``Trainer.update`` (the project's FTRL learner, rig defaults) on that pool of one loop.
@@ -49,10 +49,8 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.report import write_json
 from calibration.result import CalibrationResult
-from calibration.train import TrainConfig, pretrain_cc
+from calibration.train import pretrain_de_novo
 from controller.learning.online_training import Trainer, TrainerSpec
-from controller.model_names import DEFAULT_INVERSE_MODEL
-from controller.models import make_inverse_model
 from controller.rig_config import RigConfig, load_rig
 from controller.trajectories import make_trajectory
 from simulator.plant import Plant
@@ -147,9 +145,7 @@ def run_replica(rig: RigConfig, trajectory: str = "circle", loops: int = 15, see
         raise ValueError(f"replay_pools = {replay_pools} must be >= 0")
     s = rig.robot.length_mm
     if start_weights is None:
-        torch.manual_seed(seed)
-        model = make_inverse_model(DEFAULT_INVERSE_MODEL, s, rig.robot.tendon_radius_mm, seed=seed)
-        pretrain_cc(model, rig, TrainConfig(seed=seed, batch_size=1, lr=1e-3))
+        model, _ = pretrain_de_novo(rig, seed)  # what tdcr run starts from
         start_weights = model.get_flat()
     over = dict(spec_overrides)
     if released_target is not None:

@@ -32,13 +32,14 @@ reverses turns there too. Smooth tanh features of v fit a kink only with many of
 X_i = v_i + max(v_i, 0) the first layer has both the line (X_i - X_{i+2} = 3 v_i) and the kink
 (X_i + X_{i+2} = |v_i|) at its disposal, and every input still carries the tip everywhere (so
 the one-epoch CC pretraining starts as before; max(v, 0) alone left two inputs at zero and the
-first loop 12-22 mm further off). Measured on the robustness family (docs/robustness.md,
-"The pull input"): the true error after learning lower on 21 of 24 plants, the
-medians 0.568 -> 0.516 mm (seed 0) and 0.613 -> 0.559 mm (seed 1). Not the default yet: on a
-streamed target its first update's model once left the travel at targets inside the pool's
-range (tests/test_igtl_run.py's Lissajous stopped on "model output out of range"); the
-learner's travel check over a stream's tips and targets now refuses such a candidate, and the
-default figures the docs give are still the paper's input's (docs/models.md).
+first loop 12-22 mm further off). It is the default de novo network
+(``controller.model_names.DEFAULT_INVERSE_MODEL``). Measured on the robustness family
+(docs/robustness.md, "Where main stands"): the true error after learning lower than with the
+paper's input on 20 of 24 plants, the medians 0.560 -> 0.516 mm (seed 0) and 0.610 -> 0.559 mm
+(seed 1). On a streamed target its first update's model once left the travel at targets
+inside the pool's range (tests/test_igtl_run.py's Lissajous stopped on "model output out of
+range"); the learner's travel check over a stream's tips and targets now refuses such a
+candidate (docs/models.md).
 """
 
 from __future__ import annotations
