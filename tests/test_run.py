@@ -44,9 +44,9 @@ def _sim(rig_path: Path, *args: str) -> SimProcess:
 
 
 def _schedule(sp: SimProcess, *faults: tuple[float, str]) -> None:
-    """Faults at times of the run's clock (s; the simulator's time less the run's start, about
-    half a second of bring-up and ramp: ``SIM_LEAD_S``), sent before the run starts so that
-    they land at the same point of every run (``tdcr sim``'s ``at T_S``)."""
+    """Faults at times of the run's clock (s: the simulator's time less ``SIM_LEAD_S``), sent
+    before the run starts so that they land at the same point of every run (``tdcr sim``'s
+    ``at T_S``)."""
     for t_s, command in faults:
         line = f"at {t_s + SIM_LEAD_S:g} {command}"
         assert sp.command(line) == f"OK {line}"
