@@ -243,7 +243,11 @@ class LearningConfig:
                                     "points, filtered tip against the setpoint) above which a "
                                     "learning loop is excited (an excited loop does not end "
                                     "learning)")
-    excitation_max_mm: float = _f(40.0, 0.0, 100.0, "largest sweep amplitude and aim")
+    excitation_max_mm: float = _f(40.0, 0.0, 100.0, "largest sweep amplitude, and largest "
+                                  "aim until the aim is shown to work")
+    excitation_aim_max_mm: float = _f(60.0, 0.0, 200.0, "largest aim once it is shown to work "
+                                      "(the tip lands near the path: "
+                                      "controller.learning.excitation)")
     excitation_period_s: float = _f(1.0, 0.01, 100.0, "period of the excitation's sine")
     excitation_aim: float = _f(1.0, 0.0, 2.0, "the sweep's centre is moved this fraction of "
                                "the model's mean signed miss (tip - setpoint) back, so that "

@@ -4,7 +4,8 @@
 * The amplitude follows the model's own miss: zero up to ``above_mm``, then gain x miss, capped;
   ``apply`` moves the desired point along the normal by a sine of that amplitude, about a
   centre ``aim`` x the mean signed miss back from the path (capped), so that the tip's band is
-  centred on the path.
+  centred on the path. An aim shown to work follows the miss's trend, up to its own cap, and
+  stops the sweep; one that then takes the tip off is stopped and the sweep resumes.
 * ``ControlLoop._send`` gives the pool the setpoints it sent (``pair_lengths = "command"``) or
   leaves the pool to the encoders (``"encoder"``).
 * ``ControlLoop._command`` follows the path on a tick whose swept point would take the model
@@ -131,11 +132,67 @@ def test_an_aim_that_takes_the_tip_farther_off_is_stopped_for_the_model():
     assert bad.aim_x_mm == pytest.approx(12.0)
 
 
+def _show_aim(ex: Excitation, miss_mm: float) -> None:
+    """Points with the tip ``miss_mm`` short in x of its setpoint and 1 mm from the path, until
+    the aim is shown to work."""
+    for _ in range(AIM_JUDGED_AFTER + 2):
+        ex.record_miss(0.0, 0.0, miss_mm, 0.0, 1.0, 0.0)
+
+
+def test_a_shown_aim_follows_a_turning_miss_up_to_its_own_cap_and_stops_the_sweep():
+    """Unproven, the aim is the window's mean, capped at max_mm, and the sweep runs; once the
+    tip has stayed near the path for AIM_JUDGED_AFTER aimed points, the aim is the window's
+    trend one point ahead (no lag on a miss that turns along the path), capped at aim_max_mm,
+    and nothing is swept."""
+    ex = _excitation(gain=0.1, aim=1.0, max_mm=40.0, aim_max_mm=60.0)
+    for _ in range(3):
+        ex.record_miss(0.0, 0.0, 50.0, 0.0, 1.0, 0.0)
+    assert not ex.aim_shown
+    assert ex.aim_x_mm == pytest.approx(40.0)  # unproven: max_mm
+    assert ex.sweep_mm == pytest.approx(5.0)  # gain x miss
+    _show_aim(ex, 50.0)
+    assert ex.aim_shown and ex.aims_shown == 1 and ex.aim_stops == 0
+    assert ex.aim_x_mm == pytest.approx(50.0)  # shown: aim_max_mm allows the whole miss
+    assert ex.sweep_mm == 0.0 and ex.amplitude_mm == pytest.approx(5.0)  # excited, unswept
+    traj = make_trajectory("circle", loop_period_s=10.0)
+    t = 0.25  # the sine's crest: a sweep would show here
+    xy = traj.position_at(t).copy()
+    before = xy.copy()
+    ex.apply(t, xy)
+    assert np.allclose(xy - before, (50.0, 0.0))
+    # the miss grows by 1 mm a point: the trend expects the next one, the mean lags by 3
+    for j in range(WINDOW):
+        ex.record_miss(0.0, 0.0, 20.0 + j, 0.0, 1.0, 0.0)
+    newest = 20.0 + WINDOW - 1
+    assert ex.aim_x_mm == pytest.approx(newest + 1.0)
+    assert ex.aim_x_mm - (newest - 0.5 * (WINDOW - 1)) == pytest.approx(0.5 * (WINDOW + 1))
+    big = _excitation(gain=0.1, aim=1.0, max_mm=40.0, aim_max_mm=60.0)
+    _show_aim(big, 90.0)
+    assert big.aim_x_mm == pytest.approx(60.0)  # capped at aim_max_mm
+    ex.reset()  # new weights: unproven again
+    assert not ex.aim_shown
+    ex.record_miss(0.0, 0.0, 12.0, 0.0, 1.0, 0.0)
+    assert ex.sweep_mm == pytest.approx(1.2) and ex.aims_shown == 1
+
+
+def test_a_shown_aim_that_stops_working_is_stopped_and_the_sweep_resumes():
+    ex = _excitation(gain=0.1, aim=1.0, max_mm=40.0, aim_max_mm=60.0)
+    _show_aim(ex, 12.0)
+    assert ex.aim_shown and ex.sweep_mm == 0.0
+    far = 12.0 * AIM_WORKS_BELOW + 1.0
+    for _ in range(WINDOW):
+        ex.record_miss(0.0, 0.0, 12.0, 0.0, far, 0.0)
+    assert ex.aim_stops == 1 and (ex.aim_x_mm, ex.aim_y_mm) == (0.0, 0.0)
+    assert ex.sweep_mm == pytest.approx(1.2)
+
+
 def test_bad_settings_are_named():
     with pytest.raises(ValueError, match="period"):
         _excitation(period_s=0.0)
     with pytest.raises(ValueError, match="aim"):
         _excitation(aim=-1.0)
+    with pytest.raises(ValueError, match="aim max"):
+        _excitation(aim_max_mm=-1.0)
 
 
 class _Drives:

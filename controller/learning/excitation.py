@@ -12,9 +12,24 @@ by
 
 with m the model's mean signed miss (filtered tip minus the setpoint commanded, excitation
 included) over the last trajectory points, |m| its mean length (``WINDOW`` points), and n the
-path's normal. The first term (at most ``max_mm``) moves the setpoint to where the model's miss
-says the path is, so that the tip lands about the path and the pool holds pairs on it; the
-second sweeps a band across it, so that the pool also says how the map changes across the path.
+path's normal. The first term (the aim, at most ``max_mm``) moves the setpoint to where the
+model's miss says the path is, so that the tip lands about the path and the pool holds pairs on
+it; the second sweeps a band across it, so that the pool also says how the map changes across
+the path.
+
+The aim has two stages. While it is unproven it uses the window's mean and ``max_mm``, and
+the sweep runs. Once it has been on for ``AIM_JUDGED_AFTER`` points and the tip stays within
+``AIM_WORKS_BELOW`` x the miss of the path (``aim_shown``: the model is off in place, not in
+shape, as a free-space model under a new payload), m is the window's straight-line trend
+extrapolated ``AIM_LEAD`` points ahead (the mean lags a miss that turns along the path), the
+aim may reach ``aim_max_mm``, and the sweep stops (a = 0): the pool then lies on the path
+itself, and swept pairs would only add the drives' and the backbone's response to a 1 Hz sweep
+and friction's reversals, which the smooth path does not have. Measured on the suite's 18
+load sessions (docs/controller.md, "The aim shown"): under the pulley load the first loop's
+tip went from 6.4-11.9 to 1.3-6.8 mm off the path, and the next loop's MVDPE from 0.97 to
+0.88 mm on average. A de novo model is wrong in shape; its aim is stopped (below) and the
+sweep goes on.
+
 The miss is the model's own, measured against the setpoint it was given, so the excitation does
 not feed itself, and stops by itself once the model is within ``above_mm``: the loops near the
 threshold are never excited, and an excited loop never ends learning (its tip on the path is
@@ -41,6 +56,11 @@ __all__ = ["AIM_JUDGED_AFTER", "AIM_WORKS_BELOW", "WINDOW", "Excitation", "path_
 
 WINDOW = 5  # trajectory points the miss is averaged over (0.5 s at 10 s per 100-point loop)
 _NO_MISSES = (0.0,) * WINDOW
+#: a shown aim predicts the miss this many trajectory points past the window's newest (the aim
+#: set at a point holds until the next one)
+AIM_LEAD = 1.0
+_MID = 0.5 * (WINDOW - 1)
+_SXX = sum((j - _MID) ** 2 for j in range(WINDOW))
 #: the aim is stopped for a model once the tip's mean distance to the path exceeds this share of
 #: the model's mean miss (in the loads' first loops 0.15-0.27; where the model is wrong in shape,
 #: the aimed setpoint leaves the region the model knows and the tip went 110 mm off the path)
@@ -71,11 +91,14 @@ class Excitation:
     """The excitation of one run's trajectory; ``gain`` 0 turns it off."""
 
     def __init__(self, trajectory: Trajectory, gain: float, above_mm: float, max_mm: float,
-                 period_s: float, aim: float = 0.0) -> None:
-        if not (gain >= 0 and above_mm >= 0 and max_mm >= 0 and period_s > 0 and aim >= 0):
+                 period_s: float, aim: float = 0.0, aim_max_mm: float | None = None) -> None:
+        aim_max_mm = max_mm if aim_max_mm is None else aim_max_mm
+        if not (gain >= 0 and above_mm >= 0 and max_mm >= 0 and period_s > 0 and aim >= 0
+                and aim_max_mm >= 0):
             raise ValueError(f"excitation gain {gain}, above {above_mm} mm, max {max_mm} mm, "
-                             f"period {period_s} s, aim {aim}: need gain, above, max, aim >= 0 "
-                             "and period > 0")
+                             f"period {period_s} s, aim {aim}, aim max {aim_max_mm} mm: need "
+                             "gain, above, max, aim, aim max >= 0 and period > 0")
+        self.aim_max_mm = float(aim_max_mm)
         self.gain = float(gain)
         self.aim = float(aim)
         self.above_mm = float(above_mm)
@@ -94,11 +117,14 @@ class Excitation:
         self._n = 0  # misses recorded (the window is full from WINDOW on)
         self._aiming = True  # False once the aim took the tip farther off (until reset)
         self._aimed_points = 0  # points recorded with the aim on since reset
-        self.amplitude_mm = 0.0  # what apply() adds now
+        self.aim_shown = False  # the aim has put the tip near the path for this model
+        self.amplitude_mm = 0.0  # gain x the miss (capped); > 0: excited
+        self.sweep_mm = 0.0  # the sweep's amplitude: amplitude_mm, 0 once the aim is shown
         self.aim_x_mm = 0.0  # the sweep's centre, off the path (mm)
         self.aim_y_mm = 0.0
         self.excited_points = 0  # trajectory points measured while excited (for the summary)
         self.aim_stops = 0  # models whose aim was stopped for taking the tip farther off
+        self.aims_shown = 0  # models whose aim was shown to work
         #: ticks the loop followed the path instead, because the swept point was outside the
         #: workspace or the model's output there beyond the travel (ControlLoop._command)
         self.dropped_ticks = 0
@@ -113,7 +139,8 @@ class Excitation:
             return cls(trajectory, 0.0, lc.excitation_above_mm, lc.excitation_max_mm,
                        lc.excitation_period_s)
         return cls(trajectory, lc.excitation_gain, lc.excitation_above_mm,
-                   lc.excitation_max_mm, lc.excitation_period_s, lc.excitation_aim)
+                   lc.excitation_max_mm, lc.excitation_period_s, lc.excitation_aim,
+                   lc.excitation_aim_max_mm)
 
     @property
     def enabled(self) -> bool:
@@ -128,7 +155,9 @@ class Excitation:
         self._n = 0
         self._aiming = True
         self._aimed_points = 0
+        self.aim_shown = False
         self.amplitude_mm = 0.0
+        self.sweep_mm = 0.0
         self.aim_x_mm = self.aim_y_mm = 0.0
 
     def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float,
@@ -141,7 +170,8 @@ class Excitation:
         setpoint back takes it where the model knows nothing, and the tip can go farther off:
         once the tip's mean distance to the path exceeds ``AIM_WORKS_BELOW`` x the mean miss
         over the window (judged after ``AIM_JUDGED_AFTER`` aimed points), the aim is stopped
-        for this model (``aim_stops``; the sweep goes on)."""
+        for this model (``aim_stops``; the sweep goes on). While it stays within, it is shown
+        (``aim_shown``): the trend, ``aim_max_mm`` and no sweep (module docstring)."""
         if self.amplitude_mm > 0.0:
             self.excited_points += 1
         slot = self._n % WINDOW
@@ -162,17 +192,38 @@ class Excitation:
                 self._aiming = False
                 self.aim_stops += 1
         if miss <= self.above_mm:
-            self.amplitude_mm = self.aim_x_mm = self.aim_y_mm = 0.0
+            self.amplitude_mm = self.sweep_mm = self.aim_x_mm = self.aim_y_mm = 0.0
             return
         self.amplitude_mm = min(self.gain * miss, self.max_mm)
+        self.sweep_mm = self.amplitude_mm
         if not self._aiming:
             self.aim_x_mm = self.aim_y_mm = 0.0
             return
-        ax = -self.aim * sum(self._miss_x) / held
-        ay = -self.aim * sum(self._miss_y) / held
-        scale = min(1.0, self.max_mm / max(math.hypot(ax, ay), 1e-12))
+        cap = self.max_mm
+        if self._aimed_points > AIM_JUDGED_AFTER:  # shown to work: the model is off in place
+            if not self.aim_shown:
+                self.aim_shown = True
+                self.aims_shown += 1
+            self.sweep_mm = 0.0
+            cap = self.aim_max_mm
+            ax = -self.aim * self._predicted(self._miss_x)
+            ay = -self.aim * self._predicted(self._miss_y)
+        else:
+            ax = -self.aim * sum(self._miss_x) / held
+            ay = -self.aim * sum(self._miss_y) / held
+        scale = min(1.0, cap / max(math.hypot(ax, ay), 1e-12))
         self.aim_x_mm = ax * scale
         self.aim_y_mm = ay * scale
+
+    def _predicted(self, ring: list[float]) -> float:
+        """The signed miss (mm) at ``AIM_LEAD`` points past the full window's newest: the
+        least-squares line through the window's misses, extrapolated. The window's mean alone
+        lags a miss that turns along the path by half the window, and under the pulley load
+        (a 44 mm miss turning once per loop) that left the tip ~7 mm off the path."""
+        num = 0.0
+        for j in range(WINDOW):  # j = 0 the oldest point of the window
+            num += (j - _MID) * ring[(self._n - WINDOW + j) % WINDOW]
+        return sum(ring) / WINDOW + num / _SXX * (_MID + AIM_LEAD)
 
     def apply(self, t_s: float, xy: np.ndarray) -> None:
         """Add the excitation at trajectory time ``t_s`` (s) to the desired point ``xy`` (2,)
@@ -181,6 +232,6 @@ class Excitation:
         if a <= 0.0:
             return
         k = int(t_s / self.sample_period_s) % self.n_points
-        w = a * math.sin(self.omega * t_s)
+        w = self.sweep_mm * math.sin(self.omega * t_s)
         xy[0] += self.aim_x_mm + w * self._nx[k]
         xy[1] += self.aim_y_mm + w * self._ny[k]

@@ -909,7 +909,8 @@ class ControlLoop:
                              "held_s": round(self._held_ticks * self.cycle_s, 6),
                              "excited_points": self.excitation.excited_points,
                              "excitation_dropped_ticks": self.excitation.dropped_ticks,
-                             "aim_stops": self.excitation.aim_stops})
+                             "aim_stops": self.excitation.aim_stops,
+                             "aims_shown": self.excitation.aims_shown})
 
     def _tracker_counts(self) -> dict[str, int]:
         """The tracker client's counters, summed over the clients of a line that failed and
