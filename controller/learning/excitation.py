@@ -219,7 +219,7 @@ class Excitation:
         """The signed miss (mm) at ``AIM_LEAD`` points past the full window's newest: the
         least-squares line through the window's misses, extrapolated. The window's mean alone
         lags a miss that turns along the path by half the window, and under the pulley load
-        (a 44 mm miss turning once per loop) that left the tip ~7 mm off the path."""
+        (a 44 mm miss turning once per loop) that left the tip 6-12 mm off the path."""
         num = 0.0
         for j in range(WINDOW):  # j = 0 the oldest point of the window
             num += (j - _MID) * ring[(self._n - WINDOW + j) % WINDOW]
