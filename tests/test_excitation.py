@@ -24,6 +24,7 @@ import torch
 
 from controller.learning.excitation import (
     AIM_JUDGED_AFTER,
+    AIM_SHOWN_BELOW,
     AIM_WORKS_BELOW,
     WINDOW,
     Excitation,
@@ -173,6 +174,18 @@ def test_a_shown_aim_follows_a_turning_miss_up_to_its_own_cap_and_stops_the_swee
     assert not ex.aim_shown
     ex.record_miss(0.0, 0.0, 12.0, 0.0, 1.0, 0.0)
     assert ex.sweep_mm == pytest.approx(1.2) and ex.aims_shown == 1
+
+
+def test_an_aim_that_lands_the_tip_only_halfway_is_kept_but_not_shown():
+    """Between AIM_SHOWN_BELOW and AIM_WORKS_BELOW (a de novo model on the default 20 s loop:
+    0.48) the aim goes on as unproven: the window's mean, max_mm, and the sweep. Shown there,
+    the trend and no sweep took that run's second loop from 6 to 52 mm off the path."""
+    ex = _excitation(gain=0.1, aim=1.0, max_mm=40.0, aim_max_mm=60.0)
+    half = 0.5 * (AIM_SHOWN_BELOW + AIM_WORKS_BELOW)
+    for _ in range(3 * AIM_JUDGED_AFTER):
+        ex.record_miss(0.0, 0.0, 50.0, 0.0, half * 50.0, 0.0)
+    assert not ex.aim_shown and ex.aims_shown == 0 and ex.aim_stops == 0
+    assert ex.aim_x_mm == pytest.approx(40.0) and ex.sweep_mm == pytest.approx(5.0)
 
 
 def test_a_shown_aim_that_stops_working_is_stopped_and_the_sweep_resumes():

@@ -18,17 +18,18 @@ it; the second sweeps a band across it, so that the pool also says how the map c
 the path.
 
 The aim has two stages. While it is unproven it uses the window's mean and ``max_mm``, and
-the sweep runs. Once it has been on for ``AIM_JUDGED_AFTER`` points and the tip stays within
-``AIM_WORKS_BELOW`` x the miss of the path (``aim_shown``: the model is off in place, not in
+the sweep runs. Once it has been on for ``AIM_JUDGED_AFTER`` points and the tip comes within
+``AIM_SHOWN_BELOW`` x the miss of the path (``aim_shown``: the model is off in place, not in
 shape, as a free-space model under a new payload), m is the window's straight-line trend
 extrapolated ``AIM_LEAD`` points ahead (the mean lags a miss that turns along the path), the
 aim may reach ``aim_max_mm``, and the sweep stops (a = 0): the pool then lies on the path
 itself, and swept pairs would only add the drives' and the backbone's response to a 1 Hz sweep
 and friction's reversals, which the smooth path does not have. Measured on the suite's 18
 load sessions (docs/controller.md, "The aim shown"): under the pulley load the first loop's
-tip went from 6.4-11.9 to 1.3-6.8 mm off the path, and the next loop's MVDPE from 0.97 to
-0.88 mm on average. A de novo model is wrong in shape; its aim is stopped (below) and the
-sweep goes on.
+tip went from 6.4-11.9 to 1.3-7.7 mm off the path, and the next loop's MVDPE from 0.97 to
+0.88 mm on average. A de novo model is wrong in shape; its aim is stopped (below) or stays
+unproven, and the sweep goes on (shown at 0.5 x the miss, a de novo aim on the default 20 s loop
+was shown and its second loop went 52 mm off the path).
 
 The miss is the model's own, measured against the setpoint it was given, so the excitation does
 not feed itself, and stops by itself once the model is within ``above_mm``: the loops near the
@@ -52,7 +53,8 @@ import numpy as np
 from controller.rig_config import RigConfig
 from controller.trajectories import Trajectory
 
-__all__ = ["AIM_JUDGED_AFTER", "AIM_WORKS_BELOW", "WINDOW", "Excitation", "path_normals"]
+__all__ = ["AIM_JUDGED_AFTER", "AIM_SHOWN_BELOW", "AIM_WORKS_BELOW", "WINDOW", "Excitation",
+           "path_normals"]
 
 WINDOW = 5  # trajectory points the miss is averaged over (0.5 s at 10 s per 100-point loop)
 _NO_MISSES = (0.0,) * WINDOW
@@ -68,6 +70,10 @@ AIM_WORKS_BELOW = 0.5
 #: ... judged once the aim has been on this many points (the window, and the tip's way to the
 #: moved setpoint: in transit the ratio is ~0.5 whatever the model)
 AIM_JUDGED_AFTER = 2 * WINDOW
+#: ... and shown to work once the tip's mean distance to the path is below this share of the
+#: miss (the loads' first loops 0.15-0.27; a de novo model on the default 20 s loop, whose aim
+#: should not be trusted with the trend, the wider cap and no sweep, 0.48)
+AIM_SHOWN_BELOW = 0.35
 
 
 def path_normals(points: np.ndarray, closed: bool = True) -> np.ndarray:
@@ -170,8 +176,9 @@ class Excitation:
         setpoint back takes it where the model knows nothing, and the tip can go farther off:
         once the tip's mean distance to the path exceeds ``AIM_WORKS_BELOW`` x the mean miss
         over the window (judged after ``AIM_JUDGED_AFTER`` aimed points), the aim is stopped
-        for this model (``aim_stops``; the sweep goes on). While it stays within, it is shown
-        (``aim_shown``): the trend, ``aim_max_mm`` and no sweep (module docstring)."""
+        for this model (``aim_stops``; the sweep goes on). Once it is below
+        ``AIM_SHOWN_BELOW`` x the miss, it is shown (``aim_shown``): the trend, ``aim_max_mm``
+        and no sweep (module docstring)."""
         if self.amplitude_mm > 0.0:
             self.excited_points += 1
         slot = self._n % WINDOW
@@ -187,10 +194,14 @@ class Excitation:
         miss = sum(self._misses) / held
         if self._aiming and (self.aim_x_mm or self.aim_y_mm):
             self._aimed_points += 1
-            if (self._aimed_points > AIM_JUDGED_AFTER
-                    and sum(self._path_errors) / held > AIM_WORKS_BELOW * miss):
-                self._aiming = False
-                self.aim_stops += 1
+            if self._aimed_points > AIM_JUDGED_AFTER:
+                off_path = sum(self._path_errors) / held
+                if off_path > AIM_WORKS_BELOW * miss:
+                    self._aiming = False
+                    self.aim_stops += 1
+                elif not self.aim_shown and off_path < AIM_SHOWN_BELOW * miss:
+                    self.aim_shown = True
+                    self.aims_shown += 1
         if miss <= self.above_mm:
             self.amplitude_mm = self.sweep_mm = self.aim_x_mm = self.aim_y_mm = 0.0
             return
@@ -200,10 +211,7 @@ class Excitation:
             self.aim_x_mm = self.aim_y_mm = 0.0
             return
         cap = self.max_mm
-        if self._aimed_points > AIM_JUDGED_AFTER:  # shown to work: the model is off in place
-            if not self.aim_shown:
-                self.aim_shown = True
-                self.aims_shown += 1
+        if self.aim_shown:  # the model is off in place, not in shape
             self.sweep_mm = 0.0
             cap = self.aim_max_mm
             ax = -self.aim * self._predicted(self._miss_x)
