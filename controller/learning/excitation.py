@@ -125,7 +125,6 @@ class Excitation:
         self._aimed_points = 0  # points recorded with the aim on since reset
         self.aim_shown = False  # the aim has put the tip near the path for this model
         self.amplitude_mm = 0.0  # gain x the miss (capped); > 0: excited
-        self.sweep_mm = 0.0  # the sweep's amplitude: amplitude_mm, 0 once the aim is shown
         self.aim_x_mm = 0.0  # the sweep's centre, off the path (mm)
         self.aim_y_mm = 0.0
         self.excited_points = 0  # trajectory points measured while excited (for the summary)
@@ -152,6 +151,11 @@ class Excitation:
     def enabled(self) -> bool:
         return self.gain > 0.0
 
+    @property
+    def sweep_mm(self) -> float:
+        """The sweep's amplitude (mm): ``amplitude_mm``, 0 while a shown aim is on."""
+        return 0.0 if self.aim_shown and self._aiming else self.amplitude_mm
+
     def reset(self) -> None:
         """Forget the misses (new weights came in, or the switch to application)."""
         self._misses[:] = _NO_MISSES
@@ -163,7 +167,6 @@ class Excitation:
         self._aimed_points = 0
         self.aim_shown = False
         self.amplitude_mm = 0.0
-        self.sweep_mm = 0.0
         self.aim_x_mm = self.aim_y_mm = 0.0
 
     def record_miss(self, tip_x: float, tip_y: float, cmd_x: float, cmd_y: float,
@@ -203,16 +206,14 @@ class Excitation:
                     self.aim_shown = True
                     self.aims_shown += 1
         if miss <= self.above_mm:
-            self.amplitude_mm = self.sweep_mm = self.aim_x_mm = self.aim_y_mm = 0.0
+            self.amplitude_mm = self.aim_x_mm = self.aim_y_mm = 0.0
             return
         self.amplitude_mm = min(self.gain * miss, self.max_mm)
-        self.sweep_mm = self.amplitude_mm
         if not self._aiming:
             self.aim_x_mm = self.aim_y_mm = 0.0
             return
         cap = self.max_mm
-        if self.aim_shown:  # the model is off in place, not in shape
-            self.sweep_mm = 0.0
+        if self.aim_shown:  # the model is off in place, not in shape: no sweep (sweep_mm)
             cap = self.aim_max_mm
             ax = -self.aim * self._predicted(self._miss_x)
             ay = -self.aim * self._predicted(self._miss_y)
